@@ -1,0 +1,31 @@
+# Newcomer commands: `make demo` and `make test`. Both run the idempotent `make setup` first.
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.physmani-installed
+
+.PHONY: setup demo test bench clean
+
+setup: $(STAMP)
+	@bash scripts/setup_vulkan.sh
+
+# torch==2.13.0 (the CPU wheel) goes in first, and stays pinned through constraints.txt, so that
+# pip never pulls a multi-GB CUDA build onto a machine without a GPU.
+$(STAMP): pyproject.toml constraints.txt
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
+	$(PY) -m pip install -q -c constraints.txt -e ".[test]"
+	@touch $(STAMP)
+
+demo: setup
+	$(VENV)/bin/physmani-ms demo
+
+test: setup
+	$(PY) -m pytest -q
+
+bench: setup
+	$(PY) benchmarks/step_time.py
+
+clean:
+	rm -rf $(VENV) outputs

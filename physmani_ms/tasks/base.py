@@ -1,0 +1,298 @@
+"""Shared base of every PhysMani-Bench task: scene, cameras, clock, moving fixture, speed variants.
+
+Conventions (all tasks)
+- World frame: ManiSkill's table scene; z up, table top at z = 0, the Panda's base at
+  (-0.615, 0, 0) facing +x. Metres, seconds, radians. Quaternions are wxyz (SAPIEN/ManiSkill).
+- Clock: 100 Hz physics, 20 Hz control, so one ``env.step`` is 50 ms of simulated time.
+  ``sim_time`` is ``elapsed_steps * 0.05`` per env.
+- Moving fixture: every task has one planar fixture (``self.fixture``, see ``fixtures.py``)
+  whose carrier follows a seeded motion law (``motion.py``). Drive targets are rewritten before
+  every physics substep from the closed-form law, so the carrier's motion is physical and smooth.
+- Speed: ``speed_scale`` multiplies the per-episode speed drawn from ``speed_range``. The normal
+  variant defaults to 1, the High variant to ``HIGH_SPEED_SCALE``; everything else is identical.
+- ``moving_target`` is the Actor or Link whose motion the robot must anticipate; its segmentation
+  id is ``moving_target.per_scene_id``. The ``state``/``state_dict`` obs include its pose and
+  velocity.
+- Batched: tensors have a leading env dim; step code has no per-env Python loops, so the GPU sim
+  with ``num_envs > 1`` runs the same code as the CPU sim.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import numpy as np
+import sapien
+import torch
+import torch.nn.functional as F
+from mani_skill.agents.robots import Panda
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.scene_builder.table import TableSceneBuilder
+from mani_skill.utils.structs import Actor
+from mani_skill.utils.structs.pose import Pose
+from mani_skill.utils.structs.types import SimConfig
+
+from physmani_ms.tasks.fixtures import PlanarDrive, build_planar_fixture
+from physmani_ms.tasks.motion import PlanarMotion, sample_planar_motion
+
+HIGH_SPEED_SCALE = 2.5
+"""Speed multiplier of every High variant over its normal variant."""
+
+ALL_ENV_IDS: list[str] = []
+"""Every registered PhysMani env id, in registration order (normal, High, normal, High, ...)."""
+
+CAMERA_NAMES = ("front", "left", "right", "high")
+# (eye, target) of the four fixed RGB-D cameras, in the world frame.
+CAMERA_POSES = {
+    "front": ([0.65, 0.0, 0.5], [-0.05, 0.0, 0.1]),
+    "left": ([0.05, 0.8, 0.55], [0.0, 0.0, 0.1]),
+    "right": ([0.05, -0.8, 0.55], [0.0, 0.0, 0.1]),
+    "high": ([0.35, 0.0, 1.0], [0.0, 0.0, 0.0]),
+}
+
+# Distractor palette (RGBA); pure red is reserved for targets.
+DISTRACTOR_COLORS = torch.tensor(
+    [
+        [0.1, 0.7, 0.2, 1.0],  # green
+        [0.15, 0.3, 0.9, 1.0],  # blue
+        [0.95, 0.85, 0.1, 1.0],  # yellow
+        [0.6, 0.2, 0.8, 1.0],  # purple
+        [1.0, 0.5, 0.05, 1.0],  # orange
+        [0.1, 0.8, 0.85, 1.0],  # cyan
+        [0.9, 0.9, 0.9, 1.0],  # white
+    ]
+)
+
+
+class PhysManiEnv(BaseEnv):
+    """Base class; a task subclasses it, builds its fixture carrier and objects, and evaluates."""
+
+    SUPPORTED_ROBOTS = ["panda"]
+    agent: Panda
+
+    # Motion of the fixture (normal variant). Subclasses tune these.
+    speed_range: tuple[float, float] = (0.06, 0.12)  # m/s, carrier speed
+    amplitude_range: tuple[float, float] = (0.08, 0.14)  # m, half-stroke / circle radius
+    motion_patterns: tuple[str, ...] = ("linear", "circular")
+    motion_accel: float = 2.0  # m/s^2, deceleration of linear turnarounds
+    fixture_center_range: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.08), (-0.08, 0.08))
+    fixture_base_z: float = 0.001  # m, carrier bottom sits 1 mm above the table
+    default_speed_scale: float = 1.0
+
+    camera_size: int = 128
+    human_camera_size: int = 512
+
+    def __init__(
+        self,
+        *args,
+        robot_uids: str = "panda",
+        speed_scale: float | None = None,
+        robot_init_qpos_noise: float = 0.02,
+        **kwargs,
+    ):
+        if robot_uids not in self.SUPPORTED_ROBOTS:
+            raise ValueError(
+                f"unsupported robot_uids {robot_uids!r} for {type(self).__name__}; supported: "
+                + ", ".join(repr(r) for r in self.SUPPORTED_ROBOTS)
+            )
+        speed_scale = self.default_speed_scale if speed_scale is None else speed_scale
+        if not (isinstance(speed_scale, (int, float)) and math.isfinite(speed_scale) and speed_scale > 0):
+            raise ValueError(f"invalid speed_scale {speed_scale!r}; allowed: a finite number > 0")
+        self.speed_scale = float(speed_scale)
+        self.robot_init_qpos_noise = robot_init_qpos_noise
+        self._substep = 0
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    # ------------------------------------------------------------------ configuration
+    @property
+    def _default_sim_config(self):
+        return SimConfig(sim_freq=100, control_freq=20)
+
+    @property
+    def _default_sensor_configs(self):
+        size = self.camera_size
+        return [
+            CameraConfig(name, sapien_utils.look_at(eye, target), size, size, np.deg2rad(60), 0.01, 10)
+            for name, (eye, target) in CAMERA_POSES.items()
+        ]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at([0.55, 0.55, 0.55], [-0.05, 0.0, 0.1])
+        size = self.human_camera_size
+        return CameraConfig("render_camera", pose, size, size, 1.0, 0.01, 10)
+
+    # ------------------------------------------------------------------ scene
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, sapien.Pose(p=[-0.615, 0, 0]))
+
+    def _load_scene(self, options: dict):
+        """Table and moving fixture; subclasses call this first, then add their objects."""
+        self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
+        self.table_scene.build()
+        self.fixture, self.fixture_carrier = build_planar_fixture(
+            self.scene, "fixture", self._build_fixture_carrier,
+            initial_pose=sapien.Pose(p=[0, 0, self.fixture_base_z]),
+        )
+        self.fixture_drive = PlanarDrive(self.fixture, "fixture")
+        self._motion_params = torch.zeros((self.num_envs, 7), device=self.device)
+        # World positions of the fixture's base and of the carrier at the episode's start, [B, 3].
+        self.fixture_center = torch.zeros((self.num_envs, 3), device=self.device)
+        self.carrier_start = torch.zeros((self.num_envs, 3), device=self.device)
+
+    def _build_fixture_carrier(self, builder, carrier) -> None:
+        """Add the carrier's collision and visual shapes (frame: carrier, z up from its bottom)."""
+        raise NotImplementedError
+
+    def build_recolorable(self, build: Callable[[int], Actor], name: str) -> Actor:
+        """Build one actor per sub-scene with ``build(scene_idx)`` (each with its own render
+        material, so colours can differ between envs) and merge them under ``name``."""
+        return Actor.merge([build(i) for i in range(self.num_envs)], name=name)
+
+    def recolor(self, actor: Actor, env_idx: torch.Tensor, rgba: torch.Tensor) -> None:
+        """Set the base colour of a recolorable actor in envs ``env_idx`` to [b, 4] ``rgba``.
+
+        Render materials are per-entity Python objects, so this loops over the reset envs; it
+        runs at episode initialisation only, never in step code.
+        """
+        for i, color in zip(env_idx.tolist(), rgba.tolist()):
+            body = actor._objs[i].find_component_by_type(sapien.render.RenderBodyComponent)
+            for shape in body.render_shapes:
+                shape.material.base_color = color
+
+    # ------------------------------------------------------------------ episodes
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        """Robot rest pose, fixture centre and motion law; subclasses call this first."""
+        with torch.device(self.device):
+            b = len(env_idx)
+            self.table_scene.initialize(env_idx)
+            (x_lo, x_hi), (y_lo, y_hi) = self.fixture_center_range
+            center = torch.zeros((b, 3))
+            center[:, 0] = torch.empty(b).uniform_(x_lo, x_hi)
+            center[:, 1] = torch.empty(b).uniform_(y_lo, y_hi)
+            center[:, 2] = self.fixture_base_z
+            self.fixture.set_root_pose(Pose.create_from_pq(p=center))
+            self.fixture_center[env_idx] = center
+            motion = sample_planar_motion(
+                b, patterns=self.motion_patterns, amplitude_range=self.amplitude_range,
+                speed_range=self.speed_range, speed_scale=self.speed_scale,
+                accel=self.motion_accel, device=self.device,
+            )
+            self._motion_params[env_idx] = motion.to_tensor()
+            pos, vel = motion.state(torch.zeros(b))
+            self.fixture_drive.set_state(env_idx, pos, vel)
+            self.carrier_start[env_idx] = center + F.pad(pos, (0, 1))
+
+    @property
+    def motion(self) -> PlanarMotion:
+        """The per-env motion law of the fixture carrier, in the fixture's base frame."""
+        return PlanarMotion.from_tensor(self._motion_params)
+
+    @property
+    def sim_time(self) -> torch.Tensor:
+        """[B] seconds of simulated time since the episode started."""
+        return self.elapsed_steps.float() * self.control_timestep
+
+    def fixture_offset_at(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Carrier displacement [B, 3] and velocity [B, 3] in the world frame at time ``t``
+        (seconds, [B]) relative to the fixture's base, from the closed-form motion law."""
+        pos, vel = self.motion.state(t)
+        rot = self.fixture.root.pose.to_transformation_matrix()[:, :3, :2]
+        return (rot @ pos[..., None])[..., 0], (rot @ vel[..., None])[..., 0]
+
+    def _before_control_step(self):
+        self._substep = 0
+
+    def _before_simulation_step(self):
+        """Drive the fixture to the law's state at the end of this physics substep."""
+        self._substep += 1
+        t = self.sim_time + self._substep * self.sim_timestep
+        pos, vel = self.motion.state(t)
+        self.fixture_drive.set_targets(pos, vel)
+
+    # ------------------------------------------------------------------ state and obs
+    def get_state_dict(self):
+        """ManiSkill's sim state plus the per-env motion law, so replaying env states restores
+        the fixture's future motion too."""
+        state = super().get_state_dict()
+        state["task_motion"] = self._motion_params.clone()
+        return state
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
+        state = dict(state)
+        motion = state.pop("task_motion", None)
+        if motion is not None:
+            motion = torch.as_tensor(motion, device=self.device, dtype=torch.float32).reshape(-1, 7)
+            if env_idx is None:
+                self._motion_params[:] = motion
+            else:
+                self._motion_params[env_idx] = motion
+        super().set_state_dict(state, env_idx)
+
+    def _get_obs_extra(self, info: dict):
+        obs = dict(tcp_pose=self.agent.tcp_pose.raw_pose)
+        if "state" in self.obs_mode:
+            target = self.moving_target
+            obs.update(
+                target_pose=target.pose.raw_pose,
+                target_linear_velocity=target.linear_velocity,
+                target_angular_velocity=target.angular_velocity,
+            )
+            obs.update(self._get_task_state_obs(info))
+        return obs
+
+    def _get_task_state_obs(self, info: dict) -> dict:
+        """Task-specific privileged observations (state modes only)."""
+        return {}
+
+    # ------------------------------------------------------------------ rewards
+    max_dense_reward: float = 1.0
+
+    def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return self.compute_dense_reward(obs=obs, action=action, info=info) / self.max_dense_reward
+
+    def _pick_and_deliver_reward(
+        self, obj_p: torch.Tensor, goal_p: torch.Tensor, info: dict
+    ) -> torch.Tensor:
+        """ManiSkill-style staged reward, in [0, 3] plus ``max_dense_reward`` on success:
+        reach the object (1 - tanh(5 d_tcp)), grasp it (+1), bring it to ``goal_p`` while grasped
+        (1 - tanh(5 d_goal)). ``obj_p``, ``goal_p``: [B, 3] world positions."""
+        reach = 1 - torch.tanh(5 * torch.linalg.norm(obj_p - self.agent.tcp_pose.p, dim=-1))
+        grasped = info["is_grasped"].float()
+        deliver = 1 - torch.tanh(5 * torch.linalg.norm(goal_p - obj_p, dim=-1))
+        reward = reach + grasped + grasped * deliver
+        reward[info["success"]] = self.max_dense_reward
+        return reward
+
+
+def in_local_box(actor_pose: Pose, frame: Pose, low, high) -> torch.Tensor:
+    """[B] bool: is the actor's origin inside the axis-aligned box [low, high] of ``frame``?"""
+    local = (frame.inv() * actor_pose).p
+    low = torch.as_tensor(low, device=local.device)
+    high = torch.as_tensor(high, device=local.device)
+    return ((local >= low) & (local <= high)).all(dim=-1)
+
+
+def register_speed_variants(name: str, max_episode_steps: int):
+    """Class decorator: registers ``PhysMani{name}-v1`` and ``PhysMani{name}High-v1``.
+
+    The High variant is a subclass that only changes ``default_speed_scale``.
+    """
+
+    def decorate(cls):
+        high = type(f"{cls.__name__.removesuffix('Env')}HighEnv", (cls,), {
+            "default_speed_scale": HIGH_SPEED_SCALE,
+            "__doc__": cls.__doc__,
+            "__module__": cls.__module__,
+        })
+        for env_id, env_cls in ((f"PhysMani{name}-v1", cls), (f"PhysMani{name}High-v1", high)):
+            register_env(env_id, max_episode_steps=max_episode_steps)(env_cls)
+            ALL_ENV_IDS.append(env_id)
+        cls.high_variant = high
+        return cls
+
+    return decorate

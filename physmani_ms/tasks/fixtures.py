@@ -1,0 +1,113 @@
+"""Moving fixtures: fixed-root articulations whose prismatic x/y joints follow a motion law.
+
+Why an articulation: ManiSkill's batched ``Actor`` has no kinematic-target API and ``set_pose`` on
+a kinematic actor teleports it, so nothing resting on it would be carried along. A driven joint
+moves its link physically, and contact carries whatever rests on or in it.
+
+Structure (all in the fixture's base frame, z up, metres):
+``base`` (fixed root, no collision) -> prismatic x -> ``slider_x`` -> prismatic y -> ``carrier``.
+The carrier holds the fixture's shapes; a task may hang further links under it (a button cap).
+
+Driving: every control step the task writes position targets (and velocity targets as
+feed-forward) for the two prismatic joints with :meth:`PlanarDrive.set_targets`. On the GPU sim
+ManiSkill pushes drive targets to the device *before* ``_before_control_step`` and pushes velocity
+targets only for robots whose controller sets them, so ``set_targets`` applies both itself.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import sapien
+import torch
+from mani_skill.utils.building.articulation_builder import ArticulationBuilder
+from mani_skill.utils.structs import Articulation, Link
+from sapien.wrapper.articulation_builder import LinkBuilder
+
+# Drive gains of the prismatic joints (force mode). Stiff enough that the robot pushing on a
+# fixture barely deflects it (1 cm costs 1 kN); critically damped for a few-kg carrier.
+DRIVE_STIFFNESS = 1e5
+DRIVE_DAMPING = 2e3
+SLIDER_MASS = 0.5  # kg, the collision-free intermediate link
+TRAVEL_LIMIT = 1.0  # m, joint limit on either side; the motion laws stay well inside it
+
+_Q_YAW_90 = [np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)]  # wxyz, +90 deg about z
+
+
+def build_planar_fixture(
+    scene,
+    name: str,
+    build_carrier: Callable[[ArticulationBuilder, LinkBuilder], None],
+    initial_pose: sapien.Pose,
+) -> tuple[Articulation, Link]:
+    """Build a driven planar fixture in every sub-scene; returns (articulation, carrier link).
+
+    ``build_carrier(builder, carrier_link_builder)`` adds the carrier's shapes (and may add child
+    links). The carrier frame coincides with the base frame when both joints are at zero.
+    """
+    builder: ArticulationBuilder = scene.create_articulation_builder()
+    builder.initial_pose = initial_pose
+    base = builder.create_link_builder()
+    base.set_name(f"{name}_base")
+
+    slider = builder.create_link_builder(base)
+    slider.set_name(f"{name}_slider_x")
+    slider.set_mass_and_inertia(SLIDER_MASS, sapien.Pose(), np.full(3, 1e-3))
+    slider.set_joint_name(f"{name}_x")
+    slider.set_joint_properties(
+        "prismatic", limits=[[-TRAVEL_LIMIT, TRAVEL_LIMIT]],
+        pose_in_parent=sapien.Pose(), pose_in_child=sapien.Pose(),
+    )
+
+    carrier = builder.create_link_builder(slider)
+    carrier.set_name(f"{name}_carrier")
+    carrier.set_joint_name(f"{name}_y")
+    carrier.set_joint_properties(
+        "prismatic", limits=[[-TRAVEL_LIMIT, TRAVEL_LIMIT]],
+        pose_in_parent=sapien.Pose(q=_Q_YAW_90), pose_in_child=sapien.Pose(q=_Q_YAW_90),
+    )
+    build_carrier(builder, carrier)
+
+    articulation = builder.build(name=name, fix_root_link=True)
+    return articulation, articulation.links_map[f"{name}_carrier"]
+
+
+class PlanarDrive:
+    """Batched position+velocity drive of a planar fixture's x/y joints."""
+
+    def __init__(self, articulation: Articulation, name: str):
+        self.articulation = articulation
+        self.joints = [articulation.joints_map[f"{name}_x"], articulation.joints_map[f"{name}_y"]]
+        for joint in self.joints:
+            joint.set_drive_properties(stiffness=DRIVE_STIFFNESS, damping=DRIVE_DAMPING)
+        active = [j.name for j in articulation.get_active_joints()]
+        self.qpos_index = torch.tensor([active.index(j.name) for j in self.joints])
+
+    def planar_qpos(self) -> torch.Tensor:
+        """[B, 2] current joint positions (x, y) in the base frame."""
+        return self.articulation.get_qpos()[:, self.qpos_index.to(self.articulation.device)]
+
+    def set_targets(self, pos: torch.Tensor, vel: torch.Tensor) -> None:
+        """Write [B, 2] position and velocity targets, and push them to the GPU sim if used."""
+        art = self.articulation
+        art.set_joint_drive_targets(pos, joints=self.joints)
+        art.set_joint_drive_velocity_targets(vel, joints=self.joints)
+        if art.scene.gpu_sim_enabled:
+            art.scene.px.gpu_apply_articulation_target_position()
+            art.scene.px.gpu_apply_articulation_target_velocity()
+
+    def set_state(self, env_idx: torch.Tensor, pos: torch.Tensor, vel: torch.Tensor) -> None:
+        """Teleport the carrier of envs ``env_idx`` to [b, 2] ``pos`` with velocity ``vel``.
+
+        Only for episode initialisation (ManiSkill applies it to the GPU sim after
+        ``_initialize_episode``). Other active joints (e.g. a button cap) are set to zero.
+        """
+        art = self.articulation
+        qpos = torch.zeros((len(env_idx), art.max_dof), device=art.device)
+        qvel = torch.zeros_like(qpos)
+        idx = self.qpos_index.to(art.device)
+        qpos[:, idx] = pos
+        qvel[:, idx] = vel
+        art.set_qpos(qpos)
+        art.set_qvel(qvel)
