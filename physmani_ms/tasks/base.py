@@ -45,6 +45,15 @@ HIGH_SPEED_SCALE = 2.5
 ALL_ENV_IDS: list[str] = []
 """Every registered PhysMani env id, in registration order (normal, High, normal, High, ...)."""
 
+
+
+def check_env_ids(env_ids) -> None:
+    """Raise a one-line ``ValueError`` naming the first id that is not a PhysMani env id."""
+    for env_id in env_ids:
+        if env_id not in ALL_ENV_IDS:
+            raise ValueError(f"unknown env id {env_id!r}; known: {', '.join(ALL_ENV_IDS)}")
+
+
 CAMERA_NAMES = ("front", "left", "right", "high")
 # (eye, target) of the four fixed RGB-D cameras, in the world frame.
 CAMERA_POSES = {
@@ -122,7 +131,7 @@ class PhysManiEnv(BaseEnv):
 
     @property
     def _default_human_render_camera_configs(self):
-        pose = sapien_utils.look_at([0.55, 0.55, 0.55], [-0.05, 0.0, 0.1])
+        pose = sapien_utils.look_at([0.8, 0.7, 0.75], [-0.15, 0.0, 0.1])
         size = self.human_camera_size
         return CameraConfig("render_camera", pose, size, size, 1.0, 0.01, 10)
 

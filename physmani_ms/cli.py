@@ -1,0 +1,68 @@
+"""``physmani-ms <verb>``: a thin tyro CLI over the library. Bad input exits 2 with one line."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+
+@dataclass
+class Tasks:
+    """List the registered PhysMani env ids, one line each."""
+
+
+@dataclass
+class Demo:
+    """Render a PNG contact sheet (reset frame and after 1 s) and an MP4 per task."""
+
+    out: Path = Path("outputs/demo")
+    """Output folder: contact_sheet.png, frames/<env_id>.png, videos/<env_id>.mp4."""
+    env_ids: tuple[str, ...] = ()
+    """Env ids to show; empty means every registered PhysMani task."""
+    seed: int = 0
+    video_seconds: float = 2.0
+    size: int = 256
+    """Side in pixels of each rendered frame."""
+
+
+def _tasks(_: Tasks) -> None:
+    from physmani_ms.tasks import ALL_ENV_IDS
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    for env_id in ALL_ENV_IDS:
+        spec = REGISTERED_ENVS[env_id]
+        summary = (spec.cls.__doc__ or "").split("**Task Description:**")[-1].strip().split(".")[0]
+        speed = f"speed x{spec.cls.default_speed_scale:g}"
+        print(f"{env_id:<30} {speed:<10} max_steps={spec.max_episode_steps:<4} {' '.join(summary.split())}.")
+
+
+def _demo(args: Demo) -> None:
+    from physmani_ms.showcase import run_showcase
+
+    result = run_showcase(args.out, env_ids=args.env_ids, seed=args.seed,
+                          video_seconds=args.video_seconds, size=args.size)
+    print(f"contact sheet: {result.contact_sheet}")
+    print(f"videos:        {args.out / 'videos'} ({len(result.videos)} files)")
+
+
+COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = tyro.extras.subcommand_cli_from_dict(
+        {name: cls for name, (cls, _) in COMMANDS.items()}, args=argv, prog="physmani-ms"
+    )
+    run = next(fn for cls, fn in COMMANDS.values() if isinstance(args, cls))
+    try:
+        run(args)
+    except ValueError as err:
+        print(f"physmani-ms: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
