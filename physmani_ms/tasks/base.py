@@ -39,6 +39,10 @@ from mani_skill.utils.structs.types import SimConfig
 from physmani_ms.tasks.fixtures import PlanarDrive, build_planar_fixture
 from physmani_ms.tasks.motion import PlanarMotion, sample_planar_motion
 
+NO_TABLE_CONTACT_BIT = 30
+"""Collision-group-2 bit shared by the table and every fixture carrier: shapes sharing a
+group-2 bit never collide (SAPIEN/PhysX filtering)."""
+
 HIGH_SPEED_SCALE = 2.5
 """Speed multiplier of every High variant over its normal variant."""
 
@@ -53,6 +57,10 @@ def check_env_ids(env_ids) -> None:
         if env_id not in ALL_ENV_IDS:
             raise ValueError(f"unknown env id {env_id!r}; known: {', '.join(ALL_ENV_IDS)}")
 
+
+PANDA_REST_QPOS = (0.0, -0.45, 0.0, -2.4, 0.0, 1.95, np.pi / 4, 0.04, 0.04)
+"""Retracted start pose (TCP near (-0.2, 0, 0.38) m, gripper open, pointing down), so that the
+moving fixtures never sweep through the arm while it waits."""
 
 CAMERA_NAMES = ("front", "left", "right", "high")
 # (eye, target) of the four fixed RGB-D cameras, in the world frame.
@@ -148,6 +156,9 @@ class PhysManiEnv(BaseEnv):
             initial_pose=sapien.Pose(p=[0, 0, self.fixture_base_z]),
         )
         self.fixture_drive = PlanarDrive(self.fixture, "fixture")
+        # The carrier glides 1 mm above the table; never let the two touch (no friction drag).
+        for actor in (self.table_scene.table, self.fixture_carrier):
+            actor.set_collision_group_bit(group=2, bit_idx=NO_TABLE_CONTACT_BIT, bit=1)
         self._motion_params = torch.zeros((self.num_envs, 7), device=self.device)
         # World positions of the fixture's base and of the carrier at the episode's start, [B, 3].
         self.fixture_center = torch.zeros((self.num_envs, 3), device=self.device)
@@ -166,8 +177,10 @@ class PhysManiEnv(BaseEnv):
         """Set the base colour of a recolorable actor in envs ``env_idx`` to [b, 4] ``rgba``.
 
         Render materials are per-entity Python objects, so this loops over the reset envs; it
-        runs at episode initialisation only, never in step code.
+        runs at episode initialisation only, never in step code. Without a renderer it does nothing.
         """
+        if not self.scene.can_render():
+            return
         for i, color in zip(env_idx.tolist(), rgba.tolist()):
             body = actor._objs[i].find_component_by_type(sapien.render.RenderBodyComponent)
             for shape in body.render_shapes:
@@ -175,10 +188,13 @@ class PhysManiEnv(BaseEnv):
 
     # ------------------------------------------------------------------ episodes
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
-        """Robot rest pose, fixture centre and motion law; subclasses call this first."""
+        """Robot start pose, fixture centre and motion law; subclasses call this first."""
         with torch.device(self.device):
             b = len(env_idx)
             self.table_scene.initialize(env_idx)
+            qpos = torch.tensor(PANDA_REST_QPOS) + self.robot_init_qpos_noise * torch.randn((b, 9))
+            qpos[:, -2:] = PANDA_REST_QPOS[-1]
+            self.agent.reset(qpos)
             (x_lo, x_hi), (y_lo, y_hi) = self.fixture_center_range
             center = torch.zeros((b, 3))
             center[:, 0] = torch.empty(b).uniform_(x_lo, x_hi)

@@ -25,10 +25,14 @@ from mani_skill.utils.building.articulation_builder import ArticulationBuilder
 from mani_skill.utils.structs import Articulation, Link
 from sapien.wrapper.articulation_builder import LinkBuilder
 
-# Drive gains of the prismatic joints (force mode). Stiff enough that the robot pushing on a
-# fixture barely deflects it (1 cm costs 1 kN); critically damped for a few-kg carrier.
-DRIVE_STIFFNESS = 1e5
-DRIVE_DAMPING = 2e3
+# Drive gains of the prismatic joints (force mode), with the law's velocity as feed-forward.
+# Damping-dominated on purpose: PhysX's TGS solver reports link velocities up to 20% low for very
+# stiff position drives (measured here at 1e5 N/m), while 2e4 N/m with 1e4 N s/m tracks the law to
+# ~1.5 mm and its velocity to ~2% of the speed, and still resists the robot (0.1 m/s of push
+# costs 1 kN, 1 cm of static deflection 200 N).
+DRIVE_STIFFNESS = 2e4
+DRIVE_DAMPING = 1e4
+DRIVE_MODE = "force"
 SLIDER_MASS = 0.5  # kg, the collision-free intermediate link
 TRAVEL_LIMIT = 1.0  # m, joint limit on either side; the motion laws stay well inside it
 
@@ -80,7 +84,7 @@ class PlanarDrive:
         self.articulation = articulation
         self.joints = [articulation.joints_map[f"{name}_x"], articulation.joints_map[f"{name}_y"]]
         for joint in self.joints:
-            joint.set_drive_properties(stiffness=DRIVE_STIFFNESS, damping=DRIVE_DAMPING)
+            joint.set_drive_properties(stiffness=DRIVE_STIFFNESS, damping=DRIVE_DAMPING, mode=DRIVE_MODE)
         active = [j.name for j in articulation.get_active_joints()]
         self.qpos_index = torch.tensor([active.index(j.name) for j in self.joints])
 

@@ -1,0 +1,60 @@
+"""Shared helpers for the CPU test-suite. Envs run on ManiSkill's CPU sim (num_envs = 1)."""
+
+import gymnasium as gym
+import pytest
+import torch
+from mani_skill.utils.structs.pose import Pose
+
+import physmani_ms  # noqa: F401  (registers the env ids)
+from physmani_ms.tasks import ALL_ENV_IDS
+
+NORMAL_IDS = [e for e in ALL_ENV_IDS if "High-v1" not in e]
+
+
+def make_env(env_id: str, **kwargs):
+    """A state-mode env without a renderer unless asked for (cheap to build)."""
+    kwargs.setdefault("obs_mode", "state")
+    if kwargs["obs_mode"] in ("state", "state_dict"):
+        kwargs.setdefault("render_backend", "none")
+    return gym.make(env_id, **kwargs)
+
+
+@pytest.fixture
+def env_factory():
+    envs = []
+
+    def factory(env_id, **kwargs):
+        env = make_env(env_id, **kwargs)
+        envs.append(env)
+        return env
+
+    yield factory
+    for env in envs:
+        env.close()
+
+
+def hold_action(env) -> torch.Tensor:
+    """Zero action: in the default pd_joint_delta_pos mode the arm holds still."""
+    return torch.zeros(env.action_space.shape)
+
+
+def place(actor, p: torch.Tensor, q: torch.Tensor | None = None) -> None:
+    """Teleport a dynamic actor to [1, 3] ``p`` (and [1, 4] wxyz ``q``) at rest."""
+    actor.set_pose(Pose.create_from_pq(p, q))
+    actor.set_linear_velocity(torch.zeros((1, 3)))
+    actor.set_angular_velocity(torch.zeros((1, 3)))
+
+
+def grasp_in_place(env, actor, half_width: float, steps: int = 3) -> None:
+    """Put ``actor`` between the Panda's fingers at the TCP, aligned with the TCP frame, set the
+    fingers to its faces, and close the gripper for ``steps`` steps (arm held still)."""
+    u = env.unwrapped
+    qpos = u.agent.robot.get_qpos().clone()
+    qpos[:, -2:] = half_width
+    u.agent.robot.set_qpos(qpos)
+    tcp = u.agent.tcp_pose
+    place(actor, tcp.p, tcp.q)
+    action = hold_action(env)
+    action[-1] = -1.0  # close
+    for _ in range(steps):
+        env.step(action)
