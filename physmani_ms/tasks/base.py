@@ -71,6 +71,16 @@ CAMERA_POSES = {
     "high": ([0.35, 0.0, 1.0], [0.0, 0.0, 0.0]),
 }
 
+
+
+def fixed_camera_configs(size: int = 128) -> list[CameraConfig]:
+    """The four fixed RGB-D cameras (front, left, right, high): 60 deg FOV, near 0.01 m, far 10 m."""
+    return [
+        CameraConfig(name, sapien_utils.look_at(eye, target), size, size, np.deg2rad(60), 0.01, 10)
+        for name, (eye, target) in CAMERA_POSES.items()
+    ]
+
+
 # Distractor palette (RGBA); pure red is reserved for targets.
 DISTRACTOR_COLORS = torch.tensor(
     [
@@ -121,7 +131,6 @@ class PhysManiEnv(BaseEnv):
             raise ValueError(f"invalid speed_scale {speed_scale!r}; allowed: a finite number > 0")
         self.speed_scale = float(speed_scale)
         self.robot_init_qpos_noise = robot_init_qpos_noise
-        self._substep = 0
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # ------------------------------------------------------------------ configuration
@@ -131,11 +140,7 @@ class PhysManiEnv(BaseEnv):
 
     @property
     def _default_sensor_configs(self):
-        size = self.camera_size
-        return [
-            CameraConfig(name, sapien_utils.look_at(eye, target), size, size, np.deg2rad(60), 0.01, 10)
-            for name, (eye, target) in CAMERA_POSES.items()
-        ]
+        return fixed_camera_configs(self.camera_size)
 
     @property
     def _default_human_render_camera_configs(self):
@@ -230,14 +235,17 @@ class PhysManiEnv(BaseEnv):
         return (rot @ pos[..., None])[..., 0], (rot @ vel[..., None])[..., 0]
 
     def _before_control_step(self):
+        """Evaluate the law at the end of each physics substep of this control step at once."""
+        substeps = torch.arange(1, self._sim_steps_per_control + 1, device=self.device)
+        t = self.sim_time[None, :] + substeps[:, None] * self.sim_timestep  # [S, B]
+        self._substep_targets = self.motion.state(t)  # two [S, B, 2]
         self._substep = 0
 
     def _before_simulation_step(self):
         """Drive the fixture to the law's state at the end of this physics substep."""
+        pos, vel = self._substep_targets
+        self.fixture_drive.set_targets(pos[self._substep], vel[self._substep])
         self._substep += 1
-        t = self.sim_time + self._substep * self.sim_timestep
-        pos, vel = self.motion.state(t)
-        self.fixture_drive.set_targets(pos, vel)
 
     # ------------------------------------------------------------------ state and obs
     def get_state_dict(self):

@@ -7,8 +7,9 @@ velocity feed-forward, and what a privileged expert may read to predict the targ
 Conventions
 - Units: metres, seconds, radians. Positions are joint coordinates (x, y) of the carrier in the
   fixture's base frame, whose origin is the centre of the motion.
-- Shapes: every tensor carries a leading env dimension ``[B]``; positions and velocities are
-  ``[B, 2]``. No per-env Python loops.
+- Shapes: every parameter is a ``[B]`` tensor (one law per env). Times ``t`` of shape ``[..., B]``
+  (or anything broadcastable to it) give positions and velocities of shape ``[..., B, 2]``, so
+  several instants are evaluated in one call. No per-env Python loops.
 - Patterns:
   - ``LINEAR``: back-and-forth along the unit axis at angle ``heading`` with amplitude ``amplitude``
     (positions in [-A, A]) at constant speed ``speed``, with turnarounds at constant
@@ -62,7 +63,7 @@ class PlanarMotion:
         return (2 * self.amplitude - self.speed**2 / self.accel).clamp_min(0.0)
 
     def state(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Position and velocity at time ``t`` ([B] or scalar, seconds): two [B, 2] tensors."""
+        """Position and velocity at times ``t`` ([..., B], seconds): two [..., B, 2] tensors."""
         t = torch.as_tensor(t, dtype=self.speed.dtype, device=self.speed.device)
         s = self.direction * t + self.phase
         lin_pos, lin_vel = self._linear(s)
@@ -101,7 +102,7 @@ class PlanarMotion:
         x = sign * torch.where(in_cruise, x_cruise, x_turn)
         xd = sign * torch.where(in_cruise, xd_cruise.expand_as(w), xd_turn)
         axis = self._axis()
-        return x[:, None] * axis, xd[:, None] * axis
+        return x[..., None] * axis, xd[..., None] * axis
 
     def _circular(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         omega = self.speed / self.amplitude
