@@ -144,7 +144,7 @@ class PhysManiEnv(BaseEnv):
 
     @property
     def _default_human_render_camera_configs(self):
-        pose = sapien_utils.look_at([0.8, 0.7, 0.75], [-0.15, 0.0, 0.1])
+        pose = sapien_utils.look_at([0.55, 0.5, 0.55], [-0.12, 0.0, 0.12])
         size = self.human_camera_size
         return CameraConfig("render_camera", pose, size, size, 1.0, 0.01, 10)
 
