@@ -46,12 +46,19 @@ fi
 codename=$(. /etc/os-release && echo "${VERSION_CODENAME:-}")
 apt_args=()
 if [ "$codename" = "bookworm" ]; then
-  # Reuse the URI of the machine's existing Debian source (deb822 or one-line format).
-  uri=$(grep -hs -E '^URIs:' /etc/apt/sources.list.d/*.sources 2>/dev/null \
-          | awk '{print $2}' | grep -v -- '-security' | grep -m1 -i debian || true)
+  # Reuse the URI of the machine's existing Debian source for bookworm (deb822 or one-line format).
+  uri=$(awk 'BEGIN { RS = ""; FS = "\n" }
+             {
+               u = ""; ok = 0
+               for (i = 1; i <= NF; i++) {
+                 if ($i ~ /^URIs:/) { split($i, f, /[ \t]+/); u = f[2] }
+                 if ($i ~ /^Suites:/ && $i ~ /[ \t]bookworm([ \t]|$)/) ok = 1
+               }
+               if (ok && u != "") { print u; exit }
+             }' /etc/apt/sources.list.d/*.sources 2>/dev/null || true)
   if [ -z "$uri" ]; then
     uri=$(grep -hs -E '^deb[[:space:]]' /etc/apt/sources.list /etc/apt/sources.list.d/*.list 2>/dev/null \
-            | grep -v -- '-security' | awk '$3 ~ /^bookworm/ {print $2; exit}' || true)
+            | awk '$3 == "bookworm" {print $2; exit}' || true)
   fi
   [ -n "$uri" ] || fail "no Debian apt source found to derive the bookworm-backports URI from"
   list=/etc/apt/sources.list.d/physmani-bookworm-backports.list

@@ -36,8 +36,14 @@ from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SimConfig
 
-from physmani_ms.tasks.fixtures import PlanarDrive, build_planar_fixture
-from physmani_ms.tasks.motion import PlanarMotion, sample_planar_motion
+from physmani_ms.tasks.fixtures import (
+    PLANAR_JOINTS,
+    ROTARY_JOINTS,
+    FixtureDrive,
+    build_planar_fixture,
+    build_rotary_fixture,
+)
+from physmani_ms.tasks.motion import PlanarMotion, RotaryMotion, sample_planar_motion, sample_rotary_motion
 
 NO_TABLE_CONTACT_BIT = 30
 """Collision-group-2 bit shared by the table and every fixture carrier: shapes sharing a
@@ -101,6 +107,10 @@ class PhysManiEnv(BaseEnv):
     SUPPORTED_ROBOTS = ["panda"]
     agent: Panda
 
+    # The fixture: how it is built, which joints are driven, which law they follow.
+    fixture_builder = staticmethod(build_planar_fixture)
+    fixture_joints = PLANAR_JOINTS
+    motion_law = PlanarMotion
     # Motion of the fixture (normal variant). Subclasses tune these.
     speed_range: tuple[float, float] = (0.06, 0.12)  # m/s, carrier speed
     amplitude_range: tuple[float, float] = (0.08, 0.14)  # m, half-stroke / circle radius
@@ -156,15 +166,15 @@ class PhysManiEnv(BaseEnv):
         """Table and moving fixture; subclasses call this first, then add their objects."""
         self.table_scene = TableSceneBuilder(self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
-        self.fixture, self.fixture_carrier = build_planar_fixture(
+        self.fixture, self.fixture_carrier = self.fixture_builder(
             self.scene, "fixture", self._build_fixture_carrier,
             initial_pose=sapien.Pose(p=[0, 0, self.fixture_base_z]),
         )
-        self.fixture_drive = PlanarDrive(self.fixture, "fixture")
+        self.fixture_drive = FixtureDrive(self.fixture, "fixture", self.fixture_joints)
         # The carrier glides 1 mm above the table; never let the two touch (no friction drag).
         for actor in (self.table_scene.table, self.fixture_carrier):
             actor.set_collision_group_bit(group=2, bit_idx=NO_TABLE_CONTACT_BIT, bit=1)
-        self._motion_params = torch.zeros((self.num_envs, 7), device=self.device)
+        self._motion_params = torch.zeros((self.num_envs, self.motion_law.num_fields()), device=self.device)
         # World positions of the fixture's base and of the carrier at the episode's start, [B, 3].
         self.fixture_center = torch.zeros((self.num_envs, 3), device=self.device)
         self.carrier_start = torch.zeros((self.num_envs, 3), device=self.device)
@@ -207,20 +217,29 @@ class PhysManiEnv(BaseEnv):
             center[:, 2] = self.fixture_base_z
             self.fixture.set_root_pose(Pose.create_from_pq(p=center))
             self.fixture_center[env_idx] = center
-            motion = sample_planar_motion(
-                b, patterns=self.motion_patterns, amplitude_range=self.amplitude_range,
-                speed_range=self.speed_range, speed_scale=self.speed_scale,
-                accel=self.motion_accel, device=self.device,
-            )
+            motion = self._sample_motion(b)
             self._motion_params[env_idx] = motion.to_tensor()
             pos, vel = motion.state(torch.zeros(b))
             self.fixture_drive.set_state(env_idx, pos, vel)
-            self.carrier_start[env_idx] = center + F.pad(pos, (0, 1))
+            self.carrier_start[env_idx] = center + self._carrier_offset(pos, vel)[0]
+
+    def _sample_motion(self, b: int) -> PlanarMotion:
+        """Draw ``b`` planar laws from the class's ranges and this env's ``speed_scale``."""
+        return sample_planar_motion(
+            b, patterns=self.motion_patterns, amplitude_range=self.amplitude_range,
+            speed_range=self.speed_range, speed_scale=self.speed_scale,
+            accel=self.motion_accel, device=self.device,
+        )
+
+    def _carrier_offset(self, pos: torch.Tensor, vel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Carrier origin displacement and velocity [..., B, 3] in the fixture's base frame for
+        driven-joint positions/velocities [..., B, J]."""
+        return F.pad(pos, (0, 1)), F.pad(vel, (0, 1))
 
     @property
-    def motion(self) -> PlanarMotion:
-        """The per-env motion law of the fixture carrier, in the fixture's base frame."""
-        return PlanarMotion.from_tensor(self._motion_params)
+    def motion(self) -> PlanarMotion | RotaryMotion:
+        """The per-env motion law of the fixture's driven joints."""
+        return self.motion_law.from_tensor(self._motion_params)
 
     @property
     def sim_time(self) -> torch.Tensor:
@@ -228,11 +247,12 @@ class PhysManiEnv(BaseEnv):
         return self.elapsed_steps.float() * self.control_timestep
 
     def fixture_offset_at(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Carrier displacement [B, 3] and velocity [B, 3] in the world frame at time ``t``
-        (seconds, [B]) relative to the fixture's base, from the closed-form motion law."""
-        pos, vel = self.motion.state(t)
-        rot = self.fixture.root.pose.to_transformation_matrix()[:, :3, :2]
-        return (rot @ pos[..., None])[..., 0], (rot @ vel[..., None])[..., 0]
+        """Carrier origin displacement [B, 3] and velocity [B, 3] in the world frame at time
+        ``t`` (seconds, [B]) relative to the fixture's base, from the closed-form motion law
+        (zero for a turntable, whose origin stays on its axis)."""
+        offset, velocity = self._carrier_offset(*self.motion.state(t))
+        rot = self.fixture.root.pose.to_transformation_matrix()[:, :3, :3]
+        return (rot @ offset[..., None])[..., 0], (rot @ velocity[..., None])[..., 0]
 
     def _before_control_step(self):
         """Evaluate the law at the end of each physics substep of this control step at once."""
@@ -259,7 +279,7 @@ class PhysManiEnv(BaseEnv):
         state = dict(state)
         motion = state.pop("task_motion", None)
         if motion is not None:
-            motion = torch.as_tensor(motion, device=self.device, dtype=torch.float32).reshape(-1, 7)
+            motion = torch.as_tensor(motion, device=self.device, dtype=torch.float32).reshape(-1, self._motion_params.shape[1])
             if env_idx is None:
                 self._motion_params[:] = motion
             else:
@@ -300,6 +320,32 @@ class PhysManiEnv(BaseEnv):
         reward = reach + grasped + grasped * deliver
         reward[info["success"]] = self.max_dense_reward
         return reward
+
+
+class RotatingPhysManiEnv(PhysManiEnv):
+    """Base of the rotating task groups: the fixture is a turntable (revolute joint about z)
+    turning at a constant, seeded angular speed ``speed_range`` (rad/s) times ``speed_scale``, in
+    a seeded direction drawn from ``rotation_directions``, from a uniform start angle."""
+
+    fixture_builder = staticmethod(build_rotary_fixture)
+    fixture_joints = ROTARY_JOINTS
+    motion_law = RotaryMotion
+    speed_range: tuple[float, float] = (0.3, 0.6)  # rad/s
+    rotation_directions: tuple[float, ...] = (-1.0, 1.0)
+    fixture_center_range = ((0.05, 0.1), (-0.05, 0.05))
+
+    def _sample_motion(self, b: int) -> RotaryMotion:
+        return sample_rotary_motion(b, speed_range=self.speed_range, speed_scale=self.speed_scale,
+                                    directions=self.rotation_directions, device=self.device)
+
+    def _carrier_offset(self, pos, vel):
+        zeros = torch.zeros((*pos.shape[:-1], 3), device=pos.device)
+        return zeros, zeros
+
+    def fixture_yaw_at(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Turntable yaw [B] (rad) and yaw rate [B] (rad/s) at time ``t`` ([B], seconds)."""
+        yaw, rate = self.motion.state(t)
+        return yaw[..., 0], rate[..., 0]
 
 
 def in_local_box(actor_pose: Pose, frame: Pose, low, high) -> torch.Tensor:

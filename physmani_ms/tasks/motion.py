@@ -1,8 +1,10 @@
-"""Motion laws of PhysMani-Bench's moving fixtures: batched, closed-form, in the fixture's plane.
+"""Motion laws of PhysMani-Bench's moving fixtures: batched and closed-form, in joint space.
 
-A moving fixture is a fixed-root articulation whose two prismatic joints (x, y in the fixture's
-base frame) follow the positions given here. The same law gives the drive targets, the
-velocity feed-forward, and what a privileged expert may read to predict the target.
+A moving fixture is a fixed-root articulation whose joints follow the law given here: the two
+prismatic joints (x, y in the fixture's base frame) of a planar fixture follow a
+:class:`PlanarMotion`; the revolute joint (yaw about the base's z axis) of a rotating fixture
+follows a :class:`RotaryMotion`. The same law gives the drive targets, the velocity
+feed-forward, and what a privileged expert may read to predict the target.
 
 Conventions
 - Units: metres, seconds, radians. Positions are joint coordinates (x, y) of the carrier in the
@@ -19,6 +21,8 @@ Conventions
     ``heading``.
 - ``direction`` (+1/-1) runs the law forwards or backwards in time (counter-clockwise/clockwise
   for circles); ``phase`` (s) is the start time offset into the law.
+- Rotary: yaw(t) = ``start_angle + direction * angular_speed * t`` (rad, counter-clockwise seen
+  from above for direction +1); positions and velocities have shape ``[..., B, 1]``.
 """
 
 from __future__ import annotations
@@ -33,8 +37,23 @@ CIRCULAR = 1
 PATTERN_NAMES = {"linear": LINEAR, "circular": CIRCULAR}
 
 
+class PackedLaw:
+    """Pack/unpack a law's per-env [B] fields into one [B, F] tensor (for env state dicts)."""
+
+    @classmethod
+    def num_fields(cls) -> int:
+        return len(fields(cls))
+
+    def to_tensor(self) -> torch.Tensor:
+        return torch.stack([getattr(self, f.name) for f in fields(self)], dim=-1)
+
+    @classmethod
+    def from_tensor(cls, packed: torch.Tensor):
+        return cls(*packed.unbind(-1))
+
+
 @dataclass
-class PlanarMotion:
+class PlanarMotion(PackedLaw):
     """Per-env parameters of a planar motion law; each field is a float tensor of shape [B]."""
 
     pattern: torch.Tensor
@@ -44,14 +63,6 @@ class PlanarMotion:
     direction: torch.Tensor
     phase: torch.Tensor
     accel: torch.Tensor
-
-    def to_tensor(self) -> torch.Tensor:
-        """Pack into one [B, 7] tensor (for env state dicts)."""
-        return torch.stack([getattr(self, f.name) for f in fields(self)], dim=-1)
-
-    @classmethod
-    def from_tensor(cls, packed: torch.Tensor) -> "PlanarMotion":
-        return cls(*packed.unbind(-1))
 
     def period(self) -> torch.Tensor:
         """[B] seconds per full cycle."""
@@ -144,3 +155,43 @@ def sample_planar_motion(
         motion = PlanarMotion(pattern, amplitude, speed, heading, direction, phase_frac, accel_t)
         motion.phase = phase_frac * motion.period()
         return motion
+
+
+@dataclass
+class RotaryMotion(PackedLaw):
+    """Per-env constant-speed rotation; each field is a float tensor of shape [B]."""
+
+    angular_speed: torch.Tensor  # rad/s, > 0
+    direction: torch.Tensor  # +1 counter-clockwise, -1 clockwise (seen from above)
+    start_angle: torch.Tensor  # rad
+
+    def state(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Yaw and yaw rate at times ``t`` ([..., B], seconds): two [..., B, 1] tensors."""
+        t = torch.as_tensor(t, dtype=self.angular_speed.dtype, device=self.angular_speed.device)
+        rate = self.direction * self.angular_speed
+        yaw = self.start_angle + rate * t
+        return yaw[..., None], torch.broadcast_to(rate, yaw.shape)[..., None]
+
+    def position(self, t: torch.Tensor) -> torch.Tensor:
+        return self.state(t)[0]
+
+    def velocity(self, t: torch.Tensor) -> torch.Tensor:
+        return self.state(t)[1]
+
+
+def sample_rotary_motion(
+    n: int,
+    *,
+    speed_range: tuple[float, float],
+    speed_scale: float,
+    directions: tuple[float, ...] = (-1.0, 1.0),
+    device: torch.device | str = "cpu",
+) -> RotaryMotion:
+    """Draw ``n`` rotations: angular speed ``speed_scale * U(speed_range)`` rad/s, a direction
+    drawn from ``directions``, and a uniform start angle."""
+    with torch.device(device):
+        speed = torch.empty(n).uniform_(*speed_range) * speed_scale
+        choices = torch.tensor(directions, dtype=torch.float32)
+        direction = choices[torch.randint(len(directions), (n,))]
+        start = torch.rand(n) * 2 * math.pi
+        return RotaryMotion(speed, direction, start)
