@@ -9,6 +9,11 @@ import physmani_ms  # noqa: F401  (registers the env ids)
 from physmani_ms.tasks import ALL_ENV_IDS
 
 NORMAL_IDS = [e for e in ALL_ENV_IDS if "High-v1" not in e]
+ROTATING_GROUPS = ("BeatBuzz", "InsertPeg", "PlaceCup", "RemoveCup")
+
+
+def is_rotating(env_id: str) -> bool:
+    return any(env_id.startswith(f"PhysMani{g}") for g in ROTATING_GROUPS)
 
 
 def make_env(env_id: str, **kwargs):
@@ -58,3 +63,21 @@ def grasp_in_place(env, actor, half_width: float, steps: int = 3) -> None:
     action[-1] = -1.0  # close
     for _ in range(steps):
         env.step(action)
+
+
+def place_loop_on_wire(env, along: float, radial_offset=(0.0, 0.0)) -> None:
+    """Teleport the Beat-the-Buzz wand so that its loop is centred ``along`` metres out on the
+    wire (plus ``radial_offset`` (y, z) metres off its axis), its plane across the wire."""
+    u = env.unwrapped
+    q = torch.tensor([[0.7071068, 0.0, 0.7071068, 0.0]])  # the wand's z (loop normal) onto the wire's x
+    local = Pose.create_from_pq(torch.tensor([[along - u.wire_mid, *radial_offset]]), q)
+    pose = u.wire.pose * local
+    place(u.wand, pose.p, pose.q)
+
+
+def thread_along_wire(env, alongs) -> dict:
+    """Carry the loop along the wire through ``alongs`` (one step each); returns the last info."""
+    for along in alongs:
+        place_loop_on_wire(env, along)
+        *_, info = env.step(hold_action(env))
+    return info

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from conftest import NORMAL_IDS, grasp_in_place, hold_action, place
+from conftest import NORMAL_IDS, grasp_in_place, hold_action, place, thread_along_wire
 from physmani_ms.tasks import ALL_ENV_IDS
 
 
@@ -22,6 +22,17 @@ def _put_into_success(env) -> None:
         place(u.ball, u.hoop.pose.p + torch.tensor([0.0, 0.0, u.hoop_height - u.basket_depth + 0.03]))
     elif name == "DepositRubbishEnv":
         place(u.rubbish, u.bin.pose.p + torch.tensor([0.0, 0.0, u.bin_wall + 0.03]))
+    elif name == "BeatBuzzEnv":  # success is a journey: carry the loop from the tip to the post
+        thread_along_wire(env, torch.linspace(u.wire_length - 0.01, u.end_zone - 0.02, 12).tolist())
+    elif name == "InsertPegEnv":
+        place(u.ring, u.peg.pose.p + torch.tensor([0.0, 0.0, 0.03]))
+    elif name == "PlaceCupEnv":
+        yaw, _ = u.fixture_yaw_at(u.sim_time)
+        pose = u.hanging_pose(yaw, u.fixture_center)
+        place(u.cup, pose.p, pose.q)
+    elif name == "RemoveCupEnv":
+        spot = u.fixture_center - torch.tensor([u.turntable_radius + 0.15, 0.0, u.fixture_base_z - 0.001])
+        place(u.cup, spot)
     else:
         raise AssertionError(f"no success placement for {name}")
 
@@ -38,7 +49,8 @@ def test_reset_is_not_success_and_placement_is(env_factory, env_id):
 
 
 def test_near_misses_are_not_success(env_factory):
-    """Just outside the success regions: beside the basket, on the bin's rim, a half press."""
+    """Just outside the success regions: beside the basket, above the bin, a half press, a ring
+    resting on the peg's tip, a cup upright but on the turntable, a cup lying on its side."""
     env = env_factory("PhysManiDropHoop-v1")
     env.reset(seed=0)
     u = env.unwrapped
@@ -57,6 +69,22 @@ def test_near_misses_are_not_success(env_factory):
     qpos = u.fixture.get_qpos().clone()
     qpos[:, u._button_qpos_index] = -0.5 * u.press_depth
     u.fixture.set_qpos(qpos)
+    assert not u.evaluate()["success"].any()
+
+    env = env_factory("PhysManiInsertPeg-v1")
+    env.reset(seed=0)
+    u = env.unwrapped
+    place(u.ring, u.peg_tip() + torch.tensor([0.0, 0.0, 0.005]))
+    assert not u.evaluate()["success"].any()
+
+    env = env_factory("PhysManiRemoveCup-v1")
+    env.reset(seed=0)
+    u = env.unwrapped
+    on_turntable = u.fixture_center + torch.tensor([0.07, 0.0, 2 * u.turntable_half_height])
+    place(u.cup, on_turntable)
+    assert not u.evaluate()["success"].any()
+    on_its_side = u.fixture_center - torch.tensor([u.turntable_radius + 0.15, 0.0, -0.036])
+    place(u.cup, on_its_side, torch.tensor([[0.7071068, 0.7071068, 0.0, 0.0]]))
     assert not u.evaluate()["success"].any()
 
 

@@ -11,13 +11,13 @@ import pytest
 import _physmani_ms_hook as hook
 from physmani_ms.tasks import ALL_ENV_IDS
 
-GROUPS = ["PickCube", "PushButton", "DropHoop", "DepositRubbish"]
+GROUPS = ["PickCube", "PushButton", "DropHoop", "DepositRubbish",
+          "BeatBuzz", "InsertPeg", "PlaceCup", "RemoveCup"]
 
 
 def test_all_env_ids_are_the_benchmark_table():
     expected = [f"PhysMani{g}{v}-v1" for g in GROUPS for v in ("", "High")]
-    assert ALL_ENV_IDS[: len(expected)] == expected
-    assert len(set(ALL_ENV_IDS)) == len(ALL_ENV_IDS)
+    assert ALL_ENV_IDS == expected and len(ALL_ENV_IDS) == 16
 
 
 @pytest.mark.parametrize("env_id", ALL_ENV_IDS)

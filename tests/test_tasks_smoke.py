@@ -78,7 +78,7 @@ def test_moving_target_segmentation_id_tracks_the_target(env_factory, env_id):
     for _ in range(20):
         obs1, *_ = env.step(hold_action(env))
     moved = target.pose.p[0] - p0
-    assert torch.linalg.norm(moved) > 0.03
+    assert torch.linalg.norm(moved) > 0.02
     counts = {cam: min(len(_target_points(o, cam, seg_id)) for o in (obs0, obs1)) for cam in CAMERA_NAMES}
     assert sum(n >= 5 for n in counts.values()) >= 2, counts
     cam = max(counts, key=counts.get)

@@ -239,7 +239,7 @@ class PhysManiEnv(BaseEnv):
     @property
     def motion(self) -> PlanarMotion | RotaryMotion:
         """The per-env motion law of the fixture's driven joints."""
-        return self.motion_law.from_tensor(self._motion_params)
+        return self.motion_law.from_tensor(self._motion_params.clone())
 
     @property
     def sim_time(self) -> torch.Tensor:
@@ -309,12 +309,14 @@ class PhysManiEnv(BaseEnv):
         return self.compute_dense_reward(obs=obs, action=action, info=info) / self.max_dense_reward
 
     def _pick_and_deliver_reward(
-        self, obj_p: torch.Tensor, goal_p: torch.Tensor, info: dict
+        self, obj_p: torch.Tensor, goal_p: torch.Tensor, info: dict, grasp_p: torch.Tensor | None = None
     ) -> torch.Tensor:
         """ManiSkill-style staged reward, in [0, 3] plus ``max_dense_reward`` on success:
-        reach the object (1 - tanh(5 d_tcp)), grasp it (+1), bring it to ``goal_p`` while grasped
-        (1 - tanh(5 d_goal)). ``obj_p``, ``goal_p``: [B, 3] world positions."""
-        reach = 1 - torch.tanh(5 * torch.linalg.norm(obj_p - self.agent.tcp_pose.p, dim=-1))
+        reach the grasp point (1 - tanh(5 d_tcp)), grasp (+1), bring the object point ``obj_p``
+        to ``goal_p`` while grasped (1 - tanh(5 d_goal)). All points are [B, 3] world positions;
+        ``grasp_p`` defaults to ``obj_p``."""
+        grasp_p = obj_p if grasp_p is None else grasp_p
+        reach = 1 - torch.tanh(5 * torch.linalg.norm(grasp_p - self.agent.tcp_pose.p, dim=-1))
         grasped = info["is_grasped"].float()
         deliver = 1 - torch.tanh(5 * torch.linalg.norm(goal_p - obj_p, dim=-1))
         reward = reach + grasped + grasped * deliver
