@@ -136,3 +136,12 @@ def test_dense_reward_rewards_approaching_the_object(env_factory):
     place(u.cube, tcp + torch.tensor([0.0, 0.0, -0.1]))
     near = float(u.compute_dense_reward(obs=None, action=None, info=u.get_info())[0])
     assert near > far
+
+
+def test_cup_stands_upright_on_the_table(env_factory):
+    env = env_factory("PhysManiRemoveCup-v1")
+    env.reset(seed=0)
+    _put_into_success(env)
+    for _ in range(20):
+        *_, info = env.step(hold_action(env))
+    assert info["cup_upright"].all() and info["success"].all()

@@ -210,11 +210,7 @@ class PhysManiEnv(BaseEnv):
             qpos = torch.tensor(PANDA_REST_QPOS) + self.robot_init_qpos_noise * torch.randn((b, 9))
             qpos[:, -2:] = PANDA_REST_QPOS[-1]
             self.agent.reset(qpos)
-            (x_lo, x_hi), (y_lo, y_hi) = self.fixture_center_range
-            center = torch.zeros((b, 3))
-            center[:, 0] = torch.empty(b).uniform_(x_lo, x_hi)
-            center[:, 1] = torch.empty(b).uniform_(y_lo, y_hi)
-            center[:, 2] = self.fixture_base_z
+            center = uniform_xyz(b, self.fixture_center_range, self.fixture_base_z)
             self.fixture.set_root_pose(Pose.create_from_pq(p=center))
             self.fixture_center[env_idx] = center
             motion = self._sample_motion(b)
@@ -348,6 +344,23 @@ class RotatingPhysManiEnv(PhysManiEnv):
         """Turntable yaw [B] (rad) and yaw rate [B] (rad/s) at time ``t`` ([B], seconds)."""
         yaw, rate = self.motion.state(t)
         return yaw[..., 0], rate[..., 0]
+
+
+def uniform_xyz(b: int, region, z: float) -> torch.Tensor:
+    """[b, 3] points with x, y uniform in ``region`` = ((x_lo, x_hi), (y_lo, y_hi)) and height
+    ``z``, drawn with the global torch RNG (x first, then y) on the current default device."""
+    (x_lo, x_hi), (y_lo, y_hi) = region
+    xyz = torch.zeros((b, 3))
+    xyz[:, 0] = torch.empty(b).uniform_(x_lo, x_hi)
+    xyz[:, 1] = torch.empty(b).uniform_(y_lo, y_hi)
+    xyz[:, 2] = z
+    return xyz
+
+
+def yaw_quaternions(yaw: torch.Tensor) -> torch.Tensor:
+    """[b, 4] wxyz quaternions of rotations by ``yaw`` [b] (rad) about the world z axis."""
+    zeros = torch.zeros_like(yaw)
+    return torch.stack([torch.cos(yaw / 2), zeros, zeros, torch.sin(yaw / 2)], dim=1)
 
 
 def in_local_box(actor_pose: Pose, frame: Pose, low, high) -> torch.Tensor:

@@ -1,10 +1,12 @@
+import math
 from typing import Any
 
+import numpy as np
 import sapien
 import torch
 from mani_skill.utils.structs.pose import Pose
 
-from physmani_ms.tasks.base import RotatingPhysManiEnv, register_speed_variants
+from physmani_ms.tasks.base import RotatingPhysManiEnv, register_speed_variants, uniform_xyz, yaw_quaternions
 from physmani_ms.tasks.shapes import add_box, add_polyline, add_ring, add_z_cylinder, circle_points, segment_distance
 
 WIRE_METAL = [0.75, 0.72, 0.3, 1.0]
@@ -60,7 +62,7 @@ class BeatBuzzEnv(RotatingPhysManiEnv):
 
     @property
     def loop_clear_radius(self) -> float:
-        return self.loop_radius * float(torch.cos(torch.tensor(torch.pi / self.loop_segments))) - self.loop_tube
+        return self.loop_radius * math.cos(math.pi / self.loop_segments) - self.loop_tube
 
     def _build_fixture_carrier(self, builder, carrier):
         add_z_cylinder(carrier, 0.06, 0.01, [0, 0, 0.01], color=[0.3, 0.3, 0.33, 1])
@@ -86,6 +88,11 @@ class BeatBuzzEnv(RotatingPhysManiEnv):
         self.wand = builder.build(name="wand")
         self.wire = self.fixture.links_map["wire"]
         self.moving_target = self.wire
+        # Capsule centre lines for the exact contact test: the loop's chord ends and the wire's.
+        self._loop_points = torch.tensor(np.array(circle_points([0, 0, 0], self.loop_radius, self.loop_segments)),
+                                         dtype=torch.float32, device=self.device)
+        self._wire_ends = torch.tensor([[self.post_radius - self.wire_mid, 0, 0],
+                                        [self.wire_length - self.wire_mid, 0, 0]], device=self.device)
         self._threaded = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
         self._touched = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
 
@@ -93,14 +100,9 @@ class BeatBuzzEnv(RotatingPhysManiEnv):
         super()._initialize_episode(env_idx, options)
         with torch.device(self.device):
             b = len(env_idx)
-            (x_lo, x_hi), (y_lo, y_hi) = self.wand_region
-            xyz = torch.zeros((b, 3))
-            xyz[:, 0] = torch.empty(b).uniform_(x_lo, x_hi)
-            xyz[:, 1] = torch.empty(b).uniform_(y_lo, y_hi)
-            xyz[:, 2] = self.handle_half[2]
+            xyz = uniform_xyz(b, self.wand_region, self.handle_half[2])
             yaw = torch.empty(b).uniform_(-torch.pi / 4, torch.pi / 4)
-            q = torch.stack([torch.cos(yaw / 2), torch.zeros(b), torch.zeros(b), torch.sin(yaw / 2)], dim=1)
-            self.wand.set_pose(Pose.create_from_pq(xyz, q))
+            self.wand.set_pose(Pose.create_from_pq(xyz, yaw_quaternions(yaw)))
             self._threaded[env_idx] = False
             self._touched[env_idx] = False
 
@@ -122,15 +124,12 @@ class BeatBuzzEnv(RotatingPhysManiEnv):
     def loop_touches_wire(self) -> torch.Tensor:
         """[B] bool, geometrically exact: does any capsule of the loop touch the wire's capsule?
         (PhysX may resolve a resting overlap without a reported impulse.)"""
-        ring = torch.stack([torch.as_tensor(p, dtype=torch.float32) for p in circle_points(
-            [0, 0, 0], self.loop_radius, self.loop_segments)]).to(self.device)  # [S, 3] wand frame
+        ring = self._loop_points  # [S, 3] wand frame
         world = self.wand.pose.to_transformation_matrix()  # [B, 4, 4]
         pts = (world[:, None, :3, :3] @ ring[None, :, :, None])[..., 0] + world[:, None, :3, 3]  # [B, S, 3]
         a, b = pts, torch.roll(pts, -1, dims=1)
-        ends = torch.tensor([[self.post_radius - self.wire_mid, 0, 0], [self.wire_length - self.wire_mid, 0, 0]],
-                            device=self.device)
         wire = self.wire.pose.to_transformation_matrix()
-        w = (wire[:, None, :3, :3] @ ends[None, :, :, None])[..., 0] + wire[:, None, :3, 3]  # [B, 2, 3]
+        w = (wire[:, None, :3, :3] @ self._wire_ends[None, :, :, None])[..., 0] + wire[:, None, :3, 3]  # [B, 2, 3]
         dist = segment_distance(a, b, w[:, None, 0], w[:, None, 1])  # [B, S]
         return (dist <= self.loop_tube + self.wire_radius).any(dim=1)
 

@@ -5,7 +5,7 @@ import torch
 from mani_skill.utils.building import actors
 from mani_skill.utils.structs.pose import Pose
 
-from physmani_ms.tasks.base import PhysManiEnv, register_speed_variants
+from physmani_ms.tasks.base import PhysManiEnv, register_speed_variants, uniform_xyz
 from physmani_ms.tasks.shapes import add_box, add_ring, add_tube_wall, add_z_cylinder
 
 HOOP_ORANGE = [1.0, 0.35, 0.0, 1.0]
@@ -74,12 +74,7 @@ class DropHoopEnv(PhysManiEnv):
         super()._initialize_episode(env_idx, options)
         with torch.device(self.device):
             b = len(env_idx)
-            (x_lo, x_hi), (y_lo, y_hi) = self.ball_region
-            xyz = torch.zeros((b, 3))
-            xyz[:, 0] = torch.empty(b).uniform_(x_lo, x_hi)
-            xyz[:, 1] = torch.empty(b).uniform_(y_lo, y_hi)
-            xyz[:, 2] = self.ball_radius
-            self.ball.set_pose(Pose.create_from_pq(xyz))
+            self.ball.set_pose(Pose.create_from_pq(uniform_xyz(b, self.ball_region, self.ball_radius)))
 
     def hoop_center(self) -> torch.Tensor:
         """[B, 3] world position of the hoop's centre (the ring's centre)."""

@@ -45,6 +45,20 @@ PLANAR_JOINTS = ("x", "y")
 ROTARY_JOINTS = ("yaw",)
 
 
+def _fixture_builder(scene, name: str, initial_pose: sapien.Pose) -> tuple[ArticulationBuilder, LinkBuilder]:
+    """An articulation builder with its initial pose (needed for GPU stability) and root link."""
+    builder: ArticulationBuilder = scene.create_articulation_builder()
+    builder.initial_pose = initial_pose
+    base = builder.create_link_builder()
+    base.set_name(f"{name}_base")
+    return builder, base
+
+
+def _finish(builder: ArticulationBuilder, name: str) -> tuple[Articulation, Link]:
+    articulation = builder.build(name=name, fix_root_link=True)
+    return articulation, articulation.links_map[f"{name}_carrier"]
+
+
 def build_planar_fixture(
     scene,
     name: str,
@@ -56,11 +70,7 @@ def build_planar_fixture(
     ``build_carrier(builder, carrier_link_builder)`` adds the carrier's shapes (and may add child
     links). The carrier frame coincides with the base frame when both joints are at zero.
     """
-    builder: ArticulationBuilder = scene.create_articulation_builder()
-    builder.initial_pose = initial_pose
-    base = builder.create_link_builder()
-    base.set_name(f"{name}_base")
-
+    builder, base = _fixture_builder(scene, name, initial_pose)
     slider = builder.create_link_builder(base)
     slider.set_name(f"{name}_slider_x")
     slider.set_mass_and_inertia(SLIDER_MASS, sapien.Pose(), np.full(3, 1e-3))
@@ -78,9 +88,7 @@ def build_planar_fixture(
         pose_in_parent=sapien.Pose(q=_Q_YAW_90), pose_in_child=sapien.Pose(q=_Q_YAW_90),
     )
     build_carrier(builder, carrier)
-
-    articulation = builder.build(name=name, fix_root_link=True)
-    return articulation, articulation.links_map[f"{name}_carrier"]
+    return _finish(builder, name)
 
 
 def build_rotary_fixture(
@@ -94,10 +102,7 @@ def build_rotary_fixture(
     The carrier turns about the base's z axis through its origin; at yaw 0 its frame coincides
     with the base frame. ``build_carrier`` as for :func:`build_planar_fixture`.
     """
-    builder: ArticulationBuilder = scene.create_articulation_builder()
-    builder.initial_pose = initial_pose
-    base = builder.create_link_builder()
-    base.set_name(f"{name}_base")
+    builder, base = _fixture_builder(scene, name, initial_pose)
     carrier = builder.create_link_builder(base)
     carrier.set_name(f"{name}_carrier")
     carrier.set_joint_name(f"{name}_yaw")
@@ -108,8 +113,7 @@ def build_rotary_fixture(
         pose_in_parent=sapien.Pose(q=_Q_X_TO_Z), pose_in_child=sapien.Pose(q=_Q_X_TO_Z),
     )
     build_carrier(builder, carrier)
-    articulation = builder.build(name=name, fix_root_link=True)
-    return articulation, articulation.links_map[f"{name}_carrier"]
+    return _finish(builder, name)
 
 
 class FixtureDrive:

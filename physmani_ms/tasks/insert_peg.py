@@ -4,7 +4,7 @@ import sapien
 import torch
 from mani_skill.utils.structs.pose import Pose
 
-from physmani_ms.tasks.base import RotatingPhysManiEnv, register_speed_variants
+from physmani_ms.tasks.base import RotatingPhysManiEnv, register_speed_variants, uniform_xyz
 from physmani_ms.tasks.shapes import add_ring, add_z_cylinder
 
 TURNTABLE_GREY = [0.3, 0.3, 0.33, 1.0]
@@ -67,12 +67,7 @@ class InsertPegEnv(RotatingPhysManiEnv):
         super()._initialize_episode(env_idx, options)
         with torch.device(self.device):
             b = len(env_idx)
-            (x_lo, x_hi), (y_lo, y_hi) = self.ring_region
-            xyz = torch.zeros((b, 3))
-            xyz[:, 0] = torch.empty(b).uniform_(x_lo, x_hi)
-            xyz[:, 1] = torch.empty(b).uniform_(y_lo, y_hi)
-            xyz[:, 2] = self.ring_tube + 1e-3
-            self.ring.set_pose(Pose.create_from_pq(xyz))
+            self.ring.set_pose(Pose.create_from_pq(uniform_xyz(b, self.ring_region, self.ring_tube + 1e-3)))
 
     def peg_tip(self) -> torch.Tensor:
         """[B, 3] world position of the centre of the peg's top."""

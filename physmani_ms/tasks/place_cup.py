@@ -3,7 +3,7 @@ from typing import Any
 import torch
 from mani_skill.utils.structs.pose import Pose
 
-from physmani_ms.tasks.base import register_speed_variants
+from physmani_ms.tasks.base import register_speed_variants, uniform_xyz, yaw_quaternions
 from physmani_ms.tasks.cup_rack import CUP_HEIGHT, CupRackEnv
 
 
@@ -38,13 +38,9 @@ class PlaceCupEnv(CupRackEnv):
         super()._initialize_episode(env_idx, options)
         with torch.device(self.device):
             b = len(env_idx)
-            (x_lo, x_hi), (y_lo, y_hi) = self.cup_region
-            xyz = torch.zeros((b, 3))
-            xyz[:, 0] = torch.empty(b).uniform_(x_lo, x_hi)
-            xyz[:, 1] = torch.empty(b).uniform_(y_lo, y_hi)
+            xyz = uniform_xyz(b, self.cup_region, 0.0)
             yaw = torch.empty(b).uniform_(-torch.pi / 2, torch.pi / 2)
-            q = torch.stack([torch.cos(yaw / 2), torch.zeros(b), torch.zeros(b), torch.sin(yaw / 2)], dim=1)
-            self.cup.set_pose(Pose.create_from_pq(xyz, q))
+            self.cup.set_pose(Pose.create_from_pq(xyz, yaw_quaternions(yaw)))
 
     def evaluate(self):
         hung = self.cup_hangs_on(self.target_branch)
