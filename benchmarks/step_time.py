@@ -13,7 +13,6 @@ import argparse
 import json
 import os
 import platform
-import tempfile
 import time
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from mani_skill.envs.tasks.tabletop.pick_cube import PickCubeEnv
 from tqdm import tqdm
 
 import physmani_ms  # noqa: F401
+from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.tasks import ALL_ENV_IDS
 from physmani_ms.tasks.base import fixed_camera_configs
 
@@ -89,13 +89,8 @@ def main() -> None:
                      f"{r['rgbd']:.1f} | {r['rgbd'] / base['rgbd']:.2f} |")
     table = "\n".join(lines) + "\n"
     print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    for path, text in ((args.out / "step_time.json", json.dumps(results, indent=2)),
-                       (args.out / "step_time.md", table)):
-        fd, tmp = tempfile.mkstemp(dir=args.out)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
+    write_text_atomic(args.out / "step_time.json", json.dumps(results, indent=2))
+    write_text_atomic(args.out / "step_time.md", table)
 
 
 if __name__ == "__main__":

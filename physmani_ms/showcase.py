@@ -19,6 +19,7 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 from PIL import Image, ImageDraw
 from tqdm import tqdm
 
+from physmani_ms.atomic_io import atomic_path
 from physmani_ms.tasks import ALL_ENV_IDS, check_env_ids
 
 
@@ -37,17 +38,9 @@ def _frame(env) -> np.ndarray:
     return env.render()[0].cpu().numpy()
 
 
-def _atomic_save_png(image: Image.Image, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
+def _save_png(image: Image.Image, path: Path) -> None:
+    with atomic_path(path) as tmp:
         image.save(tmp, format="PNG")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def _labelled(frame: np.ndarray, label: str) -> Image.Image:
@@ -101,11 +94,11 @@ def run_showcase(out_dir: Path, env_ids: tuple[str, ...] = (), seed: int = 0,
         pair = np.concatenate([np.asarray(_labelled(first, f"{env_id}  t=0 s")),
                                np.asarray(_labelled(later, "t=1 s"))], axis=1)
         frames[env_id] = out_dir / "frames" / f"{env_id}.png"
-        _atomic_save_png(Image.fromarray(pair), frames[env_id])
+        _save_png(Image.fromarray(pair), frames[env_id])
         rows.append(pair)
     if len(rows) % 2:
         rows.append(np.zeros_like(rows[0]))
     grid = np.concatenate([np.concatenate(rows[i:i + 2], axis=1) for i in range(0, len(rows), 2)], axis=0)
     sheet = out_dir / "contact_sheet.png"
-    _atomic_save_png(Image.fromarray(grid), sheet)
+    _save_png(Image.fromarray(grid), sheet)
     return ShowcaseResult(contact_sheet=sheet, frames=frames, videos=videos)
