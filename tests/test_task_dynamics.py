@@ -109,6 +109,14 @@ def test_state_dict_round_trip_restores_the_motion_law(env_factory):
     env_b.reset(seed=6)
     env_b.unwrapped.set_state_dict(env_a.unwrapped.get_state_dict())
     torch.testing.assert_close(env_b.unwrapped.motion.to_tensor(), env_a.unwrapped.motion.to_tensor())
+    torch.testing.assert_close(env_b.unwrapped.fixture_center, env_a.unwrapped.fixture_center)
+    for _ in range(5):  # and both continue alike (PhysX's solver caches are not in the state)
+        env_a.step(hold_action(env_a))
+        env_b.step(hold_action(env_b))
+    torch.testing.assert_close(env_b.unwrapped.sim_time, env_a.unwrapped.sim_time)
+    torch.testing.assert_close(env_b.unwrapped.fixture_drive.qpos(), env_a.unwrapped.fixture_drive.qpos(),
+                               atol=1e-3, rtol=0)
+    torch.testing.assert_close(env_b.unwrapped.get_state(), env_a.unwrapped.get_state(), atol=5e-3, rtol=0)
 
 
 # ------------------------------------------------------------------ carried by contact

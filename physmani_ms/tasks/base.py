@@ -175,6 +175,7 @@ class PhysManiEnv(BaseEnv):
         for actor in (self.table_scene.table, self.fixture_carrier):
             actor.set_collision_group_bit(group=2, bit_idx=NO_TABLE_CONTACT_BIT, bit=1)
         self._motion_params = torch.zeros((self.num_envs, self.motion_law.num_fields()), device=self.device)
+        self._time_offset = torch.zeros(self.num_envs, device=self.device)  # set by set_state_dict
         # World positions of the fixture's base and of the carrier at the episode's start, [B, 3].
         self.fixture_center = torch.zeros((self.num_envs, 3), device=self.device)
         self.carrier_start = torch.zeros((self.num_envs, 3), device=self.device)
@@ -215,6 +216,7 @@ class PhysManiEnv(BaseEnv):
             self.fixture_center[env_idx] = center
             motion = self._sample_motion(b)
             self._motion_params[env_idx] = motion.to_tensor()
+            self._time_offset[env_idx] = 0.0
             pos, vel = motion.state(torch.zeros(b))
             self.fixture_drive.set_state(env_idx, pos, vel)
             self.carrier_start[env_idx] = center + self._carrier_offset(pos, vel)[0]
@@ -239,8 +241,9 @@ class PhysManiEnv(BaseEnv):
 
     @property
     def sim_time(self) -> torch.Tensor:
-        """[B] seconds of simulated time since the episode started."""
-        return self.elapsed_steps.float() * self.control_timestep
+        """[B] seconds of simulated time since the episode started: the motion law's clock.
+        Part of the env state, so ``set_state_dict`` restores it whatever ``elapsed_steps`` is."""
+        return self.elapsed_steps.float() * self.control_timestep + self._time_offset
 
     def fixture_offset_at(self, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Carrier origin displacement [B, 3] and velocity [B, 3] in the world frame at time
@@ -265,22 +268,26 @@ class PhysManiEnv(BaseEnv):
 
     # ------------------------------------------------------------------ state and obs
     def get_state_dict(self):
-        """ManiSkill's sim state plus the per-env motion law, so replaying env states restores
-        the fixture's future motion too."""
+        """ManiSkill's sim state plus the per-env motion law and its clock ([B, 1] s), so that
+        setting env states restores the fixture's future motion too."""
         state = super().get_state_dict()
         state["task_motion"] = self._motion_params.clone()
+        state["task_time"] = self.sim_time[:, None].clone()
         return state
 
     def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
         state = dict(state)
-        motion = state.pop("task_motion", None)
+        motion, clock = state.pop("task_motion", None), state.pop("task_time", None)
+        idx = slice(None) if env_idx is None else env_idx
         if motion is not None:
-            motion = torch.as_tensor(motion, device=self.device, dtype=torch.float32).reshape(-1, self._motion_params.shape[1])
-            if env_idx is None:
-                self._motion_params[:] = motion
-            else:
-                self._motion_params[env_idx] = motion
+            motion = torch.as_tensor(motion, device=self.device, dtype=torch.float32)
+            self._motion_params[idx] = motion.reshape(-1, self._motion_params.shape[1])
+        if clock is not None:
+            clock = torch.as_tensor(clock, device=self.device, dtype=torch.float32).reshape(-1)
+            self._time_offset[idx] = clock - self.elapsed_steps[idx].float() * self.control_timestep
         super().set_state_dict(state, env_idx)
+        # The fixture's root pose is part of the sim state; keep its cached centre in step.
+        self.fixture_center[:] = self.fixture.root.pose.p
 
     def _get_obs_extra(self, info: dict):
         obs = dict(tcp_pose=self.agent.tcp_pose.raw_pose)
