@@ -1,0 +1,70 @@
+"""Advancing Gaussians through the velocity field: FreeGave's interleaved RK2 midpoint step.
+
+For a step of ``dt`` from time ``t`` (positions ``g`` [N, 3], rotations ``q`` [N, 4] wxyz, and
+``components(t)`` -> [N, 6] basic velocity components, see ``velocity_field``):
+
+    v1    = V(t) . B(g)
+    g_mid = g + dt/2 * v1
+    g'    = g + dt * V(t + dt/2) . B(g_mid)
+    q'    = exp(dt * J(t + dt/2)) q
+
+where J is the (spatially constant, skew) Jacobian of v, i.e. the angular velocity
+w = (w_x, w_y, w_z) of ``V(t + dt/2)``; the exponential is applied as the quaternion of the
+rotation by |w| dt about w. Positions are second-order accurate in dt, rotations exact for a
+constant angular velocity.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+
+from physmani_ms.world_model.velocity_field import velocity
+
+Components = Callable[[float], torch.Tensor]
+
+
+def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of wxyz quaternions [..., 4]."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], dim=-1)
+
+
+def rotation_quat(omega: torch.Tensor, dt: float) -> torch.Tensor:
+    """wxyz quaternion [N, 4] of the rotation by |omega| dt about omega ([N, 3], rad/s)."""
+    angle = torch.linalg.norm(omega, dim=-1, keepdim=True) * dt
+    half = 0.5 * angle
+    # sin(half) / |omega| written as dt/2 * sinc(half / pi) keeps it smooth at omega = 0.
+    axis_scale = 0.5 * dt * torch.sinc(half / torch.pi)
+    return torch.cat([torch.cos(half), omega * axis_scale], dim=-1)
+
+
+def angular_velocity(components: torch.Tensor) -> torch.Tensor:
+    """(w_x, w_y, w_z) [N, 3] from components [N, 6] = [v_x, v_y, v_z, w_z, w_y, w_x]."""
+    return components[:, [5, 4, 3]]
+
+
+def rk2_step(components: Components, g: torch.Tensor, q: torch.Tensor, t: float, dt: float
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+    """One interleaved midpoint step from ``t`` to ``t + dt``; returns (g', q')."""
+    g_mid = g + 0.5 * dt * velocity(components(t), g)
+    v_mid = components(t + 0.5 * dt)
+    g_next = g + dt * velocity(v_mid, g_mid)
+    q_next = quat_multiply(rotation_quat(angular_velocity(v_mid), dt), q)
+    return g_next, torch.nn.functional.normalize(q_next, dim=-1)
+
+
+def integrate(components: Components, g: torch.Tensor, q: torch.Tensor, t0: float, t1: float,
+              steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``steps`` equal RK2 steps from ``t0`` to ``t1`` (t1 < t0 integrates backwards)."""
+    dt = (t1 - t0) / steps
+    for k in range(steps):
+        g, q = rk2_step(components, g, q, t0 + k * dt, dt)
+    return g, q

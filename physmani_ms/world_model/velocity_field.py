@@ -1,0 +1,121 @@
+"""The divergence-free Gaussian velocity field ``f_vel`` (paper Eq. 1-2, after FreeGave).
+
+Each Gaussian carries six basic velocity components ``V_t = [v_x, v_y, v_z, w_z, w_y, w_x]``
+(m/s and rad/s), predicted from its *canonical* position ``g_0`` and the time ``t``:
+
+    V_t = sum_k code_k(g_0) * W_k(t),   code = f_code(PE(g_0)) in the simplex over K + 1 slots,
+                                        W = [f_weight(PE(t)) reshaped to (K, 6); a zero row]
+
+The last slot is PhysMani's static slot: a Gaussian whose code sits there does not move. The
+velocity at the Gaussian's *current* position ``g_t`` is ``v = V_t . B(g_t)`` with the basis
+
+    B(g) = [[1, 0, 0], [0, 1, 0], [0, 0, 1], [-g_y, g_x, 0], [g_z, 0, -g_x], [0, -g_z, g_y]]  (6 x 3)
+
+i.e. three translations and the rotations about z, y and x through the origin. Every basis field
+is divergence-free, so ``v`` is too, and its Jacobian with respect to position is the constant
+skew matrix of ``w = (w_x, w_y, w_z)`` (:func:`velocity_jacobian`).
+
+Shapes: positions [N, 3] (world frame, metres), time a float or [N] (seconds), V [N, 6].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+def positional_encoding(x: torch.Tensor, num_freqs: int) -> torch.Tensor:
+    """[..., D] -> [..., D + 2 * D * num_freqs]: x, then sin and cos of 2^k * pi * x."""
+    freqs = (2.0 ** torch.arange(num_freqs, dtype=x.dtype, device=x.device)) * torch.pi
+    angles = x[..., None, :] * freqs[:, None]  # [..., F, D]
+    return torch.cat([x, torch.sin(angles).flatten(-2), torch.cos(angles).flatten(-2)], dim=-1)
+
+
+def basis(g: torch.Tensor) -> torch.Tensor:
+    """B(g): [N, 3] -> [N, 6, 3], the six divergence-free basis vectors at ``g``."""
+    x, y, z = g.unbind(-1)
+    one, zero = torch.ones_like(x), torch.zeros_like(x)
+    rows = [
+        (one, zero, zero), (zero, one, zero), (zero, zero, one),
+        (-y, x, zero),  # rotation about z
+        (z, zero, -x),  # rotation about y
+        (zero, -z, y),  # rotation about x
+    ]
+    return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
+
+
+def velocity(components: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """v = V . B(g): components [N, 6] and positions [N, 3] -> velocities [N, 3]."""
+    return torch.einsum("nk,nkd->nd", components, basis(g))
+
+
+def velocity_jacobian(components: torch.Tensor) -> torch.Tensor:
+    """dv/dg in closed form: [N, 6] -> [N, 3, 3], the skew matrix of (w_x, w_y, w_z)."""
+    wz, wy, wx = components[:, 3], components[:, 4], components[:, 5]
+    zero = torch.zeros_like(wz)
+    return torch.stack([
+        torch.stack([zero, -wz, wy], -1),
+        torch.stack([wz, zero, -wx], -1),
+        torch.stack([-wy, wx, zero], -1),
+    ], dim=-2)
+
+
+@dataclass
+class VelocityFieldConfig:
+    """Sizes of ``f_vel``; the defaults are FreeGave's / the paper's."""
+
+    position_freqs: int = 8  # 3 + 3*2*8 = 51 inputs to f_code
+    time_freqs: int = 3  # 1 + 2*3 = 7 inputs to f_weight
+    width: int = 128
+    code_layers: int = 4
+    weight_layers: int = 5
+    num_codes: int = 16  # K dynamic slots (plus one static slot)
+    head_width: int = 64
+
+
+class VelocityField(nn.Module):
+    """``f_vel``: canonical positions [N, 3] and a time -> basic velocity components [N, 6]."""
+
+    def __init__(self, config: VelocityFieldConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or VelocityFieldConfig()
+        d_pos = 3 + 6 * cfg.position_freqs
+        self.code_in = nn.Linear(d_pos, cfg.width)
+        # Layers after the first; the one after the middle also sees the input again (skip).
+        self.skip_at = cfg.code_layers // 2
+        self.code_hidden = nn.ModuleList(
+            nn.Linear(cfg.width + (d_pos if i == self.skip_at else 0), cfg.width) for i in range(1, cfg.code_layers)
+        )
+        self.code_out = nn.Linear(cfg.width, cfg.num_codes)
+        self.code_head = nn.Sequential(
+            nn.Linear(cfg.num_codes, cfg.head_width), nn.ReLU(),
+            nn.Linear(cfg.head_width, cfg.head_width), nn.ReLU(),
+            nn.Linear(cfg.head_width, cfg.num_codes + 1),
+        )
+        d_time = 1 + 2 * cfg.time_freqs
+        layers, d = [], d_time
+        for _ in range(cfg.weight_layers):
+            layers += [nn.Linear(d, cfg.width), nn.SiLU()]
+            d = cfg.width
+        layers.append(nn.Linear(d, 6 * cfg.num_codes))
+        self.weight_mlp = nn.Sequential(*layers)
+
+    def codes(self, g0: torch.Tensor) -> torch.Tensor:
+        """[N, 3] canonical positions -> [N, K + 1] slot weights (softmax; last slot static)."""
+        enc = positional_encoding(g0, self.config.position_freqs)
+        h = torch.relu(self.code_in(enc))
+        for i, layer in enumerate(self.code_hidden, start=1):
+            h = torch.relu(layer(torch.cat([h, enc], -1) if i == self.skip_at else h))
+        return torch.softmax(self.code_head(self.code_out(h)), dim=-1)
+
+    def weights(self, t: float | torch.Tensor) -> torch.Tensor:
+        """Time -> [K + 1, 6] per-slot velocity components; the static slot's row is zero."""
+        t = torch.as_tensor(t, dtype=self.code_in.weight.dtype, device=self.code_in.weight.device).reshape(1, 1)
+        w = self.weight_mlp(positional_encoding(t, self.config.time_freqs)).reshape(self.config.num_codes, 6)
+        return torch.cat([w, torch.zeros_like(w[:1])], dim=0)
+
+    def forward(self, g0: torch.Tensor, t: float | torch.Tensor) -> torch.Tensor:
+        """Basic velocity components V_t [N, 6] of Gaussians with canonical positions ``g0``."""
+        return self.codes(g0) @ self.weights(t)

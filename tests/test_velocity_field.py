@@ -1,0 +1,90 @@
+"""The divergence-free velocity field and its integrator against closed forms."""
+
+import math
+
+import torch
+
+from physmani_ms.world_model.integrator import integrate, quat_multiply
+from physmani_ms.world_model.rasterizer import quat_to_rotmat
+from physmani_ms.world_model.velocity_field import (
+    VelocityField,
+    basis,
+    positional_encoding,
+    velocity,
+    velocity_jacobian,
+)
+
+
+def test_encodings_have_the_papers_sizes():
+    assert positional_encoding(torch.zeros(5, 3), 8).shape == (5, 51)
+    assert positional_encoding(torch.zeros(1, 1), 3).shape == (1, 7)
+
+
+def test_divergence_is_zero_by_autograd():
+    torch.manual_seed(0)
+    components = torch.randn(64, 6, dtype=torch.float64)
+    g = torch.randn(64, 3, dtype=torch.float64, requires_grad=True)
+    v = velocity(components, g)
+    div = sum(torch.autograd.grad(v[:, i].sum(), g, create_graph=True)[0][:, i] for i in range(3))
+    assert div.abs().max() < 1e-12
+
+
+def test_closed_form_jacobian_matches_autograd():
+    torch.manual_seed(1)
+    components = torch.randn(16, 6, dtype=torch.float64)
+    g = torch.randn(16, 3, dtype=torch.float64)
+    auto = torch.stack([torch.autograd.functional.jacobian(lambda x: velocity(components[i:i + 1], x[None])[0], g[i])
+                        for i in range(16)])
+    torch.testing.assert_close(velocity_jacobian(components), auto)
+
+
+def test_basis_represents_rigid_motion_exactly():
+    """v = u + w x g for any translation u and rotation w is V = [u, w_z, w_y, w_x]."""
+    torch.manual_seed(2)
+    u, w = torch.randn(3, dtype=torch.float64), torch.randn(3, dtype=torch.float64)
+    g = torch.randn(50, 3, dtype=torch.float64)
+    components = torch.cat([u, w[[2, 1, 0]]]).expand(50, 6)
+    torch.testing.assert_close(velocity(components, g), u + torch.linalg.cross(w.expand(50, 3), g))
+    assert basis(g).shape == (50, 6, 3)
+
+
+def test_network_shapes_static_slot_and_gradients():
+    field = VelocityField()
+    g0 = torch.rand(32, 3)
+    V = field(g0, 0.25)
+    assert V.shape == (32, 6)
+    assert torch.allclose(field.weights(0.25)[-1], torch.zeros(6))  # the static slot
+    codes = field.codes(g0)
+    assert torch.allclose(codes.sum(-1), torch.ones(32)) and (codes >= 0).all()
+    V.square().sum().backward()
+    assert all(p.grad is not None for p in field.parameters())
+
+
+def _rigid_rotation(omega_z: float, center: torch.Tensor):
+    """A constant rotation about the vertical axis through ``center``: v = w x (g - c)."""
+    w = torch.tensor([0.0, 0.0, omega_z], dtype=torch.float64)
+    u = -torch.linalg.cross(w, center)  # so that v = u + w x g = w x (g - c)
+    components = torch.cat([u, w[[2, 1, 0]]])[None]
+    return lambda t, n=1: components.expand(n, 6)
+
+
+def test_integrating_a_rigid_rotation_matches_the_closed_form_to_second_order():
+    omega, center = 1.3, torch.tensor([0.2, -0.1, 0.0], dtype=torch.float64)
+    torch.manual_seed(3)
+    g0 = torch.randn(20, 3, dtype=torch.float64) * 0.3
+    q0 = torch.nn.functional.normalize(torch.randn(20, 4, dtype=torch.float64), dim=-1)
+    field = _rigid_rotation(omega, center)
+    comps = lambda t: field(t, 20)  # noqa: E731
+    a = omega * 1.0
+    Rz = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=torch.float64)
+    g_true = (g0 - center) @ Rz.T + center
+    q_rot = torch.tensor([math.cos(a / 2), 0, 0, math.sin(a / 2)], dtype=torch.float64).expand(20, 4)
+    R_true = quat_to_rotmat(quat_multiply(q_rot, q0))
+    errors = []
+    for steps in (10, 20, 40):
+        g, q = integrate(comps, g0, q0, 0.0, 1.0, steps)
+        errors.append(float((g - g_true).norm(dim=-1).max()))
+        torch.testing.assert_close(quat_to_rotmat(q), R_true, atol=1e-10, rtol=0)  # exact for constant w
+    orders = [math.log2(errors[i] / errors[i + 1]) for i in range(2)]
+    assert all(1.8 < p < 2.3 for p in orders), (errors, orders)
+    assert errors[-1] < 1e-3
