@@ -36,9 +36,14 @@ def _reference(means, quats, scales, opacities, colors, viewmats, Ks, eps2d=0.3)
         rot = quat_to_rotmat(quats)
         gauss = []
         for i in order.tolist():
-            Jfun = lambda x: (K[:2, :2] @ (x[:2] / x[2]) + K[:2, 2])  # noqa: E731
-            mu2 = Jfun(cam[i])
-            J = torch.autograd.functional.jacobian(Jfun, cam[i], create_graph=True)
+            pinhole = lambda x: (K[:2, :2] @ (x[:2] / x[2]) + K[:2, 2])  # noqa: E731
+            mu2 = pinhole(cam[i])
+            # The Jacobian is taken at the point pulled back to 1.3x the field of view (gsplat).
+            x, y, z = cam[i]
+            lim = [(W - K[0, 2]) / K[0, 0] + 0.15 * W / K[0, 0], K[0, 2] / K[0, 0] + 0.15 * W / K[0, 0],
+                   (H - K[1, 2]) / K[1, 1] + 0.15 * H / K[1, 1], K[1, 2] / K[1, 1] + 0.15 * H / K[1, 1]]
+            pulled = torch.stack([z * torch.clamp(x / z, -lim[1], lim[0]), z * torch.clamp(y / z, -lim[3], lim[2]), z])
+            J = torch.autograd.functional.jacobian(pinhole, pulled, create_graph=True)
             Rc = view[:3, :3] @ rot[i]
             cov = J @ Rc @ torch.diag(scales[i] ** 2) @ Rc.T @ J.T + eps2d * torch.eye(2)
             with torch.no_grad():

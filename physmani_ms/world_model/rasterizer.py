@@ -14,7 +14,8 @@ One functional entry point, :func:`rasterize`, in the style of ``gsplat.rasteriz
 
 The device decides the implementation, up front and never by catching a failure: CUDA tensors go
 to ``gsplat.rasterization`` (imported only then); CPU tensors to :func:`rasterize_torch`, which
-follows gsplat's rules (EWA projection with a 0.3 px low-pass, 3-sigma radii, alpha clamped to
+follows gsplat's rules (EWA projection with a 0.3 px low-pass and gsplat's 1.3x-frustum clamp of
+the Jacobian, 3-sigma radii, alpha clamped to
 0.99 and dropped below 1/255, front-to-back compositing stopping before transmittance falls to
 1e-4). One difference remains: gsplat evaluates every pixel of the 16x16 tiles a Gaussian's
 3-sigma box touches, this path only the pixels inside the box, so gsplat may add contributions
@@ -59,8 +60,21 @@ def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
     ], dim=-1).reshape(*quats.shape[:-1], 3, 3)
 
 
-def project(means, quats, scales, viewmats, Ks, eps2d: float = 0.3):
-    """EWA projection of N Gaussians into C cameras.
+def clamp_to_frustum(x, y, z, Ks, width: int, height: int):
+    """gsplat's guard for the EWA Jacobian: camera-space x, y [C, N] clamped to 1.3x the field
+    of view at depth z, so Gaussians far outside the image do not blow up to cover it."""
+    fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]
+    cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    lim_x_pos, lim_x_neg = (width - cx) / fx + 0.3 * tan_x, cx / fx + 0.3 * tan_x
+    lim_y_pos, lim_y_neg = (height - cy) / fy + 0.3 * tan_y, cy / fy + 0.3 * tan_y
+    tx = z * torch.minimum(torch.maximum(x / z, -lim_x_neg), lim_x_pos)
+    ty = z * torch.minimum(torch.maximum(y / z, -lim_y_neg), lim_y_pos)
+    return tx, ty
+
+
+def project(means, quats, scales, viewmats, Ks, width: int, height: int, eps2d: float = 0.3):
+    """EWA projection of N Gaussians into C cameras of ``width`` x ``height`` pixels.
 
     Returns camera-space depths [C, N], 2D means [C, N, 2] (px), 2D covariances [C, N, 2, 2]
     (px^2, with the ``eps2d`` low-pass added).
@@ -74,8 +88,9 @@ def project(means, quats, scales, viewmats, Ks, eps2d: float = 0.3):
     cx, cy = Ks[:, 0, 2, None], Ks[:, 1, 2, None]
     zs = z.clamp_min(1e-6)
     mean2d = torch.stack([fx * x / zs + cx, fy * y / zs + cy], dim=-1)
+    tx, ty = clamp_to_frustum(x, y, zs, Ks, width, height)
     zero = torch.zeros_like(zs)
-    J = torch.stack([fx / zs, zero, -fx * x / zs**2, zero, fy / zs, -fy * y / zs**2], dim=-1).reshape(*zs.shape, 2, 3)
+    J = torch.stack([fx / zs, zero, -fx * tx / zs**2, zero, fy / zs, -fy * ty / zs**2], dim=-1).reshape(*zs.shape, 2, 3)
     cov_cam = R[:, None] @ cov3d[None] @ R[:, None].transpose(-1, -2)  # [C, N, 3, 3]
     cov2d = J @ cov_cam @ J.transpose(-1, -2) + eps2d * torch.eye(2, dtype=means.dtype)
     return z, mean2d, cov2d
@@ -91,7 +106,7 @@ def rasterize_torch(means, quats, scales, opacities, colors, viewmats, Ks, width
     transmittance computed as exp(segmented cumsum(log1p(-alpha))) in float64.
     """
     C, N = viewmats.shape[0], means.shape[0]
-    depth, mean2d, cov2d = project(means, quats, scales, viewmats, Ks, eps2d)
+    depth, mean2d, cov2d = project(means, quats, scales, viewmats, Ks, width, height, eps2d)
     a, b, c = cov2d[..., 0, 0], cov2d[..., 0, 1], cov2d[..., 1, 1]
     det = a * c - b * b
     conic = torch.stack([c / det, -b / det, a / det], dim=-1)  # inverse covariance (A, B, C)
