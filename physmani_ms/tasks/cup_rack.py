@@ -28,6 +28,7 @@ CUP_WALL = 0.004
 CUP_HEIGHT = 0.08
 HANDLE_RING_RADIUS = 0.0135  # centre line
 HANDLE_TUBE = 0.003
+HANDLE_SEGMENTS = 12
 HANDLE_CENTER = np.array([CUP_INNER_RADIUS + CUP_WALL + HANDLE_RING_RADIUS - 0.002, 0.0, 0.062])
 BRANCH_RADIUS = 0.004
 BRANCH_LENGTH = 0.1
@@ -37,15 +38,15 @@ TARGET_RED = [0.85, 0.1, 0.1, 1.0]
 
 
 def handle_clear_radius() -> float:
-    segments = 12
-    return HANDLE_RING_RADIUS * np.cos(np.pi / segments) - HANDLE_TUBE
+    """Radius of the largest circle through the handle's hole (the capsule chords sag inward)."""
+    return HANDLE_RING_RADIUS * np.cos(np.pi / HANDLE_SEGMENTS) - HANDLE_TUBE
 
 
 def build_cup(scene, name: str, color, initial_pose: sapien.Pose):
     builder = scene.create_actor_builder()
     add_z_cylinder(builder, CUP_INNER_RADIUS + CUP_WALL, CUP_WALL / 2, [0, 0, CUP_WALL / 2], color)
     add_tube_wall(builder, [0, 0, CUP_WALL], CUP_INNER_RADIUS, CUP_HEIGHT - CUP_WALL, CUP_WALL, color)
-    add_ring(builder, HANDLE_CENTER, HANDLE_RING_RADIUS, HANDLE_TUBE, color, segments=12, normal="y")
+    add_ring(builder, HANDLE_CENTER, HANDLE_RING_RADIUS, HANDLE_TUBE, color, segments=HANDLE_SEGMENTS, normal="y")
     builder.initial_pose = initial_pose
     return builder.build(name=name)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import sapien
+import torch
 
 # wxyz quaternion turning the local x axis onto +z (rotation of -90 deg about y).
 Q_X_TO_Z = [np.cos(-np.pi / 4), 0.0, np.sin(-np.pi / 4), 0.0]
@@ -124,8 +125,6 @@ def segment_distance(p0, p1, q0, q1, eps: float = 1e-9):
     Two capsules touch iff this distance between their centre lines is at most the sum of their
     radii, so it is an exact contact test for the capsule-built shapes here.
     """
-    import torch
-
     d1, d2, r = p1 - p0, q1 - q0, p0 - q0
     a, e = (d1 * d1).sum(-1), (d2 * d2).sum(-1)
     b, c, f = (d1 * d2).sum(-1), (d1 * r).sum(-1), (d2 * r).sum(-1)
