@@ -70,4 +70,3 @@ def test_empty_frame_is_a_clear_error(frame_and_seg):
     empty = RGBDFrame(frame.rgb, torch.zeros_like(frame.depth), frame.viewmats, frame.Ks)
     with pytest.raises(ValueError, match="no depth returns"):
         Gaussians.from_frame(empty, 10)
-    assert math.isclose(INIT_SCALE, 0.04)

@@ -176,9 +176,8 @@ class PhysManiEnv(BaseEnv):
             actor.set_collision_group_bit(group=2, bit_idx=NO_TABLE_CONTACT_BIT, bit=1)
         self._motion_params = torch.zeros((self.num_envs, self.motion_law.num_fields()), device=self.device)
         self._time_offset = torch.zeros(self.num_envs, device=self.device)  # set by set_state_dict
-        # World positions of the fixture's base and of the carrier at the episode's start, [B, 3].
+        # World position of the fixture's base, [B, 3] (its root pose, cached for initialisation).
         self.fixture_center = torch.zeros((self.num_envs, 3), device=self.device)
-        self.carrier_start = torch.zeros((self.num_envs, 3), device=self.device)
 
     def _build_fixture_carrier(self, builder, carrier) -> None:
         """Add the carrier's collision and visual shapes (frame: carrier, z up from its bottom)."""
@@ -219,7 +218,6 @@ class PhysManiEnv(BaseEnv):
             self._time_offset[env_idx] = 0.0
             pos, vel = motion.state(torch.zeros(b))
             self.fixture_drive.set_state(env_idx, pos, vel)
-            self.carrier_start[env_idx] = center + self._carrier_offset(pos, vel)[0]
 
     def _sample_motion(self, b: int) -> PlanarMotion:
         """Draw ``b`` planar laws from the class's ranges and this env's ``speed_scale``."""

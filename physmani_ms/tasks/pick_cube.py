@@ -73,7 +73,8 @@ class PickCubeEnv(PhysManiEnv):
         with torch.device(self.device):
             b = len(env_idx)
             h = self.cube_half_size
-            xyz = self.carrier_start[env_idx].clone()
+            start, _ = self._carrier_offset(*self.motion.state(torch.zeros(self.num_envs)))
+            xyz = self.fixture_center[env_idx] + start[env_idx]  # the sled's centre at t = 0
             xyz[:, :2] += torch.empty((b, 2)).uniform_(-0.02, 0.02)
             xyz[:, 2] = self.fixture_base_z + 2 * self.sled_half_size[2] + h
             self.cube.set_pose(Pose.create_from_pq(xyz, random_quaternions(b, lock_x=True, lock_y=True)))
