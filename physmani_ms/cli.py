@@ -28,6 +28,28 @@ class Demo:
     """Side in pixels of each rendered frame."""
 
 
+@dataclass
+class WmEval:
+    """Stream episodes of a task through the world model and the baselines; forecast 1..horizon
+    steps ahead at every frame; write JSON, a Markdown table and PNG figures."""
+
+    env_id: str = "PhysManiPickCube-v1"
+    episodes: int = 3
+    """Episodes, with seeds seed, seed+1, ..."""
+    seed: int = 0
+    horizon: int = 10
+    """Forecast steps (50 ms each)."""
+    preset: str = "small"
+    """World-model preset: small (CPU-sized default) or paper."""
+    frames: int = 24
+    """Frames streamed per episode."""
+    methods: tuple[str, ...] = ("ours", "static", "const_vel", "freegave_online")
+    compile: bool = False
+    """torch.compile the fixed-shape part of each iteration (CUDA graphs on CUDA)."""
+    json: Path = Path("outputs/wm_eval/wm_eval.json")
+    """Output JSON; the .md table, figures and per-episode results go beside it."""
+
+
 def _tasks(_: Tasks) -> None:
     from physmani_ms.tasks import ALL_ENV_IDS
     from mani_skill.utils.registration import REGISTERED_ENVS
@@ -48,7 +70,18 @@ def _demo(args: Demo) -> None:
     print(f"videos:        {args.out / 'videos'} ({len(result.videos)} files)")
 
 
-COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo)}
+def _wm_eval(args: WmEval) -> None:
+    from physmani_ms.world_model.evaluation import EvalSettings, run_wm_eval
+    from physmani_ms.world_model.report import markdown_table
+
+    settings = EvalSettings(args.env_id, args.episodes, args.seed, args.horizon, args.preset, args.frames,
+                            tuple(args.methods), args.compile)
+    summary = run_wm_eval(settings, args.json)
+    print(markdown_table(summary))
+    print(f"results: {args.json} (+ .md, psnr_over_time.png, future_frames.png, velocity.png)")
+
+
+COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,7 +26,7 @@ def test_backprojected_table_pixels_lie_on_the_table_top(frame_and_seg):
     """The table's top is the plane z = 0 in ManiSkill's table scene."""
     frame, table = frame_and_seg
     frame_table = RGBDFrame(frame.rgb, frame.depth * table, frame.viewmats, frame.Ks)
-    points, _ = frame_table.backproject()
+    points, _, _ = frame_table.backproject()
     assert len(points) > 500
     assert points[:, 2].abs().median() < 0.005
 
@@ -38,7 +38,7 @@ def test_initialisation_follows_the_paper(frame_and_seg):
     torch.testing.assert_close(g.scales, torch.full((800, 3), INIT_SCALE))
     torch.testing.assert_close(g.quats.detach(), torch.tensor([[1.0, 0, 0, 0]]).expand(800, 4))
     assert torch.allclose(g.opacities, torch.full((800,), 0.99))
-    points, colors = frame.backproject()
+    points, colors, _ = frame.backproject()
     # Every mean is one of the back-projected points, with that pixel's colour.
     d = torch.cdist(g.means.detach(), points, compute_mode="donot_use_mm_for_euclid_dist")
     nearest = d.argmin(1)
@@ -52,7 +52,7 @@ def test_gaussians_at_every_depth_point_render_the_simulators_depth(frame_and_se
     4 cm initial scale, splats of nearer surface points cover farther pixels on oblique views,
     which the canonical optimisation then removes.)"""
     frame, _ = frame_and_seg
-    points, _ = frame.backproject()
+    points, _, _ = frame.backproject()
     g = Gaussians.from_frame(frame, len(points))
     with torch.no_grad():
         g.log_scales.fill_(math.log(0.004))

@@ -8,13 +8,15 @@ Parameters (``nn.Parameter``, N Gaussians, world frame, metres):
 - ``colors`` [N, 3] RGB in [0, 1] (degree-0 colour).
 
 Initialisation follows the paper's Appendix A.1: N points sampled from the union of the C
-cameras' back-projected depth, scale 0.04 m, identity rotation, opacity 1 (stored as 0.99, the
+cameras' back-projected depth, scale 0.04 m (``init_scale``), identity rotation, opacity 1 (stored as 0.99, the
 rasteriser's alpha cap), colour of the pixel each point came from.
 
 :class:`RGBDFrame` holds one time step of C posed cameras: ``rgb`` [C, H, W, 3] float in [0, 1],
 ``depth`` [C, H, W] metres (0 = no return), ``viewmats`` [C, 4, 4] world-to-camera OpenCV, ``Ks``
-[C, 3, 3]. :meth:`RGBDFrame.from_maniskill_obs` reads ManiSkill's rgbd observation, whose depth
-is int16 millimetres.
+[C, 3, 3], and optionally ``segmentation`` [C, H, W] (int, ManiSkill per-scene ids).
+:meth:`RGBDFrame.from_maniskill_obs` reads ManiSkill's rgbd observation, whose depth is int16
+millimetres. A Gaussians set made from a segmented frame keeps, in the buffer ``labels`` [N], the
+segmentation id of the pixel each Gaussian came from (-1 where unknown).
 """
 
 from __future__ import annotations
@@ -35,6 +37,16 @@ class RGBDFrame:
     depth: torch.Tensor
     viewmats: torch.Tensor
     Ks: torch.Tensor
+    segmentation: torch.Tensor | None = None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return self.rgb.shape[2], self.rgb.shape[1]
+
+    def to(self, device) -> "RGBDFrame":
+        seg = None if self.segmentation is None else self.segmentation.to(device)
+        return RGBDFrame(self.rgb.to(device), self.depth.to(device), self.viewmats.to(device), self.Ks.to(device), seg)
 
     @classmethod
     def from_maniskill_obs(cls, obs: dict, env_index: int = 0, cameras: tuple[str, ...] | None = None) -> "RGBDFrame":
@@ -46,35 +58,62 @@ class RGBDFrame:
         bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
         viewmats = torch.stack([torch.cat([params[c]["extrinsic_cv"][env_index].float(), bottom]) for c in cameras])
         Ks = torch.stack([params[c]["intrinsic_cv"][env_index].float() for c in cameras])
-        return cls(rgb.cpu(), depth.cpu(), viewmats.cpu(), Ks.cpu())
+        seg = None
+        if "segmentation" in data[cameras[0]]:
+            seg = torch.stack([data[c]["segmentation"][env_index, ..., 0] for c in cameras]).long().cpu()
+        return cls(rgb.cpu(), depth.cpu(), viewmats.cpu(), Ks.cpu(), seg)
 
-    def backproject(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """World points [M, 3] and their colours [M, 3] of every pixel with a depth return
+    def downsample(self, factor: int) -> "RGBDFrame":
+        """The frame at 1/``factor`` resolution: RGB averaged over each block, depth averaged
+        over the block's pixels with a return, segmentation taken at the block's top-left
+        pixel; intrinsics scaled so that pixel centres stay at integer + 0.5."""
+        if factor == 1:
+            return self
+        C, H, W = self.depth.shape
+        if H % factor or W % factor:
+            raise ValueError(f"downsample factor {factor} does not divide the frame size {W}x{H}")
+        pool = torch.nn.functional.avg_pool2d
+        rgb = pool(self.rgb.permute(0, 3, 1, 2), factor).permute(0, 2, 3, 1)
+        valid = pool((self.depth > 0).float()[:, None], factor)[:, 0]
+        depth = pool(self.depth[:, None], factor)[:, 0] / valid.clamp_min(1e-6)
+        Ks = self.Ks.clone()
+        Ks[:, :2] /= factor
+        seg = None if self.segmentation is None else self.segmentation[:, ::factor, ::factor].contiguous()
+        return RGBDFrame(rgb, depth, self.viewmats, Ks, seg)
+
+    def backproject(self, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """World points [M, 3], their colours [M, 3] and segmentation ids [M] (-1 without
+        segmentation) of every pixel with a depth return, within ``mask`` [C, H, W] if given
         (pixel centres at integer + 0.5)."""
         C, H, W = self.depth.shape
         v, u = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
-        pts, cols = [], []
+        pts, cols, labels = [], [], []
         for c in range(C):
             valid = self.depth[c] > 0
+            if mask is not None:
+                valid &= mask[c]
             z = self.depth[c][valid]
             K = self.Ks[c]
             cam = torch.stack([(u[valid] - K[0, 2]) * z / K[0, 0], (v[valid] - K[1, 2]) * z / K[1, 1], z], -1)
             R, t = self.viewmats[c, :3, :3], self.viewmats[c, :3, 3]
             pts.append((cam - t) @ R)  # R^T (x_cam - t)
             cols.append(self.rgb[c][valid])
-        return torch.cat(pts), torch.cat(cols)
+            labels.append(self.segmentation[c][valid] if self.segmentation is not None
+                          else torch.full((len(z),), -1, dtype=torch.long))
+        return torch.cat(pts), torch.cat(cols), torch.cat(labels)
 
 
 class Gaussians(nn.Module):
     """A fixed-size set of 3D Gaussians (see the module docstring for conventions)."""
 
-    def __init__(self, means, log_scales, quats, opacity_logits, colors):
+    def __init__(self, means, log_scales, quats, opacity_logits, colors, labels=None):
         super().__init__()
         self.means = nn.Parameter(means)
         self.log_scales = nn.Parameter(log_scales)
         self.quats = nn.Parameter(quats)
         self.opacity_logits = nn.Parameter(opacity_logits)
         self.colors = nn.Parameter(colors)
+        self.register_buffer("labels", torch.full((len(means),), -1, dtype=torch.long) if labels is None else labels)
 
     def __len__(self) -> int:
         return self.means.shape[0]
@@ -88,23 +127,38 @@ class Gaussians(nn.Module):
         return torch.sigmoid(self.opacity_logits)
 
     @classmethod
-    def from_frame(cls, frame: RGBDFrame, num: int, generator: torch.Generator | None = None) -> "Gaussians":
+    def from_frame(cls, frame: RGBDFrame, num: int, generator: torch.Generator | None = None,
+                   init_scale: float = INIT_SCALE, min_per_label: int = 0) -> "Gaussians":
         """``num`` Gaussians sampled (without replacement where possible) from the frame's
-        back-projected depth points."""
-        points, colors = frame.backproject()
+        back-projected depth points. With ``min_per_label`` > 0 and a segmented frame, every
+        segmentation id first gets up to that many of its own points (so that a small moving
+        target is not left with a handful of Gaussians); the rest are sampled uniformly."""
+        points, colors, labels = frame.backproject()
         if len(points) == 0:
             raise ValueError("the frame has no depth returns to initialise Gaussians from (all depths are 0)")
+        order = torch.randperm(len(points), generator=generator)
+        if min_per_label > 0 and frame.segmentation is not None:
+            # Rank of each point within its label, in the random order; the first
+            # min_per_label of every label go to the front.
+            shuffled = labels[order]
+            by_label = torch.argsort(shuffled, stable=True)
+            counts = torch.bincount(shuffled - shuffled.min())
+            starts = torch.cumsum(counts, 0) - counts
+            rank = torch.empty_like(by_label)
+            rank[by_label] = torch.arange(len(by_label)) - starts[shuffled[by_label] - shuffled.min()]
+            order = order[torch.argsort((rank >= min_per_label).long(), stable=True)]
         if num <= len(points):
-            idx = torch.randperm(len(points), generator=generator)[:num]
+            idx = order[:num]
         else:
-            idx = torch.randint(len(points), (num,), generator=generator)
+            idx = torch.cat([order, torch.randint(len(points), (num - len(points),), generator=generator)])
         n = len(idx)
         quats = torch.zeros((n, 4))
         quats[:, 0] = 1.0
         return cls(
             means=points[idx].clone(),
-            log_scales=torch.full((n, 3), math.log(INIT_SCALE)),
+            log_scales=torch.full((n, 3), math.log(init_scale)),
             quats=quats,
             opacity_logits=torch.full((n,), math.log(INIT_OPACITY / (1 - INIT_OPACITY))),
             colors=colors[idx].clone(),
+            labels=labels[idx].clone(),
         )

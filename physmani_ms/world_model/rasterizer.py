@@ -1,6 +1,7 @@
 """Differentiable 3D Gaussian rasterisation: gsplat on CUDA tensors, pure torch on CPU tensors.
 
-One functional entry point, :func:`rasterize`, in the style of ``gsplat.rasterization``:
+One functional entry point, :func:`rasterize`, in the style of ``gsplat.rasterization``, and
+:func:`render`, the same for a :class:`~physmani_ms.world_model.gaussians.Gaussians` set:
 
 - ``means`` [N, 3] world positions (m); ``quats`` [N, 4] rotations, **wxyz**, need not be
   normalised; ``scales`` [N, 3] linear standard deviations (m); ``opacities`` [N] in (0, 1);
@@ -23,6 +24,8 @@ beyond 3 sigma (alpha < 0.011 * opacity each).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 
@@ -48,6 +51,32 @@ def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width: int,
         return render_colors, render_alphas
     return rasterize_torch(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
                            render_mode=render_mode, near_plane=near_plane, far_plane=far_plane, eps2d=eps2d)
+
+
+class Render(NamedTuple):
+    """C rendered views: ``rgb`` [C, H, W, 3], ``depth`` [C, H, W] expected camera z in metres
+    (0 where nothing was hit; only with mode "RGB+ED"), ``alpha`` [C, H, W] accumulated opacity."""
+
+    rgb: torch.Tensor
+    depth: torch.Tensor | None
+    alpha: torch.Tensor
+
+
+def render(gaussians, viewmats, Ks, width: int, height: int, mode: str = "RGB+ED",
+           means: torch.Tensor | None = None, quats: torch.Tensor | None = None,
+           colors: torch.Tensor | None = None) -> Render:
+    """Render a ``Gaussians`` set into C cameras, differentiable in every parameter. ``means``
+    [N, 3], ``quats`` [N, 4] (wxyz) and ``colors`` [N, 3] replace the set's own where given,
+    e.g. to render a forecast state or to paint a per-Gaussian quantity."""
+    colors, alphas = rasterize(
+        gaussians.means if means is None else means, gaussians.quats if quats is None else quats,
+        gaussians.scales, gaussians.opacities, (gaussians.colors if colors is None else colors).clamp(0, 1),
+        viewmats, Ks, width, height,
+        render_mode=mode,
+    )
+    alpha = alphas[..., 0]
+    depth = colors[..., 3] * (alpha > ALPHA_MIN) if mode == "RGB+ED" else None
+    return Render(colors[..., :3], depth, alpha)
 
 
 def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:

@@ -73,6 +73,7 @@ class VelocityFieldConfig:
     weight_layers: int = 5
     num_codes: int = 16  # K dynamic slots (plus one static slot)
     head_width: int = 64
+    static_slot: bool = True  # PhysMani's zero-velocity slot; FreeGave has none
 
 
 class VelocityField(nn.Module):
@@ -92,7 +93,7 @@ class VelocityField(nn.Module):
         self.code_head = nn.Sequential(
             nn.Linear(cfg.num_codes, cfg.head_width), nn.ReLU(),
             nn.Linear(cfg.head_width, cfg.head_width), nn.ReLU(),
-            nn.Linear(cfg.head_width, cfg.num_codes + 1),
+            nn.Linear(cfg.head_width, cfg.num_codes + int(cfg.static_slot)),
         )
         d_time = 1 + 2 * cfg.time_freqs
         layers, d = [], d_time
@@ -103,7 +104,7 @@ class VelocityField(nn.Module):
         self.weight_mlp = nn.Sequential(*layers)
 
     def codes(self, g0: torch.Tensor) -> torch.Tensor:
-        """[N, 3] canonical positions -> [N, K + 1] slot weights (softmax; last slot static)."""
+        """[N, 3] canonical positions -> [N, K (+ 1)] slot weights (softmax; last slot static)."""
         enc = positional_encoding(g0, self.config.position_freqs)
         h = torch.relu(self.code_in(enc))
         for i, layer in enumerate(self.code_hidden, start=1):
@@ -111,10 +112,10 @@ class VelocityField(nn.Module):
         return torch.softmax(self.code_head(self.code_out(h)), dim=-1)
 
     def weights(self, t: float | torch.Tensor) -> torch.Tensor:
-        """Time -> [K + 1, 6] per-slot velocity components; the static slot's row is zero."""
+        """Time -> [K (+ 1), 6] per-slot velocity components; the static slot's row is zero."""
         t = torch.as_tensor(t, dtype=self.code_in.weight.dtype, device=self.code_in.weight.device).reshape(1, 1)
         w = self.weight_mlp(positional_encoding(t, self.config.time_freqs)).reshape(self.config.num_codes, 6)
-        return torch.cat([w, torch.zeros_like(w[:1])], dim=0)
+        return torch.cat([w, torch.zeros_like(w[:1])], dim=0) if self.config.static_slot else w
 
     def forward(self, g0: torch.Tensor, t: float | torch.Tensor) -> torch.Tensor:
         """Basic velocity components V_t [N, 6] of Gaussians with canonical positions ``g0``."""

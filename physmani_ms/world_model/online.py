@@ -1,0 +1,334 @@
+"""PhysMani's online world model (paper Sec. 3.2, Algorithm 1, Appendix A.1 and A.3).
+
+A streaming API over posed multi-camera RGB-D frames (:class:`RGBDFrame`):
+
+    model = WorldModel(PRESETS["small"])
+    model.fit_canonical(frame0)            # t = 0: canonical Gaussians, count fixed afterwards
+    report = model.update(frame, t)        # advance t' -> t with f_vel, T + T' iterations
+    g, V = model.velocity_components()     # positions [N, 3] (m), V_t [N, 6] (m/s, rad/s)
+    future = model.predict(10)             # 10 Forecasts, one per frame interval ahead
+    view = model.render(future[-1])        # Render of a forecast (or of the current state)
+
+Times are seconds of sim time since the canonical frame. Frames are resampled to the preset's
+``image_size`` (side, px) before fitting, so that the model's cameras are the frame's cameras
+at that resolution (:meth:`WorldModel.prepare`).
+
+Canonical stage: N Gaussians from the frame's depth (Appendix A.1), ``canonical_iters``
+iterations of Eq. 4 on ``canonical_views`` random views each, and at ``densify_at`` one split
+of the Gaussians with the largest accumulated position gradients, so that exactly
+``densify_to`` remain. The count never changes after that, so every update has static shapes.
+
+Update (Algorithm 1): the Gaussians at t' are carried to t by RK2 through ``f_vel``; then
+``velocity_iters`` (T) iterations optimise ``f_vel`` and the positions and rotations at t'
+through that integration, and ``refine_iters`` (T') iterations refine every Gaussian property at
+t with ``f_vel`` frozen. A non-finite loss or parameter, or a loss over ``divergence_factor``
+times the update's first loss, rolls the whole model back to its state before the update; the
+returned :class:`UpdateReport` says so and ``model.rollbacks`` counts it.
+
+``compile=True`` wraps the fixed-shape part of an iteration (``f_vel`` and the integration) in
+``torch.compile``; on CUDA with ``mode="reduce-overhead"``, i.e. CUDA graphs.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import NamedTuple
+
+import torch
+
+from physmani_ms.world_model.gaussians import Gaussians, RGBDFrame
+from physmani_ms.world_model.integrator import integrate
+from physmani_ms.world_model.losses import render_loss
+from physmani_ms.world_model.rasterizer import Render, render
+from physmani_ms.world_model.velocity_field import VelocityField, VelocityFieldConfig
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class WorldModelConfig:
+    num_gaussians: int = 1500
+    init_scale: float = 0.015  # m; the paper's 0.04 covers 2x more pixels per splat at 64 px
+    min_per_label: int = 64  # Gaussians reserved for each segmentation id (0: uniform as the paper)
+    densify_to: int = 1800
+    canonical_iters: int = 200
+    densify_at: int = 150
+    canonical_views: int = 2
+    velocity_iters: int = 8  # T
+    refine_iters: int = 2  # T'
+    update_views: int = 4
+    image_size: int | None = 64  # side in px; None keeps the frames' own resolution
+    frame_dt: float = 0.05  # s between frames (ManiSkill's 20 Hz control)
+    integration_steps: int = 1  # RK2 steps per frame interval
+    lambda_ssim: float = 0.2
+    depth_scale: float = 2.0  # m; depth / depth_scale enters the loss
+    lr_means: float = 1e-3
+    lr_log_scales: float = 1e-2
+    lr_quats: float = 2e-3
+    lr_opacity: float = 5e-2
+    lr_colors: float = 1e-2
+    lr_velocity: float = 5e-3
+    static_slot_bias: float = 2.0  # initial logit of f_vel's static slot over the K dynamic ones
+    velocity_init_gain: float = 0.1  # scale of f_weight's initial output layer
+    lr_pose_in_velocity_stage: float = 1e-4  # positions / rotations at t' while f_vel is fitted
+    divergence_factor: float = 20.0
+    compile: bool = False
+    seed: int = 0
+    velocity: VelocityFieldConfig = field(default_factory=VelocityFieldConfig)
+
+
+PRESETS: dict[str, WorldModelConfig] = {
+    # 2 CPU cores: ~1-3 s per update at 64x64 (see README, benchmarks/world_model.py).
+    "small": WorldModelConfig(),
+    # The paper's Appendix A.1: 25k -> 30k Gaussians, 3500 canonical iterations (densified at
+    # 3000) on one view each, T = 50, T' = 7, full resolution.
+    "paper": WorldModelConfig(num_gaussians=25_000, densify_to=30_000, canonical_iters=3500, densify_at=3000,
+                              init_scale=0.04, min_per_label=0, canonical_views=1, velocity_iters=50, refine_iters=7, image_size=None),
+}
+
+
+def preset(name: str, **overrides) -> WorldModelConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown world-model preset {name!r}; allowed: {', '.join(PRESETS)}")
+    return replace(PRESETS[name], **overrides)
+
+
+class Forecast(NamedTuple):
+    """The Gaussians' pose at ``time`` (s): ``means`` [N, 3] (m) and ``quats`` [N, 4] wxyz."""
+
+    time: float
+    means: torch.Tensor
+    quats: torch.Tensor
+
+
+@dataclass
+class UpdateReport:
+    time: float
+    first_loss: float
+    last_loss: float
+    ms: float
+    rolled_back: bool = False
+    reason: str | None = None
+
+
+class WorldModel:
+    """The online world model; see the module docstring for the API and the algorithm."""
+
+    def __init__(self, config: WorldModelConfig | None = None, device: str | torch.device | None = None):
+        self.config = cfg = config or WorldModelConfig()
+        self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        if cfg.densify_to < cfg.num_gaussians:
+            raise ValueError(f"densify_to={cfg.densify_to} is below num_gaussians={cfg.num_gaussians}")
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        torch.manual_seed(cfg.seed)
+        self.field = VelocityField(cfg.velocity).to(self.device)
+        # f_vel starts near rest: the static slot holds most of every code, the dynamic slots'
+        # velocities are small, but neither is zero, so both get gradients from the start.
+        with torch.no_grad():
+            if cfg.velocity.static_slot:
+                self.field.code_head[-1].bias[-1] += cfg.static_slot_bias
+            self.field.weight_mlp[-1].weight.mul_(cfg.velocity_init_gain)
+            self.field.weight_mlp[-1].bias.mul_(cfg.velocity_init_gain)
+        self.gaussians: Gaussians | None = None
+        self.canonical_means: torch.Tensor | None = None  # g_0 [N, 3], the input of f_vel
+        self.time = 0.0
+        self.rollbacks = 0
+        self._integrate = self._integrate_eager
+        if cfg.compile:
+            mode = "reduce-overhead" if torch.cuda.is_available() else "default"
+            self._integrate = torch.compile(self._integrate_eager, mode=mode, dynamic=False)
+
+    # ---- frames ---------------------------------------------------------------------------
+    def prepare(self, frame: RGBDFrame) -> RGBDFrame:
+        """The frame at the model's resolution (``image_size``), on the model's device."""
+        size = self.config.image_size
+        if size is not None:
+            width, height = frame.size
+            if width != height or width % size:
+                raise ValueError(f"image_size={size} must divide the square frame side; the frame is {width}x{height}")
+            frame = frame.downsample(width // size)
+        return frame.to(self.device)
+
+    # ---- canonical stage ------------------------------------------------------------------
+    def fit_canonical(self, frame: RGBDFrame) -> float:
+        """Fit the canonical Gaussians to the frame at t = 0; returns the final loss."""
+        cfg = self.config
+        frame = self.prepare(frame)
+        self.gaussians = Gaussians.from_frame(frame.to("cpu"), cfg.num_gaussians, generator=self.generator,
+                                              init_scale=cfg.init_scale, min_per_label=cfg.min_per_label).to(self.device)
+        self.viewmats, self.Ks = frame.viewmats, frame.Ks
+        self.width, self.height = frame.size
+        optimizer = self._property_optimizer()
+        grad_accum = torch.zeros(len(self.gaussians), device=self.device)
+        loss = torch.tensor(math.nan)
+        for it in range(cfg.canonical_iters):
+            views = torch.randperm(len(frame.viewmats), generator=self.generator)[:cfg.canonical_views]
+            loss = self._loss(frame, views)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            if it < cfg.densify_at:
+                grad_accum += self.gaussians.means.grad.norm(dim=-1)
+            if it + 1 == cfg.densify_at and cfg.densify_to > len(self.gaussians):
+                self._split(grad_accum, cfg.densify_to - len(self.gaussians))
+                optimizer = self._property_optimizer()
+        if cfg.densify_at >= cfg.canonical_iters and cfg.densify_to > len(self.gaussians):
+            self._split(grad_accum, cfg.densify_to - len(self.gaussians))
+        self.canonical_means = self.gaussians.means.detach().clone()
+        self.time = 0.0
+        self._pose_optimizer = torch.optim.Adam(
+            [self.gaussians.means, self.gaussians.quats], lr=cfg.lr_pose_in_velocity_stage)
+        self._velocity_optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr_velocity)
+        self._refine_optimizer = self._property_optimizer()
+        return float(loss.detach())
+
+    def _split(self, grad_accum: torch.Tensor, count: int) -> None:
+        """3DGS-style split of the ``count`` Gaussians with the largest accumulated position
+        gradient: each is replaced by two, sampled from it, with scales divided by 1.6."""
+        g = self.gaussians
+        idx = torch.topk(grad_accum, count).indices
+        with torch.no_grad():
+            offsets = torch.randn((2, count, 3), generator=self.generator).to(self.device) * g.scales[idx]
+            means = g.means.detach().clone()
+            means[idx] = g.means[idx] + offsets[0]
+            log_scales = g.log_scales.detach().clone()
+            log_scales[idx] -= math.log(1.6)
+            self.gaussians = Gaussians(
+                torch.cat([means, g.means[idx] + offsets[1]]),
+                torch.cat([log_scales, log_scales[idx]]),
+                torch.cat([g.quats.detach(), g.quats[idx].detach()]),
+                torch.cat([g.opacity_logits.detach(), g.opacity_logits[idx].detach()]),
+                torch.cat([g.colors.detach(), g.colors[idx].detach()]),
+                torch.cat([g.labels, g.labels[idx]]),
+            )
+
+    def _property_optimizer(self) -> torch.optim.Optimizer:
+        cfg, g = self.config, self.gaussians
+        return torch.optim.Adam([
+            {"params": [g.means], "lr": cfg.lr_means},
+            {"params": [g.log_scales], "lr": cfg.lr_log_scales},
+            {"params": [g.quats], "lr": cfg.lr_quats},
+            {"params": [g.opacity_logits], "lr": cfg.lr_opacity},
+            {"params": [g.colors], "lr": cfg.lr_colors},
+        ])
+
+    def _loss(self, frame: RGBDFrame, views: torch.Tensor, means=None, quats=None) -> torch.Tensor:
+        width, height = frame.size
+        out = render(self.gaussians, frame.viewmats[views], frame.Ks[views], width, height, means=means, quats=quats)
+        return render_loss(out.rgb, out.depth, frame.rgb[views], frame.depth[views],
+                           lambda_ssim=self.config.lambda_ssim, depth_scale=self.config.depth_scale)
+
+    # ---- online stage ---------------------------------------------------------------------
+    def _integrate_eager(self, means, quats, t0: float, t1: float):
+        steps = max(1, round(self.config.integration_steps * abs(t1 - t0) / self.config.frame_dt))
+        return integrate(lambda t: self.field(self.canonical_means, t), means, quats, t0, t1, steps)
+
+    def _stateful(self) -> list:
+        """Everything an update changes that has a ``state_dict``: restored on rollback."""
+        return [self.gaussians, self.field, self._pose_optimizer, self._velocity_optimizer, self._refine_optimizer]
+
+    def update(self, frame: RGBDFrame, t: float) -> UpdateReport:
+        """Algorithm 1 for the frame observed at time ``t`` (s, > the model's time)."""
+        if self.gaussians is None:
+            raise RuntimeError("fit_canonical(frame) must run before update()")
+        if not t > self.time:
+            raise ValueError(f"update time t={t} must be later than the model's time {self.time}")
+        frame = self.prepare(frame)
+        start = time.perf_counter()
+        snapshot = copy.deepcopy([obj.state_dict() for obj in self._stateful()]), self.time
+        losses: list[float] = []
+        reason = self._optimise(frame, t, losses)
+        params = [p for obj in self._stateful() if isinstance(obj, torch.nn.Module) for p in obj.parameters()]
+        if reason is None and not all(bool(torch.isfinite(p).all()) for p in params):
+            reason = "non-finite parameters after the update"
+        ms = 1000 * (time.perf_counter() - start)
+        first, last = (losses[0], losses[-1]) if losses else (math.nan, math.nan)
+        if reason is not None:
+            for obj, state in zip(self._stateful(), snapshot[0]):
+                obj.load_state_dict(state)
+            self.time = snapshot[1]
+            self.rollbacks += 1
+            log.warning("world model update at t=%.3f s rolled back: %s", t, reason)
+            return UpdateReport(t, first, last, ms, rolled_back=True, reason=reason)
+        self.time = t
+        return UpdateReport(t, first, last, ms)
+
+    def _step(self, loss: torch.Tensor, optimizers: list, losses: list[float]) -> str | None:
+        """One optimiser step on ``loss``, unless it diverged: then the reason, and no step."""
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            return f"non-finite loss {value}"
+        if losses and value > self.config.divergence_factor * losses[0]:
+            return f"loss {value:.4g} exceeds {self.config.divergence_factor:g}x the update's first loss {losses[0]:.4g}"
+        losses.append(value)
+        for opt in optimizers:
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        for opt in optimizers:
+            opt.step()
+        return None
+
+    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float]) -> str | None:
+        """T iterations on f_vel and the pose at t' through the integration t' -> t, the move
+        to t, then T' iterations on every Gaussian property with f_vel frozen."""
+        cfg, g = self.config, self.gaussians
+        views = torch.arange(len(frame.viewmats), device=self.device)
+        for it in range(cfg.velocity_iters):
+            means, quats = self._integrate(g.means, g.quats, self.time, t)
+            loss = self._loss(frame, self._views(views, it), means, quats)
+            if reason := self._step(loss, [self._velocity_optimizer, self._pose_optimizer], losses):
+                return reason
+        with torch.no_grad():
+            means, quats = self._integrate(g.means, g.quats, self.time, t)
+            g.means.copy_(means)
+            g.quats.copy_(quats)
+        for it in range(cfg.refine_iters):
+            loss = self._loss(frame, self._views(views, cfg.velocity_iters + it))
+            if reason := self._step(loss, [self._refine_optimizer], losses):
+                return reason
+        return None
+
+    def _views(self, views: torch.Tensor, it: int) -> torch.Tensor:
+        """The ``update_views`` cameras of iteration ``it``, cycling through all of them."""
+        n = self.config.update_views
+        return views[(torch.arange(n) + it * n) % len(views)].unique()
+
+    # ---- outputs --------------------------------------------------------------------------
+    @torch.no_grad()
+    def velocity_components(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Current positions [N, 3] (m) and basic velocity components V_t [N, 6]
+        ([v_x, v_y, v_z, w_z, w_y, w_x], m/s and rad/s)."""
+        return self.gaussians.means.detach().clone(), self.field(self.canonical_means, self.time)
+
+    @torch.no_grad()
+    def current(self) -> Forecast:
+        return Forecast(self.time, self.gaussians.means.detach().clone(), self.gaussians.quats.detach().clone())
+
+    @torch.no_grad()
+    def predict(self, horizon_steps: int, dt: float | None = None) -> list[Forecast]:
+        """The Gaussians 1 ... ``horizon_steps`` intervals of ``dt`` (default ``frame_dt``) ahead,
+        integrated through ``f_vel`` at the future times."""
+        dt = self.config.frame_dt if dt is None else dt
+        state = self.current()
+        out = []
+        for _ in range(horizon_steps):
+            means, quats = self._integrate(state.means, state.quats, state.time, state.time + dt)
+            state = Forecast(state.time + dt, means, quats)
+            out.append(state)
+        return out
+
+    @torch.no_grad()
+    def render(self, state: Forecast | None = None, viewmats=None, Ks=None, width: int | None = None,
+               height: int | None = None, colors: torch.Tensor | None = None) -> Render:
+        """Render ``state`` (default: the current one) with the given cameras (default: the
+        canonical frame's, at the model's resolution)."""
+        state = state or self.current()
+        viewmats = self.viewmats if viewmats is None else viewmats
+        Ks = self.Ks if Ks is None else Ks
+        width = width or self.width
+        height = height or self.height
+        return render(self.gaussians, viewmats, Ks, width, height, means=state.means, quats=state.quats, colors=colors)

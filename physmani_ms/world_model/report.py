@@ -1,0 +1,122 @@
+"""What ``wm-eval`` shows people: the Table-2 Markdown, and three figures.
+
+- ``markdown_table(summary)``: one row per method and horizon (+1/+5/+10 steps = 50/250/500 ms);
+- ``psnr_over_time.png``: for episode 0, each method's PSNR at every frame, averaged over the
+  forecasts 1 ... horizon made there (as the paper's PSNR-per-timestep figure);
+- ``future_frames.png``: the front camera's ground truth beside each method's forecast at
+  +1/+5/+10, with the moving target outlined in red from the ground truth's segmentation;
+- ``velocity.png``: PhysMani's six basic velocity components V_t at one frame, painted on the
+  Gaussians and rendered from the front camera (blue negative, red positive, each component
+  scaled to its own largest magnitude, given in its title), as the paper's Fig. 6.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from physmani_ms.atomic_io import atomic_path
+
+COLUMNS = (("psnr", "PSNR ↑", "{:.2f}"), ("logrmse", "logRMSE ↓", "{:.3f}"), ("ssim", "SSIM ↑", "{:.3f}"),
+           ("target_psnr", "target PSNR ↑", "{:.2f}"), ("traj_err", "Traj. err. (m) ↓", "{:.4f}"))
+COMPONENT_NAMES = ("v_x", "v_y", "v_z", "w_z", "w_y", "w_x")
+
+
+def _fmt(value, pattern: str) -> str:
+    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else pattern.format(value)
+
+
+def markdown_table(summary: dict) -> str:
+    lines = [f"# World-model forecasts: {summary['env_id']} (preset `{summary['preset']}`, seeds {summary['seeds']})", "",
+             f"{summary['frames_per_episode']} frames per episode at {summary['dt'] * 1000:.0f} ms; LPIPS {summary['lpips']}.", "",
+             "| method | horizon | " + " | ".join(c[1] for c in COLUMNS) + " | ms / update |",
+             "|---|---|" + "---|" * (len(COLUMNS) + 1)]
+    for name, entry in summary["methods"].items():
+        for key in sorted((k for k in entry if k.startswith("h")), key=lambda k: int(k[1:])):
+            cells = [_fmt(entry[key].get(metric), pattern) for metric, _, pattern in COLUMNS]
+            ms = _fmt(entry.get("ms_per_update"), "{:.0f}")
+            lines.append(f"| {name} | +{key[1:]} ({int(key[1:]) * summary['dt'] * 1000:.0f} ms) | " + " | ".join(cells) + f" | {ms} |")
+    return "\n".join(lines) + "\n"
+
+
+def _save(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _figure(rows: int, cols: int, size: float = 2.2):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(rows, cols, figsize=(size * cols, size * rows), squeeze=False)
+    for ax in axes.flat:
+        ax.set_xticks([])
+        ax.set_yticks([])
+    return fig, axes
+
+
+def psnr_over_time_png(path: Path, summary: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    dt = summary["dt"]
+    for name, series in summary["psnr_over_time"].items():
+        ax.plot([(k + 1) * dt for k in range(len(series))], series, marker=".", label=name)
+    ax.set_xlabel("time of the update (s)")
+    ax.set_ylabel(f"PSNR (dB), mean of +1..+{summary['horizon']}")
+    ax.set_title(f"{summary['env_id']}, seed {summary['seeds'][0]}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    _save(fig, path)
+
+
+def outlined(rgb: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
+    """[H, W, 3] image with the boundary pixels of ``mask`` [H, W] painted red."""
+    m = mask.bool()
+    inner = m.clone()
+    inner[1:-1, 1:-1] = m[1:-1, 1:-1] & m[:-2, 1:-1] & m[2:, 1:-1] & m[1:-1, :-2] & m[1:-1, 2:]
+    img = rgb.clamp(0, 1).numpy().copy()
+    img[(m & ~inner).numpy()] = (1.0, 0.0, 0.0)
+    return img
+
+
+def future_frames_png(path: Path, views: dict, outlines: list, horizons: list, env_id: str, t: float) -> None:
+    fig, axes = _figure(len(views), len(horizons))
+    for r, (name, images) in enumerate(views.items()):
+        for c, (img, mask) in enumerate(zip(images, outlines)):
+            axes[r, c].imshow(outlined(img, mask), interpolation="nearest")
+            if r == 0:
+                axes[r, c].set_title(f"+{horizons[c]} ({horizons[c] * 50} ms)")
+        axes[r, 0].set_ylabel(name)
+    fig.suptitle(f"{env_id}: front camera, forecasts made at t = {t:.2f} s")
+    _save(fig, path)
+
+
+def velocity_png(path: Path, model, env_id: str, t: float) -> None:
+    import matplotlib
+
+    cmap = matplotlib.colormaps["coolwarm"]
+    _, components = model.velocity_components()
+    fig, axes = _figure(2, 3)
+    for i, name in enumerate(COMPONENT_NAMES):
+        value = components[:, i]
+        scale = float(value.abs().max().clamp_min(1e-9))
+        colors = torch.as_tensor(cmap((0.5 + 0.5 * value / scale).cpu().numpy())[:, :3], dtype=torch.float32)
+        view = model.render(colors=colors.to(components.device), viewmats=model.viewmats[:1], Ks=model.Ks[:1])
+        ax = axes[i // 3, i % 3]
+        ax.imshow(view.rgb[0].clamp(0, 1).cpu().numpy(), interpolation="nearest")
+        unit = "m/s" if i < 3 else "rad/s"
+        ax.set_title(f"{name} (±{scale:.3g} {unit})")
+    fig.suptitle(f"{env_id}: basic velocity components at t = {t:.2f} s")
+    _save(fig, path)
