@@ -61,9 +61,10 @@ def rk2_step(components: Components, g: torch.Tensor, q: torch.Tensor, t: float,
     return g_next, torch.nn.functional.normalize(q_next, dim=-1)
 
 
-def integrate(components: Components, g: torch.Tensor, q: torch.Tensor, t0: float, t1: float,
+def integrate(components: Components, g: torch.Tensor, q: torch.Tensor, t0, t1,
               steps: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``steps`` equal RK2 steps from ``t0`` to ``t1`` (t1 < t0 integrates backwards)."""
+    """``steps`` equal RK2 steps from ``t0`` to ``t1`` (floats or 0-d tensors, s; t1 < t0
+    integrates backwards)."""
     dt = (t1 - t0) / steps
     for k in range(steps):
         g, q = rk2_step(components, g, q, t0 + k * dt, dt)

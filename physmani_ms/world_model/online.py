@@ -26,7 +26,8 @@ times the update's first loss, rolls the whole model back to its state before th
 returned :class:`UpdateReport` says so and ``model.rollbacks`` counts it.
 
 ``compile=True`` wraps the fixed-shape part of an iteration (``f_vel`` and the integration) in
-``torch.compile``; on CUDA with ``mode="reduce-overhead"``, i.e. CUDA graphs.
+``torch.compile``; on CUDA with ``mode="reduce-overhead"``, i.e. CUDA graphs. The rasteriser's
+CPU path has data-dependent pair counts and stays eager.
 """
 
 from __future__ import annotations
@@ -71,7 +72,8 @@ class WorldModelConfig:
     lr_quats: float = 2e-3
     lr_opacity: float = 5e-2
     lr_colors: float = 1e-2
-    lr_velocity: float = 5e-3
+    lr_velocity: float = 5e-3  # f_weight; f_code gets code_lr_ratio times this
+    code_lr_ratio: float = 1.0
     static_slot_bias: float = 2.0  # initial logit of f_vel's static slot over the K dynamic ones
     velocity_init_gain: float = 0.1  # scale of f_weight's initial output layer
     lr_pose_in_velocity_stage: float = 1e-4  # positions / rotations at t' while f_vel is fitted
@@ -137,10 +139,10 @@ class WorldModel:
         self.canonical_means: torch.Tensor | None = None  # g_0 [N, 3], the input of f_vel
         self.time = 0.0
         self.rollbacks = 0
-        self._integrate = self._integrate_eager
+        self._advance = self._advance_eager
         if cfg.compile:
-            mode = "reduce-overhead" if torch.cuda.is_available() else "default"
-            self._integrate = torch.compile(self._integrate_eager, mode=mode, dynamic=False)
+            mode = "reduce-overhead" if self.device.type == "cuda" else "default"
+            self._advance = torch.compile(self._advance_eager, mode=mode, dynamic=False)
 
     # ---- frames ---------------------------------------------------------------------------
     def prepare(self, frame: RGBDFrame) -> RGBDFrame:
@@ -182,7 +184,12 @@ class WorldModel:
         self.time = 0.0
         self._pose_optimizer = torch.optim.Adam(
             [self.gaussians.means, self.gaussians.quats], lr=cfg.lr_pose_in_velocity_stage)
-        self._velocity_optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr_velocity)
+        code_params = [*self.field.code_in.parameters(), *self.field.code_hidden.parameters(),
+                       *self.field.code_out.parameters(), *self.field.code_head.parameters()]
+        self._velocity_optimizer = torch.optim.Adam([
+            {"params": code_params, "lr": cfg.lr_velocity * cfg.code_lr_ratio},
+            {"params": self.field.weight_mlp.parameters(), "lr": cfg.lr_velocity},
+        ])
         self._refine_optimizer = self._property_optimizer()
         return float(loss.detach())
 
@@ -223,8 +230,14 @@ class WorldModel:
                            lambda_ssim=self.config.lambda_ssim, depth_scale=self.config.depth_scale)
 
     # ---- online stage ---------------------------------------------------------------------
-    def _integrate_eager(self, means, quats, t0: float, t1: float):
+    def _integrate(self, means, quats, t0: float, t1: float):
+        """Carry Gaussians from t0 to t1 (s) through f_vel. The times enter as 0-d tensors and
+        the step count as a constant, so a compiled ``_advance`` is reused across frames."""
         steps = max(1, round(self.config.integration_steps * abs(t1 - t0) / self.config.frame_dt))
+        times = torch.tensor([t0, t1], dtype=means.dtype, device=self.device)
+        return self._advance(means, quats, times[0], times[1], steps)
+
+    def _advance_eager(self, means, quats, t0: torch.Tensor, t1: torch.Tensor, steps: int):
         return integrate(lambda t: self.field(self.canonical_means, t), means, quats, t0, t1, steps)
 
     def _stateful(self) -> list:

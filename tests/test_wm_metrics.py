@@ -1,0 +1,59 @@
+"""Forecast metrics and the photometric loss against closed forms, and frame resampling
+against the full-resolution back-projection."""
+
+import math
+
+import pytest
+import torch
+
+from physmani_ms.world_model import metrics
+from physmani_ms.world_model.losses import render_loss
+from synthetic_scene import TARGET_ID, RigidScene
+
+
+def test_psnr_is_ten_log_of_the_inverse_mse():
+    gt = torch.full((2, 4, 4, 3), 0.5)
+    pred = gt.clone()
+    pred[0, 0, 0, 0] += 0.4  # one value off by 0.4 among 96
+    assert metrics.psnr(pred, gt) == pytest.approx(10 * math.log10(96 / 0.16))
+    mask = torch.zeros(2, 4, 4, dtype=torch.bool)
+    mask[0, 0, :2] = True  # 2 pixels, 6 values, one of them off
+    assert metrics.psnr(pred, gt, mask) == pytest.approx(10 * math.log10(6 / 0.16))
+    assert math.isnan(metrics.psnr(pred, gt, torch.zeros_like(mask)))
+
+
+def test_log_rmse_of_a_uniformly_scaled_depth_is_the_log_of_the_scale():
+    depth = 0.5 + torch.rand(3, 8, 8)
+    depth[0, 0, 0] = 0.0  # no return: left out
+    assert metrics.log_rmse(depth * math.exp(0.1), depth) == pytest.approx(0.1, rel=1e-5)
+
+
+def test_ssim_is_one_for_equal_images_and_falls_with_noise():
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(2, 32, 32, 3, generator=g)
+    assert metrics.ssim(img, img) == pytest.approx(1.0, abs=1e-6)
+    noisy = [metrics.ssim((img + s * torch.randn(img.shape, generator=g)).clamp(0, 1), img) for s in (0.05, 0.2)]
+    assert 1.0 > noisy[0] > noisy[1]
+
+
+def test_render_loss_is_zero_on_a_perfect_render_and_weighs_l1_by_one_minus_lambda():
+    g = torch.Generator().manual_seed(1)
+    rgb, depth = torch.rand(2, 24, 24, 3, generator=g), 0.5 + torch.rand(2, 24, 24, generator=g)
+    assert float(render_loss(rgb, depth, rgb, depth)) == pytest.approx(0.0, abs=1e-6)
+    # With lambda = 0 the loss is L1(rgb) + L1(depth / depth_scale).
+    shifted = render_loss((rgb + 0.1).clamp(0, 1), depth + 0.2, rgb, depth, lambda_ssim=0.0, depth_scale=2.0)
+    expected = float(((rgb + 0.1).clamp(0, 1) - rgb).abs().mean()) + 0.1
+    assert float(shifted) == pytest.approx(expected, rel=1e-5)
+
+
+def test_downsampled_frame_backprojects_onto_the_same_surfaces():
+    """Resampling scales the intrinsics so that pixel centres stay consistent: the 2x-down
+    target points lie where the full-resolution ones do (centres within half a coarse pixel)."""
+    frame = RigidScene(size=48).frame(0.0)
+    small = frame.downsample(2)
+    assert small.size == (24, 24) and small.Ks[0, 0, 0] == pytest.approx(frame.Ks[0, 0, 0] / 2)
+    full_pts = frame.backproject(frame.segmentation == TARGET_ID)[0]
+    small_pts = small.backproject(small.segmentation == TARGET_ID)[0]
+    assert metrics.traj_err(metrics.target_centre(small_pts), metrics.target_centre(full_pts)) < 0.01
+    with pytest.raises(ValueError, match="does not divide"):
+        frame.downsample(5)

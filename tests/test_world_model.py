@@ -1,0 +1,130 @@
+"""The online world model on a scene with a known rigid motion (tests/synthetic_scene.py), its
+rollback on divergence, its fixed Gaussian count, and the compiled step against the eager one."""
+
+import math
+
+import pytest
+import torch
+
+from physmani_ms.world_model import metrics
+from physmani_ms.world_model.freegave import FreeGaveOnline
+from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.velocity_field import VelocityField, velocity
+from synthetic_scene import TARGET_ID, RigidScene
+
+DT = 0.05
+# The small preset, with fewer Gaussians for the 3-camera 48x48 synthetic scene.
+SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return RigidScene(velocity=(0.3, 0.0, 0.0))
+
+
+@pytest.fixture
+def one_thread():
+    """Multi-threaded CPU reductions make the online fit differ from run to run; one thread
+    makes a seeded run reproducible."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def _stream(model, scene, updates: int):
+    model.fit_canonical(scene.frame(0.0))
+    reports = [model.update(scene.frame(k * DT), k * DT) for k in range(1, updates + 1)]
+    return model.gaussians.labels == TARGET_ID, reports
+
+
+def test_forecast_of_a_translating_block_beats_holding_it_still(scene, one_thread):
+    """After 6 frames of a block moving at 0.3 m/s, the +10-step (0.5 s) forecast of its centre
+    must be within half of static's error. Static's error is the whole 15 cm the block moves
+    (plus the current lag); the margin asks the field to have recovered at least half of that
+    displacement, leaving room for what 6 frames of T = 8 iterations at 48 px cannot pin down
+    (the canonical fit's ~1 cm offset of the target Gaussians, the remaining velocity error).
+    Over 8 seeds on 2 threads the ratio ranged 0.2-0.5, except for runs where f_vel collapsed
+    onto its static slot (see the README), which this test would catch."""
+    model = WorldModel(preset("small", **SYNTHETIC))
+    target, reports = _stream(model, scene, updates=6)
+    assert not any(r.rolled_back for r in reports)
+    t = model.time
+    future = model.predict(10)
+    assert future[-1].time == pytest.approx(t + 10 * DT)
+    ours = metrics.traj_err(future[-1].means[target].mean(0), scene.centre(t + 10 * DT))
+    static = metrics.traj_err(model.current().means[target].mean(0), scene.centre(t + 10 * DT))
+    assert static > 0.12
+    assert ours < 0.5 * static, (ours, static)
+    # The velocity components of the target Gaussians carry the motion along +x.
+    g, V = model.velocity_components()
+    v_target = velocity(V[target], g[target]).mean(0)
+    assert v_target[0] > 0.15, v_target
+
+
+def test_gaussian_count_is_fixed_after_the_canonical_stage(scene):
+    model = WorldModel(preset("small", **dict(SYNTHETIC, canonical_iters=10, densify_at=5)))
+    model.fit_canonical(scene.frame(0.0))
+    assert len(model.gaussians) == SYNTHETIC["densify_to"]
+    shapes = [p.shape for p in model.gaussians.parameters()]
+    for k in (1, 2):
+        model.update(scene.frame(k * DT), k * DT)
+        assert [p.shape for p in model.gaussians.parameters()] == shapes
+
+
+@pytest.mark.parametrize("cls", [WorldModel, FreeGaveOnline])
+def test_a_diverging_update_rolls_back_to_the_last_good_state(scene, cls):
+    model = cls(preset("small", **dict(SYNTHETIC, canonical_iters=10, densify_at=5)))
+    model.fit_canonical(scene.frame(0.0))
+    assert not model.update(scene.frame(DT), DT).rolled_back
+    before = {k: v.clone() for k, v in model.gaussians.state_dict().items()}
+    field_before = {k: v.clone() for k, v in model.field.state_dict().items()}
+    bad = scene.frame(2 * DT)
+    bad.rgb[0, 5, 5] = math.nan
+    report = model.update(bad, 2 * DT)
+    assert report.rolled_back and "non-finite" in report.reason
+    assert model.rollbacks == 1 and model.time == pytest.approx(DT)
+    for k, v in model.gaussians.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    for k, v in model.field.state_dict().items():
+        assert torch.equal(v, field_before[k]), k
+    # The stream goes on from the restored state.
+    good = model.update(scene.frame(3 * DT), 3 * DT)
+    assert not good.rolled_back and math.isfinite(good.last_loss)
+
+
+def test_update_needs_a_canonical_fit_and_a_later_time(scene):
+    model = WorldModel(preset("small", **dict(SYNTHETIC, canonical_iters=2, densify_at=1)))
+    with pytest.raises(RuntimeError, match="fit_canonical"):
+        model.update(scene.frame(DT), DT)
+    model.fit_canonical(scene.frame(0.0))
+    with pytest.raises(ValueError, match="must be later"):
+        model.update(scene.frame(0.0), 0.0)
+
+
+def test_unknown_preset_is_one_clear_line():
+    with pytest.raises(ValueError, match=r"unknown world-model preset 'huge'; allowed: small, paper"):
+        preset("huge")
+
+
+def test_paper_preset_has_the_papers_numbers():
+    cfg = preset("paper")
+    assert (cfg.num_gaussians, cfg.densify_to, cfg.canonical_iters, cfg.densify_at) == (25_000, 30_000, 3500, 3000)
+    assert (cfg.velocity_iters, cfg.refine_iters, cfg.init_scale, cfg.image_size) == (50, 7, 0.04, None)
+    assert cfg.velocity.num_codes == 16 and 3 + 6 * cfg.velocity.position_freqs == 51
+
+
+def test_compiled_integration_matches_eager():
+    torch.manual_seed(0)
+    model = WorldModel(preset("small"))
+    model.field = VelocityField()  # random weights, so that the field is far from zero
+    model.canonical_means = torch.randn(300, 3)
+    quats = torch.nn.functional.normalize(torch.randn(300, 4), dim=-1)
+    means = torch.randn(300, 3)
+    eager = model._integrate(means, quats, 0.10, 0.35)
+    model._advance = torch.compile(model._advance_eager, dynamic=False)
+    compiled = model._integrate(means, quats, 0.10, 0.35)
+    moved = (eager[0] - means).abs().max()
+    assert moved > 2e-3
+    torch.testing.assert_close(compiled[0], eager[0], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(compiled[1], eager[1], atol=1e-6, rtol=1e-5)
