@@ -114,14 +114,14 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
         model = cls(cfg)
         model.fit_canonical(stream.frames[0])
         target = model.gaussians.labels == stream.target_id
-        ms, over_time = [], []
+        ms, over_time, still_over_time = [], [], []
         for k in range(1, last):
             ms.append(model.update(stream.frames[k], k * stream.dt).ms)
             horizons = range(1, min(settings.horizon, last - k) + 1)
             forecasts = model.predict(len(horizons), stream.dt)
             now = model.current()
             still = model.render(now) if "static" in settings.methods and name == "ours" else None
-            psnrs = []
+            psnrs, still_psnrs = [], []
             for h in horizons:
                 view = model.render(forecasts[h - 1])
                 values = image_metrics(view, prepared[k + h], masks[k + h])
@@ -133,11 +133,14 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
                     values = image_metrics(still, prepared[k + h], masks[k + h])
                     values["traj_err"] = metrics.traj_err(metrics.target_centre(now.means[target]), centres[k + h])
                     result.add("static", h, values)
+                    still_psnrs.append(values["psnr"])
                 if k == fig_k and h in shown:
                     fig_views.setdefault(name, []).append(view.rgb[0])
                     if still is not None:
                         fig_views.setdefault("static", []).append(still.rgb[0])
             over_time.append(sum(psnrs) / len(psnrs))
+            if still_psnrs:
+                still_over_time.append(sum(still_psnrs) / len(still_psnrs))
             if figure_dir is not None and k == fig_k and name == "ours":
                 report.velocity_png(figure_dir / "velocity.png", model, stream.env_id, k * stream.dt)
             if progress is not None:
@@ -145,6 +148,8 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
         if name in settings.methods:
             result.ms[name] = ms
             result.psnr_over_time[name] = over_time
+        if still_over_time:
+            result.psnr_over_time["static"] = still_over_time
     if figure_dir is not None:
         outline = [masks[fig_k + h][0] for h in shown]
         report.future_frames_png(figure_dir / "future_frames.png", fig_views, outline, shown, stream.env_id,

@@ -67,11 +67,11 @@ class WorldModelConfig:
     integration_steps: int = 1  # RK2 steps per frame interval
     lambda_ssim: float = 0.2
     depth_scale: float = 2.0  # m; depth / depth_scale enters the loss
-    lr_means: float = 1e-3
-    lr_log_scales: float = 1e-2
+    lr_means: float = 5e-5
+    lr_log_scales: float = 3e-2
     lr_quats: float = 2e-3
-    lr_opacity: float = 5e-2
-    lr_colors: float = 1e-2
+    lr_opacity: float = 1e-1
+    lr_colors: float = 3e-2
     lr_velocity: float = 5e-3  # f_weight; f_code gets code_lr_ratio times this
     code_lr_ratio: float = 1.0
     static_slot_bias: float = 2.0  # initial logit of f_vel's static slot over the K dynamic ones
@@ -84,7 +84,7 @@ class WorldModelConfig:
 
 
 PRESETS: dict[str, WorldModelConfig] = {
-    # 2 CPU cores: ~1-3 s per update at 64x64 (see README, benchmarks/world_model.py).
+    # 2 CPU cores: 2-3.5 s per update at 64x64 (README; benchmarks/world_model.py).
     "small": WorldModelConfig(),
     # The paper's Appendix A.1: 25k -> 30k Gaussians, 3500 canonical iterations (densified at
     # 3000) on one view each, T = 50, T' = 7, full resolution.
