@@ -48,6 +48,8 @@ class WmEval:
     """torch.compile the fixed-shape part of each iteration (CUDA graphs on CUDA)."""
     json: Path = Path("outputs/wm_eval/wm_eval.json")
     """Output JSON; the .md table, figures and per-episode results go beside it."""
+    lpips_weights: Path | None = None
+    """A local lpips.LPIPS(net='alex') state-dict file; without it LPIPS is skipped (and said so)."""
 
 
 def _tasks(_: Tasks) -> None:
@@ -75,7 +77,8 @@ def _wm_eval(args: WmEval) -> None:
     from physmani_ms.world_model.report import markdown_table
 
     settings = EvalSettings(args.env_id, args.episodes, args.seed, args.horizon, args.preset, args.frames,
-                            tuple(args.methods), args.compile)
+                            tuple(args.methods), args.compile,
+                            str(args.lpips_weights) if args.lpips_weights else None)
     summary = run_wm_eval(settings, args.json)
     print(markdown_table(summary))
     print(f"results: {args.json} (+ .md, psnr_over_time.png, future_frames.png, velocity.png)")

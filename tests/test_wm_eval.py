@@ -72,3 +72,12 @@ def test_wm_eval_bad_method_is_one_line(capsys, tmp_path):
     assert main(["wm-eval", "--methods", "ours", "oracle", "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["physmani-ms: error: unknown method 'oracle'; allowed: ours, static, const_vel, freegave_online"]
+
+
+def test_wm_eval_bad_lpips_file_fails_before_any_streaming(capsys, tmp_path, monkeypatch):
+    monkeypatch.setattr(evaluation, "record_stream", lambda *a, **k: pytest.fail("streamed before checking the file"))
+    bad = tmp_path / "weights.pth"
+    bad.write_bytes(b"not a torch file")
+    assert main(["wm-eval", "--lpips-weights", str(bad), "--json", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "LPIPS weights file" in err[0] and "weights.pth" in err[0]

@@ -8,6 +8,7 @@ import torch
 
 from physmani_ms.world_model import metrics
 from physmani_ms.world_model.losses import render_loss
+from physmani_ms.world_model.lpips import LPIPS
 from synthetic_scene import TARGET_ID, RigidScene
 
 
@@ -57,3 +58,36 @@ def test_downsampled_frame_backprojects_onto_the_same_surfaces():
     assert metrics.traj_err(metrics.target_centre(small_pts), metrics.target_centre(full_pts)) < 0.01
     with pytest.raises(ValueError, match="does not divide"):
         frame.downsample(5)
+
+
+def _lpips_file(path):
+    """A weights file in lpips' own key layout (scaling_layer.*), with non-negative linear
+    heads as trained LPIPS has; random backbone weights, as no trained ones exist offline."""
+    torch.manual_seed(0)
+    state = LPIPS().state_dict()
+    state = {("scaling_layer." + k if k in ("shift", "scale") else k): (v.abs() if k.startswith("lin") else v)
+             for k, v in state.items()}
+    torch.save(state, path)
+    return path
+
+
+def test_lpips_from_a_weights_file_is_a_distance(tmp_path):
+    lpips = LPIPS.from_file(_lpips_file(tmp_path / "alex.pth"))
+    g = torch.Generator().manual_seed(0)
+    img = torch.rand(2, 64, 64, 3, generator=g)
+    other = torch.rand(2, 64, 64, 3, generator=g)
+    torch.testing.assert_close(lpips(img, img), torch.zeros(2))
+    torch.testing.assert_close(lpips(img, other), lpips(other, img))
+    near = lpips(img, (img + 0.02 * torch.randn(img.shape, generator=g)).clamp(0, 1))
+    far = lpips(img, (img + 0.3 * torch.randn(img.shape, generator=g)).clamp(0, 1))
+    assert bool((near > 0).all()) and bool((far > near).all())
+
+
+def test_a_wrong_lpips_file_is_one_clear_line(tmp_path):
+    bad = tmp_path / "not_lpips.pth"
+    torch.save({"conv.weight": torch.zeros(1)}, bad)
+    with pytest.raises(ValueError, match=r"LPIPS weights file '.*not_lpips.pth' is not an lpips.LPIPS\(net='alex'\) state dict") as err:
+        LPIPS.from_file(bad)
+    assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="missing.pth"):
+        LPIPS.from_file(tmp_path / "missing.pth")

@@ -13,7 +13,8 @@ compared with the frame observed then, at the model's resolution. Methods, on th
 
 The target's true centre at frame k is the mean of its back-projected pixels (segmentation of
 all cameras); a model's predicted centre is the mean of its target Gaussians, those initialised
-from target pixels. Metrics are in :mod:`metrics`; LPIPS is skipped (no offline backbone).
+from target pixels. Metrics are in :mod:`metrics`; LPIPS (:mod:`lpips`) only with a local
+weights file (``lpips_weights``), and the output says it was skipped otherwise.
 
 Each episode's raw figures are written to ``<out>/episodes/<env_id>_seed<S>.json`` when it ends
 and reused by a rerun with the same settings, so an interrupted run resumes.
@@ -32,13 +33,14 @@ from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.tasks import check_env_ids
 from physmani_ms.world_model import metrics
 from physmani_ms.world_model.freegave import FreeGaveOnline
+from physmani_ms.world_model.lpips import LPIPS
 from physmani_ms.world_model.online import WorldModel, preset
 from physmani_ms.world_model.streams import Stream, record_stream
 
 METHODS = ("ours", "static", "const_vel", "freegave_online")
 REPORT_HORIZONS = (1, 5, 10)
 IMAGE_METRICS = ("psnr", "ssim", "logrmse", "target_psnr")
-LPIPS_NOTE = "skipped: LPIPS needs pretrained backbone weights, which cannot be fetched offline (NOTES.md Sec. 3)"
+LPIPS_NOTE = "skipped: no --lpips-weights file given (its backbone weights cannot be fetched offline, NOTES.md Sec. 3)"
 
 
 @dataclass
@@ -51,6 +53,7 @@ class EvalSettings:
     frames: int = 24  # per episode: frame 0 for the canonical fit, then one update per frame
     methods: tuple[str, ...] = METHODS
     compile: bool = False
+    lpips_weights: str | None = None  # an lpips.LPIPS(net="alex") state dict, see world_model/lpips.py
 
     def validate(self) -> None:
         check_env_ids([self.env_id])
@@ -80,9 +83,12 @@ class EpisodeResult:
             per_h.setdefault(name, []).append(value)
 
 
-def image_metrics(view, frame, mask) -> dict:
-    return {"psnr": metrics.psnr(view.rgb, frame.rgb), "ssim": metrics.ssim(view.rgb, frame.rgb),
-            "logrmse": metrics.log_rmse(view.depth, frame.depth), "target_psnr": metrics.psnr(view.rgb, frame.rgb, mask)}
+def image_metrics(view, frame, mask, lpips: LPIPS | None = None) -> dict:
+    values = {"psnr": metrics.psnr(view.rgb, frame.rgb), "ssim": metrics.ssim(view.rgb, frame.rgb),
+              "logrmse": metrics.log_rmse(view.depth, frame.depth), "target_psnr": metrics.psnr(view.rgb, frame.rgb, mask)}
+    if lpips is not None:
+        values["lpips"] = float(lpips(view.rgb.clamp(0, 1).cpu(), frame.rgb.cpu()).mean())
+    return values
 
 
 def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | None = None,
@@ -92,6 +98,7 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
     from physmani_ms.world_model import report
 
     cfg = preset(settings.preset, compile=settings.compile)
+    lpips = LPIPS.from_file(settings.lpips_weights) if settings.lpips_weights else None
     result = EpisodeResult(stream.seed)
     prepared = [WorldModel(cfg).prepare(f) for f in stream.frames]
     masks = [f.segmentation == stream.target_id for f in prepared]
@@ -124,13 +131,13 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
             psnrs, still_psnrs = [], []
             for h in horizons:
                 view = model.render(forecasts[h - 1])
-                values = image_metrics(view, prepared[k + h], masks[k + h])
+                values = image_metrics(view, prepared[k + h], masks[k + h], lpips)
                 values["traj_err"] = metrics.traj_err(metrics.target_centre(forecasts[h - 1].means[target]), centres[k + h])
                 psnrs.append(values["psnr"])
                 if name in settings.methods:
                     result.add(name, h, values)
                 if still is not None:
-                    values = image_metrics(still, prepared[k + h], masks[k + h])
+                    values = image_metrics(still, prepared[k + h], masks[k + h], lpips)
                     values["traj_err"] = metrics.traj_err(metrics.target_centre(now.means[target]), centres[k + h])
                     result.add("static", h, values)
                     still_psnrs.append(values["psnr"])
@@ -183,7 +190,8 @@ def aggregate(settings: EvalSettings, episodes: list[EpisodeResult]) -> dict:
     return {
         "env_id": settings.env_id, "preset": settings.preset, "seeds": [ep.seed for ep in episodes],
         "frames_per_episode": settings.frames, "horizon": settings.horizon, "dt": 0.05,
-        "lpips": LPIPS_NOTE, "methods": methods,
+        "lpips": f"computed with {settings.lpips_weights}" if settings.lpips_weights else LPIPS_NOTE,
+        "methods": methods,
         "psnr_over_time": episodes[0].psnr_over_time,
     }
 
@@ -194,6 +202,8 @@ def run_wm_eval(settings: EvalSettings, json_path: Path, progress: bool = True) 
     from physmani_ms.world_model import report
 
     settings.validate()
+    if settings.lpips_weights:
+        LPIPS.from_file(settings.lpips_weights)  # a bad file fails now, not after the first episode
     out = json_path.parent
     key = {k: v for k, v in asdict(settings).items() if k not in ("episodes", "seed")}
     key["methods"] = list(key["methods"])

@@ -11,7 +11,7 @@ moving target's pixels from the observation's segmentation.
 - ``target_centre``: the target's centre as the mean of its points, and ``traj_err`` the
   Euclidean distance (m) between two centres.
 
-LPIPS is not computed: its backbone weights cannot be obtained offline (NOTES.md Sec. 3).
+LPIPS needs weights that cannot be obtained offline; :mod:`lpips` computes it from a local file.
 """
 
 from __future__ import annotations

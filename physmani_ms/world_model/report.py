@@ -21,7 +21,8 @@ import torch
 from physmani_ms.atomic_io import atomic_path
 
 COLUMNS = (("psnr", "PSNR ↑", "{:.2f}"), ("logrmse", "logRMSE ↓", "{:.3f}"), ("ssim", "SSIM ↑", "{:.3f}"),
-           ("target_psnr", "target PSNR ↑", "{:.2f}"), ("traj_err", "Traj. err. (m) ↓", "{:.4f}"))
+           ("lpips", "LPIPS ↓", "{:.3f}"), ("target_psnr", "target PSNR ↑", "{:.2f}"),
+           ("traj_err", "Traj. err. (m) ↓", "{:.4f}"))
 COMPONENT_NAMES = ("v_x", "v_y", "v_z", "w_z", "w_y", "w_x")
 
 
