@@ -48,7 +48,6 @@ def main() -> None:
     parser.add_argument("--compile-frames", type=int, default=12)
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/world_model"))
     args = parser.parse_args()
-    torch.set_num_threads(max(1, torch.get_num_threads()))
 
     summaries = {}
     for env_id in args.env_ids:

@@ -34,7 +34,7 @@ from physmani_ms.tasks import check_env_ids
 from physmani_ms.world_model import metrics
 from physmani_ms.world_model.freegave import FreeGaveOnline
 from physmani_ms.world_model.lpips import LPIPS
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.online import WorldModel, preset, resample
 from physmani_ms.world_model.streams import Stream, record_stream
 
 METHODS = ("ours", "static", "const_vel", "freegave_online")
@@ -69,10 +69,12 @@ class EvalSettings:
 
 @dataclass
 class EpisodeResult:
-    """Raw figures of one episode: ``samples[method][h][metric]`` lists over frames k,
-    ``ms[method]`` per update, ``psnr_over_time[method]`` the mean PSNR over horizons per k."""
+    """Raw figures of one episode (frames ``dt`` s apart): ``samples[method][h][metric]``
+    lists over frames k, ``ms[method]`` per update, ``psnr_over_time[method]`` the mean PSNR
+    over horizons per k."""
 
     seed: int
+    dt: float
     samples: dict = field(default_factory=dict)
     ms: dict = field(default_factory=dict)
     psnr_over_time: dict = field(default_factory=dict)
@@ -83,11 +85,21 @@ class EpisodeResult:
             per_h.setdefault(name, []).append(value)
 
 
-def image_metrics(view, frame, mask, lpips: LPIPS | None = None) -> dict:
-    values = {"psnr": metrics.psnr(view.rgb, frame.rgb), "ssim": metrics.ssim(view.rgb, frame.rgb),
-              "logrmse": metrics.log_rmse(view.depth, frame.depth), "target_psnr": metrics.psnr(view.rgb, frame.rgb, mask)}
+def fitted_models(methods) -> list[tuple[str, type[WorldModel]]]:
+    """The models a run fits: ``static`` needs ours' reconstruction."""
+    return [(name, cls) for name, cls in (("ours", WorldModel), ("freegave_online", FreeGaveOnline))
+            if name in methods or (name == "ours" and "static" in methods)]
+
+
+def forecast_metrics(view, means, frame, mask, centre, lpips: LPIPS | None = None) -> dict:
+    """Every metric of one forecast (its render and its target Gaussians' ``means``) against
+    the observed ``frame``, its target ``mask`` and the target's observed ``centre``."""
+    rgb, depth = view.rgb.cpu(), view.depth.cpu()
+    values = {"psnr": metrics.psnr(rgb, frame.rgb), "ssim": metrics.ssim(rgb, frame.rgb),
+              "logrmse": metrics.log_rmse(depth, frame.depth), "target_psnr": metrics.psnr(rgb, frame.rgb, mask),
+              "traj_err": metrics.traj_err(metrics.target_centre(means.cpu()), centre)}
     if lpips is not None:
-        values["lpips"] = float(lpips(view.rgb.clamp(0, 1).cpu(), frame.rgb.cpu()).mean())
+        values["lpips"] = float(lpips(rgb.clamp(0, 1), frame.rgb).mean())
     return values
 
 
@@ -99,8 +111,8 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
 
     cfg = preset(settings.preset, compile=settings.compile)
     lpips = LPIPS.from_file(settings.lpips_weights) if settings.lpips_weights else None
-    result = EpisodeResult(stream.seed)
-    prepared = [WorldModel(cfg).prepare(f) for f in stream.frames]
+    result = EpisodeResult(stream.seed, stream.dt)
+    prepared = [resample(f, cfg.image_size) for f in stream.frames]
     masks = [f.segmentation == stream.target_id for f in prepared]
     centres = [metrics.target_centre(f.backproject(m)[0]) for f, m in zip(prepared, masks)]
     last = len(prepared) - 1
@@ -115,9 +127,7 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
                 predicted = centres[k] + velocity * h * stream.dt
                 result.add("const_vel", h, {"traj_err": metrics.traj_err(predicted, centres[k + h])})
 
-    runs = [(name, cls) for name, cls in (("ours", WorldModel), ("freegave_online", FreeGaveOnline))
-            if name in settings.methods or (name == "ours" and "static" in settings.methods)]
-    for name, cls in runs:
+    for name, cls in fitted_models(settings.methods):
         model = cls(cfg)
         model.fit_canonical(stream.frames[0])
         target = model.gaussians.labels == stream.target_id
@@ -131,20 +141,19 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
             psnrs, still_psnrs = [], []
             for h in horizons:
                 view = model.render(forecasts[h - 1])
-                values = image_metrics(view, prepared[k + h], masks[k + h], lpips)
-                values["traj_err"] = metrics.traj_err(metrics.target_centre(forecasts[h - 1].means[target]), centres[k + h])
+                observed = prepared[k + h], masks[k + h], centres[k + h]
+                values = forecast_metrics(view, forecasts[h - 1].means[target], *observed, lpips)
                 psnrs.append(values["psnr"])
                 if name in settings.methods:
                     result.add(name, h, values)
                 if still is not None:
-                    values = image_metrics(still, prepared[k + h], masks[k + h], lpips)
-                    values["traj_err"] = metrics.traj_err(metrics.target_centre(now.means[target]), centres[k + h])
+                    values = forecast_metrics(still, now.means[target], *observed, lpips)
                     result.add("static", h, values)
                     still_psnrs.append(values["psnr"])
                 if k == fig_k and h in shown:
-                    fig_views.setdefault(name, []).append(view.rgb[0])
+                    fig_views.setdefault(name, []).append(view.rgb[0].cpu())
                     if still is not None:
-                        fig_views.setdefault("static", []).append(still.rgb[0])
+                        fig_views.setdefault("static", []).append(still.rgb[0].cpu())
             over_time.append(sum(psnrs) / len(psnrs))
             if still_psnrs:
                 still_over_time.append(sum(still_psnrs) / len(still_psnrs))
@@ -160,7 +169,7 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
     if figure_dir is not None:
         outline = [masks[fig_k + h][0] for h in shown]
         report.future_frames_png(figure_dir / "future_frames.png", fig_views, outline, shown, stream.env_id,
-                                 fig_k * stream.dt)
+                                 fig_k * stream.dt, stream.dt)
     return result
 
 
@@ -189,7 +198,7 @@ def aggregate(settings: EvalSettings, episodes: list[EpisodeResult]) -> dict:
         methods[name] = entry
     return {
         "env_id": settings.env_id, "preset": settings.preset, "seeds": [ep.seed for ep in episodes],
-        "frames_per_episode": settings.frames, "horizon": settings.horizon, "dt": 0.05,
+        "frames_per_episode": settings.frames, "horizon": settings.horizon, "dt": episodes[0].dt,
         "lpips": f"computed with {settings.lpips_weights}" if settings.lpips_weights else LPIPS_NOTE,
         "methods": methods,
         "psnr_over_time": episodes[0].psnr_over_time,
@@ -207,8 +216,7 @@ def run_wm_eval(settings: EvalSettings, json_path: Path, progress: bool = True) 
     out = json_path.parent
     key = {k: v for k, v in asdict(settings).items() if k not in ("episodes", "seed")}
     key["methods"] = list(key["methods"])
-    fitted = sum(name in settings.methods or (name == "ours" and "static" in settings.methods)
-                 for name in ("ours", "freegave_online"))
+    fitted = len(fitted_models(settings.methods))
     bar = tqdm(total=settings.episodes * fitted * (settings.frames - 2), desc=f"wm-eval {settings.env_id}",
                disable=not progress, unit="update")
     episodes = []

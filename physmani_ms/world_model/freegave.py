@@ -85,11 +85,9 @@ class FreeGaveOnline(WorldModel):
     def _deformed(self, t: float) -> torch.Tensor:
         return self.gaussians.means + self.deformation(self.canonical_means, t)
 
-    def update(self, frame: RGBDFrame, t: float):
-        report = super().update(frame, t)
-        if not report.rolled_back:
-            self.frames.append((t, self.prepare(frame)))
-        return report
+    def _commit(self, frame: RGBDFrame, t: float) -> None:
+        super()._commit(frame, t)
+        self.frames.append((t, frame))
 
     def _optimise(self, frame: RGBDFrame, t: float, losses: list[float]) -> str | None:
         cfg = self.config

@@ -99,6 +99,16 @@ def preset(name: str, **overrides) -> WorldModelConfig:
     return replace(PRESETS[name], **overrides)
 
 
+def resample(frame: RGBDFrame, image_size: int | None) -> RGBDFrame:
+    """``frame`` at ``image_size`` x ``image_size`` px (None: as it is)."""
+    if image_size is None:
+        return frame
+    width, height = frame.size
+    if width != height or width % image_size:
+        raise ValueError(f"image_size={image_size} must divide the square frame side; the frame is {width}x{height}")
+    return frame.downsample(width // image_size)
+
+
 class Forecast(NamedTuple):
     """The Gaussians' pose at ``time`` (s): ``means`` [N, 3] (m) and ``quats`` [N, 4] wxyz."""
 
@@ -147,13 +157,7 @@ class WorldModel:
     # ---- frames ---------------------------------------------------------------------------
     def prepare(self, frame: RGBDFrame) -> RGBDFrame:
         """The frame at the model's resolution (``image_size``), on the model's device."""
-        size = self.config.image_size
-        if size is not None:
-            width, height = frame.size
-            if width != height or width % size:
-                raise ValueError(f"image_size={size} must divide the square frame side; the frame is {width}x{height}")
-            frame = frame.downsample(width // size)
-        return frame.to(self.device)
+        return resample(frame, self.config.image_size).to(self.device)
 
     # ---- canonical stage ------------------------------------------------------------------
     def fit_canonical(self, frame: RGBDFrame) -> float:
@@ -178,7 +182,7 @@ class WorldModel:
             if it + 1 == cfg.densify_at and cfg.densify_to > len(self.gaussians):
                 self._split(grad_accum, cfg.densify_to - len(self.gaussians))
                 optimizer = self._property_optimizer()
-        if cfg.densify_at >= cfg.canonical_iters and cfg.densify_to > len(self.gaussians):
+        if len(self.gaussians) < cfg.densify_to:  # densify_at at or past the last iteration
             self._split(grad_accum, cfg.densify_to - len(self.gaussians))
         self.canonical_means = self.gaussians.means.detach().clone()
         self.time = 0.0
@@ -267,8 +271,12 @@ class WorldModel:
             self.rollbacks += 1
             log.warning("world model update at t=%.3f s rolled back: %s", t, reason)
             return UpdateReport(t, first, last, ms, rolled_back=True, reason=reason)
-        self.time = t
+        self._commit(frame, t)
         return UpdateReport(t, first, last, ms)
+
+    def _commit(self, frame: RGBDFrame, t: float) -> None:
+        """A successful update with the (prepared) ``frame`` at ``t`` becomes the model's present."""
+        self.time = t
 
     def _step(self, loss: torch.Tensor, optimizers: list, losses: list[float]) -> str | None:
         """One optimiser step on ``loss``, unless it diverged: then the reason, and no step."""
@@ -339,7 +347,7 @@ class WorldModel:
                height: int | None = None, colors: torch.Tensor | None = None) -> Render:
         """Render ``state`` (default: the current one) with the given cameras (default: the
         canonical frame's, at the model's resolution)."""
-        state = state or self.current()
+        state = self.current() if state is None else state
         viewmats = self.viewmats if viewmats is None else viewmats
         Ks = self.Ks if Ks is None else Ks
         width = width or self.width

@@ -44,20 +44,23 @@ def markdown_table(summary: dict) -> str:
 
 
 def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    _pyplot().close(fig)
 
 
-def _figure(rows: int, cols: int, size: float = 2.2):
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (imported when a figure is drawn)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(rows, cols, figsize=(size * cols, size * rows), squeeze=False)
+    return plt
+
+
+def _figure(rows: int, cols: int, size: float = 2.2):
+    fig, axes = _pyplot().subplots(rows, cols, figsize=(size * cols, size * rows), squeeze=False)
     for ax in axes.flat:
         ax.set_xticks([])
         ax.set_yticks([])
@@ -65,12 +68,7 @@ def _figure(rows: int, cols: int, size: float = 2.2):
 
 
 def psnr_over_time_png(path: Path, summary: dict) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.2))
+    fig, ax = _pyplot().subplots(figsize=(6, 3.2))
     dt = summary["dt"]
     for name, series in summary["psnr_over_time"].items():
         ax.plot([(k + 1) * dt for k in range(len(series))], series, marker=".", label=name)
@@ -92,13 +90,14 @@ def outlined(rgb: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
     return img
 
 
-def future_frames_png(path: Path, views: dict, outlines: list, horizons: list, env_id: str, t: float) -> None:
+def future_frames_png(path: Path, views: dict, outlines: list, horizons: list, env_id: str, t: float,
+                      dt: float) -> None:
     fig, axes = _figure(len(views), len(horizons))
     for r, (name, images) in enumerate(views.items()):
         for c, (img, mask) in enumerate(zip(images, outlines)):
             axes[r, c].imshow(outlined(img, mask), interpolation="nearest")
             if r == 0:
-                axes[r, c].set_title(f"+{horizons[c]} ({horizons[c] * 50} ms)")
+                axes[r, c].set_title(f"+{horizons[c]} ({horizons[c] * dt * 1000:.0f} ms)")
         axes[r, 0].set_ylabel(name)
     fig.suptitle(f"{env_id}: front camera, forecasts made at t = {t:.2f} s")
     _save(fig, path)
