@@ -52,6 +52,17 @@ class WmEval:
     """A local lpips.LPIPS(net='alex') state-dict file; without it LPIPS is skipped (and said so)."""
 
 
+@dataclass
+class Expert:
+    """Run a task's scripted expert on exactly the given seeds; print a table, write JSON."""
+
+    env_id: str = "PhysManiPickCube-v1"
+    seeds: str = "0-99"
+    """Seeds: 'A-B' (inclusive), 'A,B,C' or a mix."""
+    json: Path | None = None
+    """Output JSON {env_id, episodes: [{seed, success, steps, wall_s, failure}], success_rate}."""
+
+
 def _tasks(_: Tasks) -> None:
     from physmani_ms.tasks import ALL_ENV_IDS
     from mani_skill.utils.registration import REGISTERED_ENVS
@@ -84,7 +95,14 @@ def _wm_eval(args: WmEval) -> None:
     print(f"results: {args.json} (+ .md, psnr_over_time.png, future_frames.png, velocity.png)")
 
 
-COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval)}
+def _expert(args: Expert) -> None:
+    from physmani_ms.experts.runner import run_expert_job
+
+    run_expert_job(args.env_id, args.seeds, args.json)
+
+
+COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
+            "expert": (Expert, _expert)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,289 @@
+"""The scripted-expert base: privileged prediction of the moving fixture, motion primitives
+(RRT-Connect, screw, tracking) executed in ``pd_joint_pos`` at the env's 20 Hz, and keypose
+recording.
+
+Conventions
+- One env, ``num_envs == 1`` (the CPU sim); ``obs_mode`` may be anything, the expert reads the
+  true state from ``env.unwrapped``. Poses are world-frame ``sapien.Pose`` of the TCP (metres,
+  wxyz). Times are the task's sim clock ``sim_time`` (seconds; one step is 50 ms).
+- Actions are ``[7 arm joint targets (rad), gripper]`` with gripper +1 open and -1 closed
+  (``pd_joint_pos``, ManiSkill's normalised gripper command).
+- A :class:`Keypose` is recorded at the step at which the expert reaches it: ``step`` is the
+  number of env steps taken so far, ``tcp_pose`` the TCP's actual pose there, and
+  ``gripper_open`` the gripper command from then on.
+- A planning failure raises :class:`PlanningFailed` inside :meth:`Expert.solve`;
+  :meth:`Expert.run` turns it, and the end of the episode, into a failed :class:`ExpertOutcome`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import sapien
+import torch
+
+from physmani_ms.experts.planning import ArmPlanner, JointPath
+from physmani_ms.tasks.base import PhysManiEnv, RotatingPhysManiEnv
+
+OPEN, CLOSED = 1.0, -1.0
+
+TRACKING_LEAD = 0.1
+"""Seconds ahead of the next control step at which tracking aims: the lag of the Panda's joint
+PD (damping / stiffness = 100 / 1000 s) on a target moving at constant velocity."""
+
+
+@dataclass
+class Keypose:
+    """A pose the expert plans through: reached at env step ``step``, TCP pose ``tcp_pose``
+    [7] (world p xyz + q wxyz), gripper commanded open (True) or closed from then on."""
+
+    step: int
+    tcp_pose: np.ndarray
+    gripper_open: bool
+
+
+@dataclass
+class ExpertOutcome:
+    success: bool
+    steps: int
+    keyposes: list[Keypose] = field(default_factory=list)
+    failure: str = ""  # empty on success; else why: a planning failure or the episode's end
+
+
+class PlanningFailed(Exception):
+    """No path (or no IK solution) within the planning budget; ends the episode as a failure."""
+
+
+class EpisodeOver(Exception):
+    """The env terminated or truncated the episode while the expert was still acting."""
+
+
+class Expert:
+    """Base of the per-task-group experts. Subclasses implement :meth:`solve` with the
+    primitives below; ``env_names`` are the task names (``PhysMani{name}[High]-v1``) served."""
+
+    env_names: tuple[str, ...] = ()
+    settle_steps: int = 10  # steps held after the script, for released objects to come to rest
+
+    def __init__(self, env):
+        self.env = env
+        self.task: PhysManiEnv = env.unwrapped
+        if self.task.num_envs != 1:
+            raise ValueError(f"experts run one env at a time; got num_envs={self.task.num_envs}")
+        if self.task.control_mode != "pd_joint_pos":
+            raise ValueError(f"experts act in control_mode 'pd_joint_pos'; got {self.task.control_mode!r}")
+        self.arm = ArmPlanner(self.task)
+        self.dt = self.task.control_timestep
+
+    # ------------------------------------------------------------------ episode
+    def run(self) -> ExpertOutcome:
+        """Act from the env's current (freshly reset) state until the script ends, then settle."""
+        self.steps, self.keyposes, self.success = 0, [], False
+        self.gripper = OPEN
+        self.target = self.qpos()
+        failure = ""
+        try:
+            self.solve()
+            self.hold(self.settle_steps, until_success=True)
+        except PlanningFailed as err:
+            failure = f"planning failed: {err}"
+        except EpisodeOver as err:
+            failure = str(err)
+        if not self.success and not failure:
+            failure = "task not solved"
+        return ExpertOutcome(self.success, self.steps, self.keyposes, "" if self.success else failure)
+
+    def solve(self) -> None:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ state
+    @property
+    def now(self) -> float:
+        return float(self.task.sim_time[0])
+
+    def qpos(self) -> np.ndarray:
+        return self.task.agent.robot.get_qpos()[0, :7].cpu().numpy().astype(np.float64)
+
+    def tcp_pose(self) -> sapien.Pose:
+        raw = self.task.agent.tcp_pose.raw_pose[0].cpu().numpy()
+        return sapien.Pose(p=raw[:3], q=raw[3:])
+
+    def on_carrier(self, pose: sapien.Pose) -> Callable[[float], sapien.Pose]:
+        """The future of ``pose``, rigidly attached to the moving fixture's carrier now: a
+        function of sim time ``t`` from the closed-form motion law (the expert's privileged
+        prediction)."""
+        task = self.task
+        ref = torch.tensor([self.now])
+        if isinstance(task, RotatingPhysManiEnv):
+            yaw_ref = float(task.fixture_yaw_at(ref)[0][0])
+            axis = task.fixture_center[0].cpu().numpy()
+
+            def at(t: float) -> sapien.Pose:
+                yaw = float(task.fixture_yaw_at(torch.tensor([t]))[0][0])
+                turn = sapien.Pose(q=_yaw_quat(yaw - yaw_ref))
+                return sapien.Pose(p=axis) * turn * sapien.Pose(p=-axis) * pose
+        else:
+            offset_ref = task.fixture_offset_at(ref)[0][0].cpu().numpy()
+
+            def at(t: float) -> sapien.Pose:
+                offset = task.fixture_offset_at(torch.tensor([t]))[0][0].cpu().numpy()
+                return sapien.Pose(p=offset - offset_ref) * pose
+        return at
+
+    # ------------------------------------------------------------------ primitives
+    def step(self, arm_target: np.ndarray) -> None:
+        self.target = arm_target
+        action = np.concatenate([arm_target, [self.gripper]]).astype(np.float32)
+        _, _, terminated, truncated, info = self.env.step(action)
+        self.steps += 1
+        self.success = bool(info["success"][0]) if torch.is_tensor(info["success"]) else bool(info["success"])
+        if bool(terminated) and not self.success:
+            raise EpisodeOver(f"episode terminated at step {self.steps}")
+        if bool(truncated):
+            raise EpisodeOver(f"episode truncated at step {self.steps}")
+
+    def follow(self, path: JointPath) -> None:
+        for row in path.positions:
+            self.step(row)
+
+    def move_rrt(self, pose: sapien.Pose) -> None:
+        """Collision-aware RRT-Connect move to ``pose``, retimed by TOPP-RA, then a keypose."""
+        self.follow(self.plan_rrt(pose))
+        self.record_keypose()
+
+    def plan_rrt(self, pose: sapien.Pose) -> JointPath:
+        path = self.arm.plan_rrt(pose, self.qpos())
+        if path is None:
+            raise PlanningFailed(f"RRT-Connect found no path to {np.round(pose.p, 3).tolist()}")
+        return path
+
+    def move_screw(self, pose: sapien.Pose) -> None:
+        """Straight TCP move (screw motion) to ``pose``, retimed by TOPP-RA, then a keypose."""
+        path = self.arm.plan_screw(pose, self.qpos())
+        if path is None:
+            raise PlanningFailed(f"no screw path to {np.round(pose.p, 3).tolist()}")
+        self.follow(path)
+        self.record_keypose()
+
+    def track(self, pose_at: Callable[[float], sapien.Pose], steps: int, ramp: int = 4) -> None:
+        """Follow a moving TCP pose ``pose_at(t)`` (t: sim time) for ``steps`` control steps by
+        IK at each step, aiming ``TRACKING_LEAD`` ahead; the first ``ramp`` steps blend from the
+        current command, so the arm picks up speed without a jump."""
+        start = self.arm.tcp_pose(self.target)
+        for k in range(steps):
+            goal = pose_at(self.now + self.dt + TRACKING_LEAD)
+            alpha = min(1.0, (k + 1) / ramp)
+            goal = _interpolate(start, goal, alpha)
+            qpos = self.arm.ik(goal, self.target)
+            if qpos is None:
+                raise PlanningFailed(f"no IK solution while tracking {np.round(goal.p, 3).tolist()}")
+            self.step(qpos)
+
+    def intercept(self, pose_at: Callable[[float], sapien.Pose], hover: float, then: float = 0.0,
+                  descend: bool = True, iterations: int = 3, max_wait: float = 3.0) -> None:
+        """Move by RRT-Connect to ``hover`` metres above where the moving ``pose_at`` will be
+        when the arm gets there, such that the hover pose (and ``pose_at`` itself, if the arm
+        will ``descend`` onto it) stays reachable for ``then`` seconds after arrival. The arrival time is the planned path's duration (fixed-point iteration
+        from a 1 s guess); where the meeting point is out of reach, the arm waits in 0.25 s
+        steps, up to ``max_wait``, for a later one."""
+        for wait in np.arange(0.0, max_wait, 0.25):
+            depart = self.now + wait
+            arrival, path = depart + 1.0, None
+            for _ in range(iterations):
+                path = self.arm.plan_rrt(lifted(pose_at(arrival), hover), self.qpos())
+                if path is None:
+                    break
+                arrival = depart + path.num_steps * self.dt
+            heights = (hover, 0.0) if descend else (hover,)
+            if path is not None and self._reachable(pose_at, heights, arrival, then, path.positions[-1]):
+                self.hold(int(round(wait / self.dt)))
+                self.follow(path)
+                self.record_keypose()
+                return
+        raise PlanningFailed(f"no reachable meeting point within {max_wait} s")
+
+    def _reachable(self, pose_at, heights, start: float, duration: float, seed: np.ndarray) -> bool:
+        """Can IK follow ``pose_at`` lifted by each of ``heights`` over [start, start +
+        duration], going on from ``seed``?"""
+        for height in heights:
+            qpos = seed
+            for t in np.linspace(start, start + duration, 5):
+                qpos = self.arm.ik(lifted(pose_at(t), height), qpos)
+                if qpos is None:
+                    return False
+        return True
+
+    def descend_onto(self, pose_at: Callable[[float], sapien.Pose], hover: float, duration: float) -> None:
+        """From ``hover`` above the moving ``pose_at``, track it while descending onto it at
+        constant speed over ``duration`` seconds, then a keypose."""
+        start = self.now
+
+        def descending(t):
+            return lifted(pose_at(t), hover * max(0.0, 1.0 - (t - start) / duration))
+
+        self.track(descending, int(round(duration / self.dt)) + 2)
+        self.record_keypose()
+
+    def grip(self, state: float, steps: int = 6, pose_at: Callable[[float], sapien.Pose] | None = None) -> None:
+        """Open or close the gripper over ``steps`` steps, holding still or tracking ``pose_at``;
+        the keypose is recorded where the command changes."""
+        self.gripper = state
+        self.record_keypose()
+        if pose_at is None:
+            self.hold(steps)
+        else:
+            self.track(pose_at, steps, ramp=1)
+
+    def hold(self, steps: int, until_success: bool = False) -> None:
+        for _ in range(steps):
+            if until_success and self.success:
+                return
+            self.step(self.target)
+
+    def record_keypose(self) -> None:
+        pose = self.tcp_pose()
+        self.keyposes.append(Keypose(self.steps, np.concatenate([pose.p, pose.q]), self.gripper == OPEN))
+
+
+def down_pose(p, yaw: float = 0.0, tilt: float = 0.0) -> sapien.Pose:
+    """TCP pose at ``p`` pointing down, turned by ``yaw`` (rad) about world z from the rest
+    orientation (yaw 0: TCP x along world +x, fingers closing along world y), its approach axis
+    tilted by ``tilt`` (rad) from straight down toward the TCP's x axis, which reaches further
+    out. The rotation is Rz(yaw) Ry(-tilt) Rx(pi)."""
+    rotation = (sapien.Pose(q=[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+                * sapien.Pose(q=[math.cos(tilt / 2), 0.0, -math.sin(tilt / 2), 0.0])
+                * sapien.Pose(q=[0.0, 1.0, 0.0, 0.0]))
+    return sapien.Pose(p=np.asarray(p, dtype=np.float64), q=rotation.q)
+
+
+def down_yaw(pose: sapien.Pose) -> float:
+    """The ``yaw`` of a (untilted) :func:`down_pose`: 2 atan2(q_y, q_x) for wxyz q."""
+    _, x, y, _ = pose.q
+    return 2 * math.atan2(y, x)
+
+
+def lifted(pose: sapien.Pose, dz: float) -> sapien.Pose:
+    """``pose`` moved by ``dz`` metres along world z."""
+    return sapien.Pose(p=pose.p + np.array([0.0, 0.0, dz]), q=pose.q)
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+def _interpolate(a: sapien.Pose, b: sapien.Pose, alpha: float) -> sapien.Pose:
+    """Linear in position, spherical-linear in rotation; ``alpha`` in [0, 1]."""
+    if alpha >= 1.0:
+        return b
+    qa, qb = np.asarray(a.q, dtype=np.float64), np.asarray(b.q, dtype=np.float64)
+    if np.dot(qa, qb) < 0:
+        qb = -qb
+    angle = math.acos(min(1.0, float(np.dot(qa, qb))))
+    if angle < 1e-6:
+        q = qb
+    else:
+        q = (math.sin((1 - alpha) * angle) * qa + math.sin(alpha * angle) * qb) / math.sin(angle)
+    return sapien.Pose(p=(1 - alpha) * a.p + alpha * b.p, q=q / np.linalg.norm(q))

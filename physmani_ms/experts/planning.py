@@ -1,0 +1,139 @@
+"""Motion generation for the Panda experts: RRT-Connect (OMPL through mplib), screw motions,
+TOPP-RA time-parameterisation under explicit joint limits, and Jacobian IK for tracking.
+
+Conventions
+- Poses are ``sapien.Pose`` in the world frame (metres, wxyz quaternions) of the panda's TCP
+  link ``panda_hand_tcp``; the planner converts them to the robot's base frame itself.
+- Joint vectors are the 7 arm joints (radians); mplib's 9-vector (arm + 2 fingers) is padded
+  and cut here, so callers never see it.
+- Paths are sampled at the env's control period (50 ms): row ``k`` is the ``pd_joint_pos``
+  target of the k-th control step after the path starts.
+- Time-parameterisation is mplib's TOPP (TOPP-RA via ``toppra``) under the limits below.
+- Every planning call is bounded in time (``planning_time`` seconds of OMPL search, a fixed
+  number of IK restarts), and a failure returns ``None``: it never raises and never hangs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mplib
+import numpy as np
+import sapien
+
+from mani_skill.envs.sapien_env import BaseEnv
+
+# Franka Emika Panda joint limits (datasheet, "Robot and interface specifications"), rad/s and
+# rad/s^2, and the fraction of them the experts plan under. These are the only limits the
+# experts use: TOPP-RA retimes every RRT and screw path under them.
+PANDA_MAX_JOINT_VELOCITY = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+PANDA_MAX_JOINT_ACCELERATION = np.array([15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0])
+VELOCITY_FRACTION = 0.9
+ACCELERATION_FRACTION = 0.5
+JOINT_VELOCITY_LIMITS = VELOCITY_FRACTION * PANDA_MAX_JOINT_VELOCITY
+JOINT_ACCELERATION_LIMITS = ACCELERATION_FRACTION * PANDA_MAX_JOINT_ACCELERATION
+
+TCP_LINK = "panda_hand_tcp"
+ARM_DOF = 7
+
+
+@dataclass
+class JointPath:
+    """A time-parameterised joint path: ``positions`` [n, 7] rad, one row per control step."""
+
+    positions: np.ndarray
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.positions)
+
+
+class ArmPlanner:
+    """mplib planner of one env's Panda, with the table top as a collision point cloud."""
+
+    def __init__(self, env: BaseEnv, planning_time: float = 1.0, table_clearance: float = 0.005):
+        self.env = env
+        self.dt = env.control_timestep
+        self.planning_time = planning_time
+        robot = env.agent.robot
+        self.planner = mplib.Planner(
+            urdf=env.agent.urdf_path,
+            srdf=env.agent.urdf_path.replace(".urdf", ".srdf"),
+            user_link_names=[link.get_name() for link in robot.get_links()],
+            user_joint_names=[joint.get_name() for joint in robot.get_active_joints()],
+            move_group=TCP_LINK,
+            joint_vel_limits=JOINT_VELOCITY_LIMITS,
+            joint_acc_limits=JOINT_ACCELERATION_LIMITS,
+        )
+        base = robot.pose.raw_pose[0].cpu().numpy()
+        self.planner.set_base_pose(base)
+        self.base = sapien.Pose(p=base[:3], q=base[3:])
+        self._tcp_index = self.planner.link_name_2_idx[TCP_LINK]
+        # The table top (z = 0) as a sheet of points around the workspace, less the robot's foot.
+        xs, ys = np.meshgrid(np.linspace(-0.9, 0.5, 57), np.linspace(-0.6, 0.6, 49))
+        table = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, -table_clearance)], axis=1)
+        foot = np.linalg.norm(table[:, :2] - base[None, :2], axis=1) < 0.2
+        self.planner.update_point_cloud(table[~foot], radius=0.01)
+
+    # ------------------------------------------------------------------ kinematics
+    def _full(self, arm_qpos: np.ndarray) -> np.ndarray:
+        return np.concatenate([arm_qpos, [0.04, 0.04]])
+
+    def _goal(self, pose: sapien.Pose) -> np.ndarray:
+        local = self.base.inv() * pose
+        return np.concatenate([local.p, local.q]).astype(np.float64)
+
+    def tcp_pose(self, arm_qpos: np.ndarray) -> sapien.Pose:
+        """Forward kinematics: the TCP's world pose at joint positions ``arm_qpos`` [7]."""
+        model = self.planner.pinocchio_model
+        model.compute_forward_kinematics(self._full(arm_qpos))
+        local = model.get_link_pose(self._tcp_index)
+        return self.base * sapien.Pose(p=local[:3], q=local[3:])
+
+    def ik(self, pose: sapien.Pose, seed: np.ndarray, tolerance: float = 2e-3) -> np.ndarray | None:
+        """Joint positions [7] that put the TCP at ``pose``, found by damped-least-squares IK
+        from ``seed`` (so consecutive targets give consecutive, smooth solutions); ``None`` if
+        it does not converge to within ``tolerance`` (metres + radians) inside joint limits."""
+        qpos, _, _ = self.planner.pinocchio_model.compute_IK_CLIK(
+            self._tcp_index, self._goal(pose), self._full(seed), [], eps=1e-5, max_iter=1000
+        )
+        qpos = np.asarray(qpos)[:ARM_DOF]
+        limits = self.planner.joint_limits[:ARM_DOF]
+        if np.any(qpos < limits[:, 0]) or np.any(qpos > limits[:, 1]):
+            return None
+        reached = self.tcp_pose(qpos)
+        error = np.linalg.norm(reached.p - pose.p) + _angle_between(reached.q, pose.q)
+        return qpos if error < tolerance else None
+
+    # ------------------------------------------------------------------ planning
+    def plan_rrt(self, pose: sapien.Pose, qpos: np.ndarray) -> JointPath | None:
+        """Collision-aware RRT-Connect path to ``pose``, retimed by TOPP-RA; ``None`` on failure.
+        The goal configuration is the IK solution nearest ``qpos`` (tried from ``qpos`` first)."""
+        goal = self.ik(pose, qpos)
+        if goal is None:
+            status, goals = self.planner.IK(self._goal(pose), self._full(qpos), n_init_qpos=10)
+            if status != "Success":
+                return None
+            goal = min((g[:ARM_DOF] for g in goals), key=lambda g: np.linalg.norm(g - qpos))
+        result = self.planner.plan_qpos_to_qpos(
+            [self._full(goal)], self._full(qpos), time_step=self.dt,
+            planning_time=self.planning_time, rrt_range=0.0, use_point_cloud=True,
+        )
+        return self._path(result)
+
+    def plan_screw(self, pose: sapien.Pose, qpos: np.ndarray) -> JointPath | None:
+        """Straight-line-and-rotation (screw) path of the TCP to ``pose``, retimed by TOPP-RA;
+        ``None`` if it leaves the reachable set or collides."""
+        result = self.planner.plan_screw(self._goal(pose), self._full(qpos), time_step=self.dt,
+                                         wrt_world=False)
+        return self._path(result)
+
+    def _path(self, result: dict) -> JointPath | None:
+        if result["status"] != "Success" or len(result["position"]) == 0:
+            return None
+        return JointPath(np.asarray(result["position"])[:, :ARM_DOF])
+
+
+def _angle_between(q1: np.ndarray, q2: np.ndarray) -> float:
+    """Rotation angle (rad) between two wxyz unit quaternions."""
+    return 2 * np.arccos(min(1.0, abs(float(np.dot(q1, q2)))))
