@@ -63,6 +63,28 @@ class Expert:
     """Output JSON {env_id, episodes: [{seed, success, steps, wall_s, failure}], success_rate}."""
 
 
+@dataclass
+class Collect:
+    """Collect successful expert demos (state mode) as ManiSkill trajectory files with keyposes
+    and a 100/20/40 split; then render observations by replaying env states. Resumable."""
+
+    out: Path = Path("outputs/demos")
+    """Dataset root; each task goes to OUT/<env_id>/."""
+    env_id: str = "PhysManiPickCube-v1"
+    all_tasks: bool = False
+    """Collect every task that has an expert (ignores --env-id)."""
+    num_success: int = 160
+    observations: str = "keyposes"
+    """Frames to render: keyposes (step 0 + each keypose), all (every step) or none."""
+
+
+@dataclass
+class DatasetInfo:
+    """Validate a dataset root and print episodes per task and split, keyposes, frames, size."""
+
+    root: tyro.conf.Positional[Path]
+
+
 def _tasks(_: Tasks) -> None:
     from physmani_ms.tasks import ALL_ENV_IDS
     from mani_skill.utils.registration import REGISTERED_ENVS
@@ -101,8 +123,27 @@ def _expert(args: Expert) -> None:
     run_expert_job(args.env_id, args.seeds, args.json)
 
 
+def _collect(args: Collect) -> None:
+    from physmani_ms.data.collect import collect, collect_all
+    from physmani_ms.data.dataset import summary_table, validate_task
+
+    observations = None if args.observations == "none" else args.observations
+    if args.all_tasks:
+        dirs = collect_all(args.num_success, args.out, observations)
+    else:
+        dirs = [collect(args.env_id, args.num_success, args.out, observations)]
+    print(summary_table([validate_task(d) for d in dirs]))
+
+
+def _dataset_info(args: DatasetInfo) -> None:
+    from physmani_ms.data.dataset import summary_table, task_dirs, validate_task
+
+    print(summary_table([validate_task(d) for d in task_dirs(args.root)]))
+
+
 COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
-            "expert": (Expert, _expert)}
+            "expert": (Expert, _expert), "collect": (Collect, _collect),
+            "dataset-info": (DatasetInfo, _dataset_info)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -244,8 +244,14 @@ class Expert:
             self.step(self.target)
 
     def record_keypose(self) -> None:
+        """Record the current TCP pose and gripper command; a second keypose at the same step
+        (a gripper change right where a move ended) replaces the first."""
         pose = self.tcp_pose()
-        self.keyposes.append(Keypose(self.steps, np.concatenate([pose.p, pose.q]), self.gripper == OPEN))
+        keypose = Keypose(self.steps, np.concatenate([pose.p, pose.q]), self.gripper == OPEN)
+        if self.keyposes and self.keyposes[-1].step == self.steps:
+            self.keyposes[-1] = keypose
+        else:
+            self.keyposes.append(keypose)
 
 
 def down_pose(p, yaw: float = 0.0, tilt: float = 0.0) -> sapien.Pose:

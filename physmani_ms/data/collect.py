@@ -1,0 +1,195 @@
+"""Demo collection: run an expert in ``state`` mode over consecutive seeds until it has N
+successes, and write ManiSkill's own trajectory files with keyposes and a split manifest.
+
+Layout of ``OUT/<env_id>/``
+- ``shards/seed_XXXXXX.{h5,json}``: one successful episode each, written by ManiSkill's
+  ``RecordEpisode`` (env states, actions, rewards, success) plus ``keyposes/{step, tcp_pose,
+  gripper_open}`` in its ``traj_0`` group and ``instruction``/``keyposes`` in its JSON episode.
+  A shard is written in a temporary folder and moved in, the ``.json`` last: a shard counts only
+  once its ``.json`` exists, so an interrupted episode leaves nothing behind.
+- ``attempts.json``: every seed tried, with success, steps, wall time and failure (atomic).
+- ``trajectory.{h5,json}``: the shards merged in seed order (``traj_0`` ... ``traj_{N-1}``),
+  rebuilt atomically from the shards at the end of every run, so that an interrupted and resumed
+  collection writes the same file as an uninterrupted one.
+  ``python -m mani_skill.trajectory.replay_trajectory --traj-path .../trajectory.h5
+  --use-env-states`` replays it.
+- ``split.json``: train/val/test seeds, 100/20/40 of 160 (the same proportions for other N), a
+  deterministic function of the successful seeds (:func:`split_seeds`).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+from mani_skill.utils.wrappers.record import RecordEpisode
+from tqdm import tqdm
+
+from physmani_ms.atomic_io import atomic_path, write_text_atomic
+from physmani_ms.data.instructions import instruction_for
+from physmani_ms.data.observations import FRAME_CHOICES, observations_done, replay_observations
+from physmani_ms.experts import Keypose, expert_env_ids, expert_for
+from physmani_ms.experts.runner import make_expert_env
+
+SPLIT_FRACTIONS = {"train": 100 / 160, "val": 20 / 160, "test": 40 / 160}
+SPLIT_SEED = 0
+TRAJECTORY = "trajectory"
+
+
+class _KeepOpen(gym.Wrapper):
+    """Lets one env serve a fresh ``RecordEpisode`` per episode: closing the recorder closes
+    its files, not the env."""
+
+    def close(self):
+        pass
+
+
+def split_seeds(seeds: list[int]) -> dict[str, list[int]]:
+    """Train/val/test seeds: the sorted seeds shuffled by a fixed RNG, then cut by
+    ``SPLIT_FRACTIONS`` (100/20/40 for 160). Each split is returned sorted."""
+    order = np.random.default_rng(SPLIT_SEED).permutation(sorted(seeds))
+    n_train = round(SPLIT_FRACTIONS["train"] * len(order))
+    n_val = round(SPLIT_FRACTIONS["val"] * len(order))
+    cuts = {"train": order[:n_train], "val": order[n_train:n_train + n_val], "test": order[n_train + n_val:]}
+    return {name: sorted(int(s) for s in part) for name, part in cuts.items()}
+
+
+def shard_path(task_dir: Path, seed: int) -> Path:
+    return task_dir / "shards" / f"seed_{seed:06d}.h5"
+
+
+def committed_seeds(task_dir: Path) -> list[int]:
+    """Seeds whose shard is complete (its ``.json`` exists)."""
+    return sorted(int(p.stem.removeprefix("seed_")) for p in (task_dir / "shards").glob("seed_*.json"))
+
+
+def _load_attempts(task_dir: Path) -> dict[int, dict]:
+    path = task_dir / "attempts.json"
+    if not path.exists():
+        return {}
+    return {int(seed): record for seed, record in json.loads(path.read_text()).items()}
+
+
+def record_episode(env: gym.Env, env_id: str, seed: int, task_dir: Path) -> dict:
+    """Run the expert on ``seed`` under a ``RecordEpisode``; commit a shard if it succeeds.
+    Returns the attempt record ``{success, steps, wall_s, failure}``."""
+    shards = task_dir / "shards"
+    shards.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory(dir=shards, prefix=".tmp-") as tmp:
+        recorder = RecordEpisode(_KeepOpen(env), tmp, trajectory_name="episode", save_video=False,
+                                 save_on_reset=False, record_env_state=True, source_type="motionplanning",
+                                 source_desc="physmani-ms privileged scripted expert")
+        recorder.reset(seed=seed)
+        outcome = expert_for(env_id)(recorder).run()
+        if outcome.success:
+            recorder.flush_trajectory()
+        recorder.close()
+        if outcome.success:
+            h5, js = Path(tmp) / "episode.h5", Path(tmp) / "episode.json"
+            _add_keyposes(h5, js, outcome.keyposes, instruction_for(env_id, seed))
+            target = shard_path(task_dir, seed)
+            h5.replace(target)
+            js.replace(target.with_suffix(".json"))  # the commit
+    return dict(success=outcome.success, steps=outcome.steps,
+                wall_s=round(time.perf_counter() - start, 3), failure=outcome.failure)
+
+
+def _add_keyposes(h5_path: Path, json_path: Path, keyposes: list[Keypose], instruction: str) -> None:
+    with h5py.File(h5_path, "a") as f:
+        group = f["traj_0"].create_group("keyposes")
+        group.create_dataset("step", data=np.array([k.step for k in keyposes], dtype=np.int32))
+        group.create_dataset("tcp_pose", data=np.array([k.tcp_pose for k in keyposes], dtype=np.float32).reshape(-1, 7))
+        group.create_dataset("gripper_open", data=np.array([k.gripper_open for k in keyposes], dtype=bool))
+    meta = json.loads(json_path.read_text())
+    meta["episodes"][0].update(instruction=instruction, num_keyposes=len(keyposes))
+    json_path.write_text(json.dumps(meta, indent=2))
+
+
+def merged_seeds(task_dir: Path) -> list[int] | None:
+    """The seeds in ``trajectory.json``, in order, or ``None`` if there is none yet."""
+    path = task_dir / f"{TRAJECTORY}.json"
+    if not path.exists() or not (task_dir / f"{TRAJECTORY}.h5").exists():
+        return None
+    return [ep["episode_seed"] for ep in json.loads(path.read_text())["episodes"]]
+
+
+def merge_shards(task_dir: Path, seeds: list[int]) -> None:
+    """Write ``trajectory.{h5,json}`` from the shards of ``seeds`` (in that order), atomically,
+    the ``.json`` last; and ``split.json``."""
+    episodes, meta = [], None
+    with atomic_path(task_dir / f"{TRAJECTORY}.h5") as tmp:
+        with h5py.File(tmp, "w") as out:
+            for episode_id, seed in enumerate(seeds):
+                path = shard_path(task_dir, seed)
+                with h5py.File(path, "r") as shard:
+                    shard.copy(shard["traj_0"], out, name=f"traj_{episode_id}")
+                shard_meta = json.loads(path.with_suffix(".json").read_text())
+                meta = meta or shard_meta
+                episodes.append(dict(shard_meta["episodes"][0], episode_id=episode_id))
+    meta = dict(meta, episodes=episodes)
+    meta.pop("commit_info", None)  # a property of the checkout, not of the data
+    write_text_atomic(task_dir / f"{TRAJECTORY}.json", json.dumps(meta, indent=2))
+    split = split_seeds(seeds)
+    episode_of = {seed: i for i, seed in enumerate(seeds)}
+    manifest = {name: dict(seeds=part, episode_ids=[episode_of[s] for s in part]) for name, part in split.items()}
+    write_text_atomic(task_dir / "split.json", json.dumps(manifest, indent=2))
+
+
+def collect(env_id: str, num_success: int, out: Path, observations: str | None = "keyposes",
+            progress: bool = True, first_seed: int = 0, max_attempts: int | None = None) -> Path:
+    """Collect ``num_success`` successful demos of ``env_id`` into ``out/<env_id>/`` from
+    seed ``first_seed`` on, resuming whatever an earlier run of the same folder left, then
+    render their ``observations`` frames ("keyposes", "all" or None); returns the task folder.
+    Gives up (ValueError) after ``max_attempts`` seeds (default 3 N)."""
+    expert_for(env_id)
+    if num_success < 1:
+        raise ValueError(f"invalid num_success {num_success}; allowed: an int >= 1")
+    if observations is not None and observations not in FRAME_CHOICES:
+        raise ValueError(f"invalid observations {observations!r}; allowed: {', '.join(FRAME_CHOICES)} or none")
+    max_attempts = 3 * num_success if max_attempts is None else max_attempts
+    task_dir = Path(out) / env_id
+    attempts = _load_attempts(task_dir)
+    for seed in committed_seeds(task_dir):  # committed, but the process died before attempts.json
+        attempts.setdefault(seed, dict(success=True, steps=None, wall_s=None, failure=""))
+    seed = max(attempts, default=first_seed - 1) + 1
+    successes = [s for s, a in sorted(attempts.items()) if a["success"]]
+    env = None
+    bar = tqdm(total=num_success, initial=min(len(successes), num_success), desc=env_id, disable=not progress)
+    try:
+        while len(successes) < num_success:
+            if len(attempts) >= max_attempts:
+                raise ValueError(f"expert of {env_id} reached only {len(successes)}/{num_success} successes "
+                                 f"in {len(attempts)} seeds; raise max_attempts or fix the expert")
+            env = env or make_expert_env(env_id)
+            attempts[seed] = record_episode(env, env_id, seed, task_dir)
+            write_text_atomic(task_dir / "attempts.json",
+                              json.dumps({str(s): a for s, a in sorted(attempts.items())}, indent=2))
+            if attempts[seed]["success"]:
+                successes.append(seed)
+                bar.update(1)
+            seed += 1
+    finally:
+        bar.close()
+        if env is not None:
+            env.close()
+    seeds = successes[:num_success]
+    if merged_seeds(task_dir) != seeds:
+        merge_shards(task_dir, seeds)
+    if observations is not None and not observations_done(task_dir, observations, len(seeds)):
+        replay_observations(task_dir, observations, progress=progress)
+    return task_dir
+
+
+def collect_all(num_success: int, out: Path, observations: str | None = "keyposes",
+                env_ids: list[str] | None = None) -> list[Path]:
+    """:func:`collect` for every task with an expert (or ``env_ids``), with overall progress."""
+    env_ids = expert_env_ids() if not env_ids else env_ids
+    for env_id in env_ids:
+        expert_for(env_id)
+    return [collect(env_id, num_success, out, observations) for env_id in tqdm(env_ids, desc="tasks")]

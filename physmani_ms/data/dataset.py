@@ -1,0 +1,192 @@
+"""Reading demo datasets: validation (``physmani-ms dataset-info``) and the policy's samples.
+
+A dataset root holds one folder per env id, as written by ``collect.py`` (``trajectory.h5``,
+``trajectory.json``, ``split.json``) and ``observations.py`` (``observations.h5``).
+
+A sample (:class:`KeyposeDataset`) is one keyframe of one episode:
+- the frame's observation: ``rgb`` [C, H, W, 3] uint8, ``depth`` [C, H, W] int16 mm,
+  ``segmentation`` [C, H, W] int16, ``intrinsic_cv`` [C, 3, 3], ``extrinsic_cv`` [C, 3, 4];
+- ``proprio_history`` [history, 8]: TCP pose (p xyz, q wxyz) and finger opening (m, the sum of
+  the two finger joints) at this keyframe and the ones before it, oldest first (the first
+  keyframe repeats where the episode is shorter);
+- ``next_keyposes`` [horizon, 8]: the next keyposes' TCP pose and gripper command (1 open,
+  0 closed), the last one repeating past the episode's end;
+- ``instruction``, ``env_id``, ``seed``, ``step``, ``target_pose`` [7], ``target_id``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+SPLITS = ("train", "val", "test")
+OBS_KEYS = ("rgb", "depth", "segmentation", "intrinsic_cv", "extrinsic_cv")
+
+
+def task_dirs(root: Path) -> list[Path]:
+    """The task folders under ``root`` (those with a ``trajectory.json``), sorted by name."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"dataset folder {str(root)!r} does not exist")
+    dirs = sorted(p.parent for p in root.glob("*/trajectory.json"))
+    if not dirs:
+        raise ValueError(f"no task folders (*/trajectory.json) under {str(root)!r}")
+    return dirs
+
+
+def _corrupt(path: Path, why: str) -> ValueError:
+    return ValueError(f"corrupt dataset file {str(path)!r}: {why}")
+
+
+def _read_json(path: Path) -> dict:
+    if not path.exists():
+        raise _corrupt(path, "missing")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise _corrupt(path, f"not valid JSON ({err.msg if hasattr(err, 'msg') else err})") from None
+
+
+def _open_h5(path: Path) -> h5py.File:
+    if not path.exists():
+        raise _corrupt(path, "missing")
+    try:
+        return h5py.File(path, "r")
+    except OSError as err:
+        raise _corrupt(path, f"not a readable HDF5 file ({str(err).splitlines()[0]})") from None
+
+
+@dataclass
+class TaskSummary:
+    env_id: str
+    episodes: int
+    splits: dict[str, int]
+    keyposes: int
+    observation_frames: int  # 0 without observations.h5
+    bytes_on_disk: int
+
+
+def validate_task(task_dir: Path) -> TaskSummary:
+    """Check one task folder's files against each other; a one-line ValueError naming the file
+    at the first problem."""
+    task_dir = Path(task_dir)
+    meta_path, h5_path = task_dir / "trajectory.json", task_dir / "trajectory.h5"
+    meta = _read_json(meta_path)
+    try:
+        env_id, episodes = meta["env_info"]["env_id"], meta["episodes"]
+    except (KeyError, TypeError):
+        raise _corrupt(meta_path, "no env_info.env_id or episodes") from None
+    keyposes = 0
+    with _open_h5(h5_path) as f:
+        for ep in episodes:
+            name = f"traj_{ep['episode_id']}"
+            try:
+                traj = f[name]
+                actions = traj["actions"].shape[0]
+                states = traj["env_states/actors"][next(iter(traj["env_states/actors"]))].shape[0]
+                steps = traj["keyposes/step"][:]
+                success = bool(traj["success"][-1])
+            except (KeyError, OSError, StopIteration) as err:
+                raise _corrupt(h5_path, f"episode {name} is incomplete ({err})") from None
+            if actions != ep["elapsed_steps"] or states != actions + 1:
+                raise _corrupt(h5_path, f"episode {name} has {actions} actions and {states} states, "
+                                        f"expected {ep['elapsed_steps']} and {ep['elapsed_steps'] + 1}")
+            if len(steps) == 0 or steps.max() > actions or not success:
+                raise _corrupt(h5_path, f"episode {name} has keyposes past its end, none, or no final success")
+            keyposes += len(steps)
+    split_path = task_dir / "split.json"
+    split = _read_json(split_path)
+    seeds = sorted(ep["episode_seed"] for ep in episodes)
+    try:
+        split_seeds = sorted(s for name in SPLITS for s in split[name]["seeds"])
+    except (KeyError, TypeError):
+        raise _corrupt(split_path, f"needs {', '.join(SPLITS)} with seeds") from None
+    if split_seeds != seeds:
+        raise _corrupt(split_path, "its seeds are not a partition of the episodes' seeds")
+    frames = 0
+    obs_path = task_dir / "observations.h5"
+    if obs_path.exists():
+        with _open_h5(obs_path) as f:
+            for ep in episodes:
+                name = f"traj_{ep['episode_id']}"
+                try:
+                    group = f[name]
+                    n = group["step"].shape[0]
+                    bad = [k for k in OBS_KEYS if group[k].shape[0] != n]
+                except (KeyError, OSError) as err:
+                    raise _corrupt(obs_path, f"episode {name} is incomplete ({err})") from None
+                if bad:
+                    raise _corrupt(obs_path, f"episode {name}: {', '.join(bad)} do not have {n} frames")
+                frames += n
+    size = sum(p.stat().st_size for p in task_dir.iterdir() if p.is_file())
+    return TaskSummary(env_id, len(episodes), {name: len(split[name]["seeds"]) for name in SPLITS},
+                       keyposes, frames, size)
+
+
+def summary_table(rows: list[TaskSummary]) -> str:
+    lines = ["| env id | episodes | train | val | test | keyposes | obs frames | MB |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r.env_id} | {r.episodes} | {r.splits['train']} | {r.splits['val']} | "
+                     f"{r.splits['test']} | {r.keyposes} | {r.observation_frames} | {r.bytes_on_disk / 1e6:.1f} |")
+    return "\n".join(lines)
+
+
+class KeyposeDataset:
+    """Policy training samples (see the module docstring) of one split, over the task folders
+    of ``root`` (or those of ``env_ids``). Needs ``observations.h5`` with keypose frames."""
+
+    def __init__(self, root: Path, split: str = "train", env_ids: list[str] | None = None,
+                 history: int = 3, horizon: int = 1):
+        if split not in SPLITS:
+            raise ValueError(f"invalid split {split!r}; allowed: {', '.join(SPLITS)}")
+        self.history, self.horizon = history, horizon
+        self.samples: list[tuple[Path, str, int]] = []
+        dirs = task_dirs(root)
+        if env_ids:
+            known = {d.name for d in dirs}
+            missing = [e for e in env_ids if e not in known]
+            if missing:
+                raise ValueError(f"no data for {missing[0]!r} under {str(root)!r}; present: {', '.join(sorted(known))}")
+            dirs = [d for d in dirs if d.name in env_ids]
+        for task_dir in dirs:
+            split_ids = _read_json(task_dir / "split.json")[split]["episode_ids"]
+            obs_path = task_dir / "observations.h5"
+            if not obs_path.exists():
+                raise ValueError(f"no observations.h5 in {str(task_dir)!r}; collect with --observations keyposes")
+            with _open_h5(task_dir / "trajectory.h5") as f:
+                counts = {i: len(f[f"traj_{i}/keyposes/step"]) for i in split_ids}
+            for i in split_ids:
+                self.samples += [(task_dir, f"traj_{i}", j) for j in range(counts[i])]
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> dict:
+        task_dir, name, j = self.samples[index]
+        with h5py.File(task_dir / "trajectory.h5", "r") as f:
+            kp = f[name]["keyposes"]
+            poses, opens = kp["tcp_pose"][:], kp["gripper_open"][:].astype(np.float32)
+            steps = kp["step"][:]
+        with h5py.File(task_dir / "observations.h5", "r") as f:
+            obs = f[name]
+            frame_steps = obs["step"][:]
+            # frame 0 is the reset; frame of keypose k is the one at its step
+            frame = int(np.searchsorted(frame_steps, 0 if j == 0 else steps[j - 1]))
+            sample = {k: obs[k][frame] for k in OBS_KEYS}
+            past = [int(np.searchsorted(frame_steps, 0 if i <= 0 else steps[i - 1]))
+                    for i in range(j - self.history + 1, j + 1)]
+            tcp, qpos = obs["tcp_pose"][:], obs["qpos"][:]
+            sample["proprio_history"] = np.concatenate(
+                [tcp[past], (qpos[past, 7] + qpos[past, 8])[:, None]], axis=1).astype(np.float32)
+            sample["target_pose"] = obs["target_pose"][frame]
+            sample.update(instruction=str(obs.attrs["instruction"]), seed=int(obs.attrs["seed"]),
+                          target_id=int(obs.attrs["target_id"]), step=int(frame_steps[frame]))
+        ahead = np.minimum(np.arange(j, j + self.horizon), len(steps) - 1)
+        sample["next_keyposes"] = np.concatenate([poses[ahead], opens[ahead, None]], axis=1)
+        sample["env_id"] = task_dir.name
+        return sample
