@@ -24,7 +24,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import h5py
 import numpy as np
 from mani_skill.utils.wrappers.record import RecordEpisode
@@ -39,14 +38,6 @@ from physmani_ms.experts.runner import make_expert_env
 SPLIT_FRACTIONS = {"train": 100 / 160, "val": 20 / 160, "test": 40 / 160}
 SPLIT_SEED = 0
 TRAJECTORY = "trajectory"
-
-
-class _KeepOpen(gym.Wrapper):
-    """Lets one env serve a fresh ``RecordEpisode`` per episode: closing the recorder closes
-    its files, not the env."""
-
-    def close(self):
-        pass
 
 
 def split_seeds(seeds: list[int]) -> dict[str, list[int]]:
@@ -75,21 +66,22 @@ def _load_attempts(task_dir: Path) -> dict[int, dict]:
     return {int(seed): record for seed, record in json.loads(path.read_text()).items()}
 
 
-def record_episode(env: gym.Env, env_id: str, seed: int, task_dir: Path) -> dict:
-    """Run the expert on ``seed`` under a ``RecordEpisode``; commit a shard if it succeeds.
-    Returns the attempt record ``{success, steps, wall_s, failure}``."""
+def record_episode(env_id: str, seed: int, task_dir: Path) -> dict:
+    """Run the expert on ``seed`` in a fresh env under a ``RecordEpisode`` (a fresh env, so that
+    an episode does not depend on the ones before it: a resumed collection reproduces it); commit
+    a shard if it succeeds. Returns the attempt record ``{success, steps, wall_s, failure}``."""
     shards = task_dir / "shards"
     shards.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=shards, prefix=".tmp-") as tmp:
-        recorder = RecordEpisode(_KeepOpen(env), tmp, trajectory_name="episode", save_video=False,
+        recorder = RecordEpisode(make_expert_env(env_id), tmp, trajectory_name="episode", save_video=False,
                                  save_on_reset=False, record_env_state=True, source_type="motionplanning",
                                  source_desc="physmani-ms privileged scripted expert")
         recorder.reset(seed=seed)
         outcome = expert_for(env_id)(recorder).run()
         if outcome.success:
             recorder.flush_trajectory()
-        recorder.close()
+        recorder.close()  # closes the env too
         if outcome.success:
             h5, js = Path(tmp) / "episode.h5", Path(tmp) / "episode.json"
             _add_keyposes(h5, js, outcome.keyposes, instruction_for(env_id, seed))
@@ -159,15 +151,13 @@ def collect(env_id: str, num_success: int, out: Path, observations: str | None =
         attempts.setdefault(seed, dict(success=True, steps=None, wall_s=None, failure=""))
     seed = max(attempts, default=first_seed - 1) + 1
     successes = [s for s, a in sorted(attempts.items()) if a["success"]]
-    env = None
     bar = tqdm(total=num_success, initial=min(len(successes), num_success), desc=env_id, disable=not progress)
     try:
         while len(successes) < num_success:
             if len(attempts) >= max_attempts:
                 raise ValueError(f"expert of {env_id} reached only {len(successes)}/{num_success} successes "
                                  f"in {len(attempts)} seeds; raise max_attempts or fix the expert")
-            env = env or make_expert_env(env_id)
-            attempts[seed] = record_episode(env, env_id, seed, task_dir)
+            attempts[seed] = record_episode(env_id, seed, task_dir)
             write_text_atomic(task_dir / "attempts.json",
                               json.dumps({str(s): a for s, a in sorted(attempts.items())}, indent=2))
             if attempts[seed]["success"]:
@@ -176,8 +166,6 @@ def collect(env_id: str, num_success: int, out: Path, observations: str | None =
             seed += 1
     finally:
         bar.close()
-        if env is not None:
-            env.close()
     seeds = successes[:num_success]
     if merged_seeds(task_dir) != seeds:
         merge_shards(task_dir, seeds)

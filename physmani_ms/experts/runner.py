@@ -35,20 +35,22 @@ def make_expert_env(env_id: str, **kwargs) -> gym.Env:
 
 
 def evaluate_expert(env_id: str, seeds: list[int], progress: bool = True) -> dict:
-    """Run the expert of ``env_id`` once per seed (a fresh ``reset(seed=...)``): the report
-    ``{"env_id", "episodes": [{"seed", "success", "steps", "wall_s", "failure"}], "success_rate"}``."""
+    """Run the expert of ``env_id`` once per seed, each in a fresh env (so that an episode does
+    not depend on the seeds run before it, as in collection): the report ``{"env_id",
+    "episodes": [{"seed", "success", "steps", "wall_s", "failure"}], "success_rate"}``; wall
+    time includes making the env (~0.2 s on CPU)."""
     expert_cls = expert_for(env_id)
-    env = make_expert_env(env_id)
     episodes = []
-    try:
-        for seed in tqdm(seeds, desc=env_id, disable=not progress):
-            start = time.perf_counter()
+    for seed in tqdm(seeds, desc=env_id, disable=not progress):
+        start = time.perf_counter()
+        env = make_expert_env(env_id)
+        try:
             env.reset(seed=seed)
             outcome = expert_cls(env).run()
-            episodes.append(dict(seed=seed, success=outcome.success, steps=outcome.steps,
-                                 wall_s=round(time.perf_counter() - start, 3), failure=outcome.failure))
-    finally:
-        env.close()
+        finally:
+            env.close()
+        episodes.append(dict(seed=seed, success=outcome.success, steps=outcome.steps,
+                             wall_s=round(time.perf_counter() - start, 3), failure=outcome.failure))
     rate = sum(e["success"] for e in episodes) / len(episodes)
     return dict(env_id=env_id, episodes=episodes, success_rate=rate)
 

@@ -1,0 +1,193 @@
+"""Demo datasets: collect -> replay gives the same states and success; an interrupted and
+resumed collection writes the same files; replayed observations equal live ones; the reader's
+samples agree with the expert's keyposes; broken files get a one-line error naming them."""
+
+import json
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+from mani_skill.trajectory.utils import index_dict
+
+from physmani_ms.cli import main
+from physmani_ms.data import collect as collect_module
+from physmani_ms.data.collect import collect, split_seeds
+from physmani_ms.data.dataset import KeyposeDataset, task_dirs, validate_task
+from physmani_ms.data.observations import frame_from_obs, make_render_env
+from physmani_ms.experts.runner import make_expert_env
+
+ENV_ID = "PhysManiPickCube-v1"
+NUM = 3
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    collect(ENV_ID, NUM, root, observations="keyposes", progress=False)
+    return root
+
+
+def _h5_tree(path):
+    """Every dataset of an HDF5 file, by name, as a numpy array."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+def test_files_are_maniskill_trajectories_with_keyposes(dataset):
+    task_dir = dataset / ENV_ID
+    meta = json.loads((task_dir / "trajectory.json").read_text())
+    assert meta["env_info"]["env_id"] == ENV_ID and meta["env_info"]["env_kwargs"]["obs_mode"] == "state"
+    assert [ep["episode_id"] for ep in meta["episodes"]] == list(range(NUM))
+    assert all(ep["success"] and ep["instruction"] for ep in meta["episodes"])
+    with h5py.File(task_dir / "trajectory.h5", "r") as f:
+        for ep in meta["episodes"]:
+            traj = f[f"traj_{ep['episode_id']}"]
+            assert traj["actions"].shape == (ep["elapsed_steps"], 8)
+            assert traj["keyposes/tcp_pose"].shape == (ep["num_keyposes"], 7)
+            assert np.all(np.diff(traj["keyposes/step"][:]) > 0)
+
+
+def test_replaying_actions_reaches_the_recorded_states_and_success(dataset):
+    """Independent of the recorder: reset a fresh env with the episode's seed, step its actions,
+    compare. (Fresh, because PhysX's CPU scene keeps contact state across resets, so an episode
+    replayed after another one drifts by a fraction of a millimetre.)"""
+    task_dir = dataset / ENV_ID
+    meta = json.loads((task_dir / "trajectory.json").read_text())
+    with h5py.File(task_dir / "trajectory.h5", "r") as f:
+        for ep in meta["episodes"]:
+            traj = f[f"traj_{ep['episode_id']}"]
+            env = make_expert_env(ENV_ID)
+            env.reset(seed=ep["episode_seed"])
+            for action in traj["actions"][:]:
+                *_, info = env.step(action)
+            final = index_dict(traj["env_states"], -1)
+            state = env.unwrapped.get_state_dict()
+            for name, value in final["actors"].items():
+                np.testing.assert_allclose(state["actors"][name][0].numpy(), value, atol=1e-4)
+            for name, value in final["articulations"].items():
+                np.testing.assert_allclose(state["articulations"][name][0].numpy(), value, atol=1e-4)
+            assert bool(info["success"][0]) == bool(traj["success"][-1]) is True
+            env.close()
+
+
+def test_maniskill_replay_tool_reproduces_the_success(dataset):
+    path = dataset / ENV_ID / "trajectory.h5"
+    run = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", str(path),
+                          "--use-env-states"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert f"{NUM}/{NUM}=100.00% demos saved" in run.stdout + run.stderr
+
+
+def test_interrupted_collection_resumes_to_the_same_files(dataset, tmp_path, monkeypatch):
+    real = collect_module.record_episode
+    calls = []
+
+    def interrupted(*args):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        calls.append(args[1])
+        return real(*args)
+
+    monkeypatch.setattr(collect_module, "record_episode", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        collect(ENV_ID, NUM, tmp_path, observations=None, progress=False)
+    # A process killed mid-episode leaves an uncommitted shard (no .json) behind.
+    shards = tmp_path / ENV_ID / "shards"
+    (shards / f"seed_{calls[-1] + 1:06d}.h5").write_bytes(b"half-written")
+    monkeypatch.setattr(collect_module, "record_episode", real)
+    collect(ENV_ID, NUM, tmp_path, observations=None, progress=False)
+
+    ours, reference = tmp_path / ENV_ID, dataset / ENV_ID
+    a, b = _h5_tree(ours / "trajectory.h5"), _h5_tree(reference / "trajectory.h5")
+    assert a.keys() == b.keys()
+    for name in a:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    for name in ("trajectory.json", "split.json"):
+        assert json.loads((ours / name).read_text()) == json.loads((reference / name).read_text())
+    attempts = json.loads((ours / "attempts.json").read_text())
+    assert sorted(map(int, attempts)) == list(range(len(attempts)))  # consecutive, no duplicates
+
+
+def test_replayed_observations_equal_live_ones(dataset):
+    """Step the recorded actions in a rendering env and compare its live observation at the
+    first keypose with the frame rendered by replaying the env state."""
+    task_dir = dataset / ENV_ID
+    with h5py.File(task_dir / "trajectory.h5", "r") as f:
+        actions = f["traj_0/actions"][:]
+        step = int(f["traj_0/keyposes/step"][0])
+    with h5py.File(task_dir / "observations.h5", "r") as f:
+        group = f["traj_0"]
+        index = list(group["step"][:]).index(step)
+        replayed = {k: group[k][index] for k in group if k != "step"}
+        seed = int(group.attrs["seed"])
+    env = make_render_env(ENV_ID)
+    obs, _ = env.reset(seed=seed)
+    for action in actions[:step]:
+        obs, *_ = env.step(action)
+    live = frame_from_obs(env.unwrapped, obs)
+    env.close()
+    for key in ("intrinsic_cv", "extrinsic_cv", "qpos", "tcp_pose", "target_pose"):
+        np.testing.assert_allclose(live[key], replayed[key], atol=1e-3, err_msg=key)
+    assert np.abs(live["rgb"].astype(int) - replayed["rgb"]).mean() < 1.0
+    assert np.mean(live["segmentation"] == replayed["segmentation"]) > 0.995
+    assert np.median(np.abs(live["depth"].astype(int) - replayed["depth"])) <= 1
+
+
+def test_reader_samples_agree_with_the_keyposes(dataset):
+    task_dir = dataset / ENV_ID
+    split = json.loads((task_dir / "split.json").read_text())
+    samples = KeyposeDataset(dataset, "train", history=2, horizon=2)
+    with h5py.File(task_dir / "trajectory.h5", "r") as f:
+        counts = {i: len(f[f"traj_{i}/keyposes/step"]) for i in split["train"]["episode_ids"]}
+        poses = {i: f[f"traj_{i}/keyposes/tcp_pose"][:] for i in counts}
+    assert len(samples) == sum(counts.values())
+    first = samples[0]
+    assert first["step"] == 0 and first["rgb"].shape == (4, 128, 128, 3)
+    assert first["seed"] in split["train"]["seeds"]
+    episode = split["train"]["episode_ids"][0]
+    second = samples[1]
+    # The frame of sample 1 is where keypose 0 was reached: the observed TCP is that keypose.
+    np.testing.assert_allclose(second["proprio_history"][-1, :3], poses[episode][0][:3], atol=1e-4)
+    np.testing.assert_allclose(second["next_keyposes"][:, :7], poses[episode][1:3], atol=1e-6)
+    assert (second["segmentation"] == second["target_id"]).any()  # the target is in view
+
+
+def test_split_is_100_20_40_and_depends_only_on_the_seeds():
+    seeds = list(range(7, 167))
+    split = split_seeds(seeds)
+    assert [len(split[k]) for k in ("train", "val", "test")] == [100, 20, 40]
+    assert sorted(split["train"] + split["val"] + split["test"]) == seeds
+    assert split_seeds(seeds[::-1]) == split
+    assert split_seeds(list(range(160))) != split_seeds(list(range(1, 161)))
+
+
+def test_dataset_info_counts_and_validates(dataset, capsys):
+    assert main(["dataset-info", str(dataset)]) == 0
+    out = capsys.readouterr().out
+    summary = validate_task(dataset / ENV_ID)
+    assert f"| {ENV_ID} | {NUM} | {summary.splits['train']} |" in out
+    assert summary.observation_frames == summary.keyposes + NUM  # + the reset frame of each
+
+
+@pytest.mark.parametrize("name", ["trajectory.h5", "trajectory.json", "observations.h5"])
+def test_a_truncated_file_is_named_in_one_line(dataset, tmp_path, capsys, name):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset, copy)
+    path = copy / ENV_ID / name
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    assert main(["dataset-info", str(copy)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and str(path) in err
+
+
+def test_dataset_folder_errors():
+    with pytest.raises(ValueError, match="does not exist"):
+        task_dirs("/nonexistent/demos")
+    with pytest.raises(ValueError, match="invalid observations 'every'"):
+        collect(ENV_ID, 1, "/tmp/unused", observations="every")
