@@ -5,13 +5,14 @@ from __future__ import annotations
 
 from physmani_ms.experts.base import Expert, ExpertOutcome, Keypose
 from physmani_ms.experts.drop_into import DepositRubbishExpert, DropHoopExpert
+from physmani_ms.experts.insert_peg import InsertPegExpert
 from physmani_ms.experts.pick_cube import PickCubeExpert
 from physmani_ms.experts.push_button import PushButtonExpert
 from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
 
 EXPERTS: dict[str, type[Expert]] = {
     name: cls
-    for cls in (PickCubeExpert, PushButtonExpert, DropHoopExpert, DepositRubbishExpert)
+    for cls in (PickCubeExpert, PushButtonExpert, DropHoopExpert, DepositRubbishExpert, InsertPegExpert)
     for name in cls.env_names
 }
 

@@ -161,10 +161,9 @@ class Expert:
         return path
 
     def move_screw(self, pose: sapien.Pose) -> None:
-        """Straight TCP move (screw motion) to ``pose``, retimed by TOPP-RA, then a keypose."""
-        path = self.arm.plan_screw(pose, self.qpos())
-        if path is None:
-            raise PlanningFailed(f"no screw path to {np.round(pose.p, 3).tolist()}")
+        """Straight TCP move (screw motion) to ``pose``, retimed by TOPP-RA, then a keypose.
+        Where the straight line leaves the reachable set, RRT-Connect plans the move instead."""
+        path = self.arm.plan_screw(pose, self.qpos()) or self.plan_rrt(pose)
         self.follow(path)
         self.record_keypose()
 
