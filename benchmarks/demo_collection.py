@@ -1,0 +1,93 @@
+"""Demos per hour: state-mode collection (what ``physmani-ms collect`` does), the same plus
+rendering its keyframe observations by replay, and rendered collection (the expert acting in an
+``rgb+depth+segmentation`` env, every step rendered), on the same seeds in one process. With
+``--full-set`` it also collects a whole 160-episode set with keyframe observations and reports
+its size on disk.
+
+    .venv/bin/python benchmarks/demo_collection.py [--env-id PhysManiPickCube-v1] [--episodes 5] [--full-set]
+
+Writes demo_collection.json and demo_collection.md under --out (default outputs/bench).
+Absolute rates belong to the machine they were measured on; compare the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import physmani_ms  # noqa: F401
+from physmani_ms.atomic_io import write_text_atomic
+from physmani_ms.data.collect import collect
+from physmani_ms.data.dataset import validate_task
+from physmani_ms.data.observations import OBS_MODE, replay_observations
+from physmani_ms.experts import expert_for
+from physmani_ms.experts.runner import make_expert_env
+
+
+def rendered_collection(env_id: str, seeds: list[int]) -> tuple[float, int]:
+    """Seconds and successes of the expert acting in a rendering env (observations every step)."""
+    start, successes = time.perf_counter(), 0
+    for seed in seeds:
+        env = make_expert_env(env_id, obs_mode=OBS_MODE)
+        env.reset(seed=seed)
+        successes += expert_for(env_id)(env).run().success
+        env.close()
+    return time.perf_counter() - start, successes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env-id", default="PhysManiPickCube-v1")
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--full-set", action="store_true")
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench"))
+    args = parser.parse_args()
+
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        task_dir = collect(args.env_id, args.episodes, Path(tmp), observations=None)
+        state_s = time.perf_counter() - start
+        attempts = json.loads((task_dir / "attempts.json").read_text())
+        seeds = sorted(map(int, attempts))
+        start = time.perf_counter()
+        replay_observations(task_dir, "keyposes")
+        replay_s = time.perf_counter() - start
+    rendered_s, rendered_ok = rendered_collection(args.env_id, seeds)
+    rows["state mode"] = dict(seconds=state_s, demos=args.episodes)
+    rows["state mode + keyframe replay"] = dict(seconds=state_s + replay_s, demos=args.episodes)
+    rows["rendered (every step)"] = dict(seconds=rendered_s, demos=rendered_ok)
+    for row in rows.values():
+        row["demos_per_hour"] = 3600 * row["demos"] / row["seconds"]
+    base = rows["rendered (every step)"]["demos_per_hour"]
+
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, no GPU"
+    lines = [f"# Demo collection rate, {args.env_id}, seeds {seeds[0]}-{seeds[-1]} ({machine})", "",
+             "| collection | demos | seconds | demos / hour | x rendered |", "|---|---|---|---|---|"]
+    for name, row in rows.items():
+        lines.append(f"| {name} | {row['demos']} | {row['seconds']:.1f} | {row['demos_per_hour']:.0f} "
+                     f"| {row['demos_per_hour'] / base:.1f} |")
+    result = dict(env_id=args.env_id, seeds=seeds, machine=machine, rows=rows)
+    if args.full_set:
+        with tempfile.TemporaryDirectory() as tmp:
+            start = time.perf_counter()
+            summary = validate_task(collect(args.env_id, 160, Path(tmp), observations="keyposes"))
+            full_s = time.perf_counter() - start
+        result["full_set"] = dict(seconds=full_s, keyposes=summary.keyposes, frames=summary.observation_frames,
+                                  bytes=summary.bytes_on_disk)
+        lines += ["", f"Full set: 160 episodes, {summary.keyposes} keyposes, {summary.observation_frames} "
+                      f"observation frames, {summary.bytes_on_disk / 1e6:.1f} MB on disk (shards excluded), "
+                      f"collected and rendered in {full_s / 60:.1f} min."]
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.out / "demo_collection.json", json.dumps(result, indent=2) + "\n")
+    write_text_atomic(args.out / "demo_collection.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
