@@ -67,6 +67,7 @@ class Expert:
 
     env_names: tuple[str, ...] = ()
     settle_steps: int = 10  # steps held after the script, for released objects to come to rest
+    max_wait: float = 3.0  # s an intercept may wait for a reachable meeting point
 
     def __init__(self, env):
         self.env = env
@@ -182,46 +183,56 @@ class Expert:
             self.step(qpos)
 
     def intercept(self, pose_at: Callable[[float], sapien.Pose], hover: float, then: float = 0.0,
-                  descend: bool = True, iterations: int = 3, max_wait: float = 3.0) -> None:
+                  descend: bool = True, also: tuple[Callable[[float], sapien.Pose], ...] = (),
+                  iterations: int = 3, max_wait: float | None = None) -> None:
         """Move by RRT-Connect to ``hover`` metres above where the moving ``pose_at`` will be
         when the arm gets there, such that the hover pose (and ``pose_at`` itself, if the arm
-        will ``descend`` onto it) stays reachable for ``then`` seconds after arrival. The arrival time is the planned path's duration (fixed-point iteration
+        will ``descend`` onto it) stays reachable for ``then`` seconds after arrival, and the
+        moving poses ``also`` are reachable at the end of that. The arrival time is the planned path's duration (fixed-point iteration
         from a 1 s guess); where the meeting point is out of reach, the arm waits in 0.25 s
-        steps, up to ``max_wait``, for a later one."""
+        steps, up to ``max_wait`` (default :attr:`max_wait`), for a later one."""
+        max_wait = self.max_wait if max_wait is None else max_wait
         for wait in np.arange(0.0, max_wait, 0.25):
             depart = self.now + wait
             arrival, path = depart + 1.0, None
             for _ in range(iterations):
-                path = self.arm.plan_rrt(lifted(pose_at(arrival), hover), self.qpos())
+                path = self.arm.plan_rrt(self.back_off(pose_at(arrival), hover), self.qpos())
                 if path is None:
                     break
                 arrival = depart + path.num_steps * self.dt
-            heights = (hover, 0.0) if descend else (hover,)
-            if path is not None and self._reachable(pose_at, heights, arrival, then, path.positions[-1]):
+            window = np.linspace(arrival, arrival + then, 5)
+            checks = ([(pose_at, hover, window)] + [(pose_at, 0.0, window)] * descend
+                      + [(other, 0.0, window[-1:]) for other in also])
+            if path is not None and self._reachable(checks, path.positions[-1]):
                 self.hold(int(round(wait / self.dt)))
                 self.follow(path)
                 self.record_keypose()
                 return
         raise PlanningFailed(f"no reachable meeting point within {max_wait} s")
 
-    def _reachable(self, pose_at, heights, start: float, duration: float, seed: np.ndarray) -> bool:
-        """Can IK follow ``pose_at`` lifted by each of ``heights`` over [start, start +
-        duration], going on from ``seed``?"""
-        for height in heights:
+    def _reachable(self, checks, seed: np.ndarray) -> bool:
+        """Can IK follow each ``(pose_at, distance, times)`` of ``checks``, ``pose_at`` backed
+        off by the distance at those times, going on from ``seed``?"""
+        for pose_at, distance, times in checks:
             qpos = seed
-            for t in np.linspace(start, start + duration, 5):
-                qpos = self.arm.ik(lifted(pose_at(t), height), qpos)
+            for t in times:
+                qpos = self.arm.ik(self.back_off(pose_at(t), distance), qpos)
                 if qpos is None:
                     return False
         return True
 
+    def back_off(self, pose: sapien.Pose, distance: float) -> sapien.Pose:
+        """The hover pose ``distance`` metres away from ``pose`` that :meth:`intercept` arrives
+        at and :meth:`descend_onto` descends from: straight above it (world z) by default."""
+        return lifted(pose, distance)
+
     def descend_onto(self, pose_at: Callable[[float], sapien.Pose], hover: float, duration: float) -> None:
-        """From ``hover`` above the moving ``pose_at``, track it while descending onto it at
-        constant speed over ``duration`` seconds, then a keypose."""
+        """From ``hover`` away from the moving ``pose_at`` (:meth:`back_off`), track it while
+        closing in on it at constant speed over ``duration`` seconds, then a keypose."""
         start = self.now
 
         def descending(t):
-            return lifted(pose_at(t), hover * max(0.0, 1.0 - (t - start) / duration))
+            return self.back_off(pose_at(t), hover * max(0.0, 1.0 - (t - start) / duration))
 
         self.track(descending, int(round(duration / self.dt)) + 2)
         self.record_keypose()

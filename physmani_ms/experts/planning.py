@@ -34,6 +34,12 @@ JOINT_VELOCITY_LIMITS = VELOCITY_FRACTION * PANDA_MAX_JOINT_VELOCITY
 JOINT_ACCELERATION_LIMITS = ACCELERATION_FRACTION * PANDA_MAX_JOINT_ACCELERATION
 
 TCP_LINK = "panda_hand_tcp"
+_REST = np.array([0.0, -0.45, 0.0, -2.4, 0.0, 1.95, np.pi / 4])  # the tasks' start pose
+IK_SEEDS = tuple(_REST + np.array(d) for d in (
+    [0, 0, 0, 0, 0, 0, 0], [0, 0.6, 0, 0.6, 0, 0, 0], [0.8, 0, 0, 0, 0, 0, 0], [-0.8, 0, 0, 0, 0, 0, 0],
+    [0, 0, 0, 0, 0, 0, np.pi / 2], [0, 0, 0, 0, 0, 0, -np.pi / 2], [0, 0.6, 0, 0.6, 0, -0.6, 0],
+))
+"""Fixed starting points for IK goals, tried after the current configuration."""
 ARM_DOF = 7
 
 
@@ -108,13 +114,12 @@ class ArmPlanner:
     # ------------------------------------------------------------------ planning
     def plan_rrt(self, pose: sapien.Pose, qpos: np.ndarray) -> JointPath | None:
         """Collision-aware RRT-Connect path to ``pose``, retimed by TOPP-RA; ``None`` on failure.
-        The goal configuration is the IK solution nearest ``qpos`` (tried from ``qpos`` first)."""
-        goal = self.ik(pose, qpos)
+        The goal configuration is IK's from ``qpos``, else from the fixed ``IK_SEEDS`` in turn
+        (not mplib's random restarts, which draw from a process-wide RNG and so would make an
+        episode depend on what the process ran before)."""
+        goal = next((g for g in (self.ik(pose, seed) for seed in [qpos, *IK_SEEDS]) if g is not None), None)
         if goal is None:
-            status, goals = self.planner.IK(self._goal(pose), self._full(qpos), n_init_qpos=10)
-            if status != "Success":
-                return None
-            goal = min((g[:ARM_DOF] for g in goals), key=lambda g: np.linalg.norm(g - qpos))
+            return None
         result = self.planner.plan_qpos_to_qpos(
             [self._full(goal)], self._full(qpos), time_step=self.dt,
             planning_time=self.planning_time, rrt_range=0.0, use_point_cloud=True,

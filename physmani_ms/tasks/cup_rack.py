@@ -3,7 +3,7 @@
 Geometry (metres; frames z up):
 - Rack: a post of radius 0.015 and height ``branch_height`` + 0.03 on the axis of a turntable
   (radius 0.1), with ``num_branches`` horizontal branches (capsules of radius 0.004, 0.1 m long,
-  a knob at the tip so nothing slides off) at ``branch_height``, evenly spaced in yaw. Each branch
+  a knob of radius ``KNOB_RADIUS`` at the tip) at ``branch_height``, evenly spaced in yaw. Each branch
   is its own link (fixed joint, origin at the hanging point ``hang_distance`` out along it, x
   pointing outward) so it has its own segmentation id; branch 0 is red.
 - Cup: origin at the bottom centre; a floor and 16 wall panels (inner radius 0.032, height 0.08)
@@ -33,6 +33,9 @@ HANDLE_CENTER = np.array([CUP_INNER_RADIUS + CUP_WALL + HANDLE_RING_RADIUS - 0.0
 BRANCH_RADIUS = 0.004
 BRANCH_LENGTH = 0.1
 POST_RADIUS = 0.015
+KNOB_RADIUS = 0.006
+"""The ball at each branch's tip: a cup's handle hole (clear radius ~0.010) passes it with 4 mm
+to spare, which a handle held off-centre by the grasp's compliance can still hit."""
 RACK_WOOD = [0.55, 0.38, 0.22, 1.0]
 TARGET_RED = [0.85, 0.1, 0.1, 1.0]
 
@@ -83,8 +86,8 @@ class CupRackEnv(RotatingPhysManiEnv):
             color = TARGET_RED if k == 0 else RACK_WOOD
             tip = BRANCH_LENGTH - self.hang_distance
             add_polyline(branch, [[-self.hang_distance - 0.005, 0, 0], [tip, 0, 0]], BRANCH_RADIUS, color)
-            branch.add_sphere_collision(sapien.Pose(p=[tip, 0, 0]), radius=0.009)
-            branch.add_sphere_visual(sapien.Pose(p=[tip, 0, 0]), radius=0.009,
+            branch.add_sphere_collision(sapien.Pose(p=[tip, 0, 0]), radius=KNOB_RADIUS)
+            branch.add_sphere_visual(sapien.Pose(p=[tip, 0, 0]), radius=KNOB_RADIUS,
                                      material=sapien.render.RenderMaterial(base_color=color))
 
     def _load_scene(self, options: dict):
