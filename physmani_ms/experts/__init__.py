@@ -7,6 +7,7 @@ from physmani_ms.experts.base import Expert, ExpertOutcome, Keypose
 from physmani_ms.experts.drop_into import DepositRubbishExpert, DropHoopExpert
 from physmani_ms.experts.insert_peg import InsertPegExpert
 from physmani_ms.experts.pick_cube import PickCubeExpert
+from physmani_ms.experts.place_cup import PlaceCupExpert
 from physmani_ms.experts.push_button import PushButtonExpert
 from physmani_ms.experts.remove_cup import RemoveCupExpert
 from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
@@ -14,7 +15,7 @@ from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
 EXPERTS: dict[str, type[Expert]] = {
     name: cls
     for cls in (PickCubeExpert, PushButtonExpert, DropHoopExpert, DepositRubbishExpert, InsertPegExpert,
-                RemoveCupExpert)
+                PlaceCupExpert, RemoveCupExpert)
     for name in cls.env_names
 }
 

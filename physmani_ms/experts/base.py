@@ -53,6 +53,16 @@ class ExpertOutcome:
     failure: str = ""  # empty on success; else why: a planning failure or the episode's end
 
 
+@dataclass
+class Meeting:
+    """One way for :meth:`Expert.intercept` to meet a moving target: the moving TCP pose
+    ``pose_at(t)`` to arrive at, and moving poses ``also`` that must be reachable once the
+    follow-up motion is done."""
+
+    pose_at: Callable[[float], sapien.Pose]
+    also: tuple[Callable[[float], sapien.Pose], ...] = ()
+
+
 class PlanningFailed(Exception):
     """No path (or no IK solution) within the planning budget; ends the episode as a failure."""
 
@@ -182,33 +192,38 @@ class Expert:
                 raise PlanningFailed(f"no IK solution while tracking {np.round(goal.p, 3).tolist()}")
             self.step(qpos)
 
-    def intercept(self, pose_at: Callable[[float], sapien.Pose], hover: float, then: float = 0.0,
-                  descend: bool = True, also: tuple[Callable[[float], sapien.Pose], ...] = (),
-                  iterations: int = 3, max_wait: float | None = None) -> None:
-        """Move by RRT-Connect to ``hover`` metres above where the moving ``pose_at`` will be
-        when the arm gets there, such that the hover pose (and ``pose_at`` itself, if the arm
-        will ``descend`` onto it) stays reachable for ``then`` seconds after arrival, and the
-        moving poses ``also`` are reachable at the end of that. The arrival time is the planned path's duration (fixed-point iteration
-        from a 1 s guess); where the meeting point is out of reach, the arm waits in 0.25 s
-        steps, up to ``max_wait`` (default :attr:`max_wait`), for a later one."""
+    def intercept(self, meetings: Meeting | tuple[Meeting, ...], hover: float, then: float = 0.0,
+                  descend: bool = True, iterations: int = 3, max_wait: float | None = None) -> int:
+        """Move by RRT-Connect to ``hover`` (:meth:`back_off`) from where a meeting's moving
+        ``pose_at`` will be when the arm gets there, such that the hover pose (and ``pose_at``
+        itself, if the arm will ``descend`` onto it) stays reachable for ``then`` seconds after
+        arrival and the meeting's ``also`` poses are reachable at the end of that. The arrival
+        time is the planned path's duration (fixed-point iteration from a 1 s guess). Where no
+        meeting (tried in order) is reachable, the arm waits in 0.25 s steps, up to ``max_wait``
+        (default :attr:`max_wait`), for a later one. Returns the index of the meeting taken."""
+        meetings = (meetings,) if isinstance(meetings, Meeting) else meetings
         max_wait = self.max_wait if max_wait is None else max_wait
         for wait in np.arange(0.0, max_wait, 0.25):
-            depart = self.now + wait
-            arrival, path = depart + 1.0, None
-            for _ in range(iterations):
-                path = self.arm.plan_rrt(self.back_off(pose_at(arrival), hover), self.qpos())
-                if path is None:
-                    break
-                arrival = depart + path.num_steps * self.dt
-            window = np.linspace(arrival, arrival + then, 5)
-            checks = ([(pose_at, hover, window)] + [(pose_at, 0.0, window)] * descend
-                      + [(other, 0.0, window[-1:]) for other in also])
-            if path is not None and self._reachable(checks, path.positions[-1]):
-                self.hold(int(round(wait / self.dt)))
-                self.follow(path)
-                self.record_keypose()
-                return
+            for index, meeting in enumerate(meetings):
+                path = self._meeting_path(meeting, hover, then, descend, iterations, self.now + wait)
+                if path is not None:
+                    self.hold(int(round(wait / self.dt)))
+                    self.follow(path)
+                    self.record_keypose()
+                    return index
         raise PlanningFailed(f"no reachable meeting point within {max_wait} s")
+
+    def _meeting_path(self, meeting: Meeting, hover, then, descend, iterations, depart) -> JointPath | None:
+        arrival, path = depart + 1.0, None
+        for _ in range(iterations):
+            path = self.arm.plan_rrt(self.back_off(meeting.pose_at(arrival), hover), self.qpos())
+            if path is None:
+                return None
+            arrival = depart + path.num_steps * self.dt
+        window = np.linspace(arrival, arrival + then, 5)
+        checks = ([(meeting.pose_at, hover, window)] + [(meeting.pose_at, 0.0, window)] * descend
+                  + [(other, 0.0, window[-1:]) for other in meeting.also])
+        return path if self._reachable(checks, path.positions[-1]) else None
 
     def _reachable(self, checks, seed: np.ndarray) -> bool:
         """Can IK follow each ``(pose_at, distance, times)`` of ``checks``, ``pose_at`` backed

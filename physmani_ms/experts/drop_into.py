@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import sapien
 
-from physmani_ms.experts.base import CLOSED, OPEN, Expert, down_pose, down_yaw, lifted
+from physmani_ms.experts.base import Meeting, CLOSED, OPEN, Expert, down_pose, down_yaw, lifted
 from physmani_ms.experts.pick_cube import square_grasp_yaw, yaw_of
 
 
@@ -34,7 +34,7 @@ class DropIntoExpert(Expert):
         self.grip(CLOSED)
         self.move_screw(lifted(grasp, self.carry_height))
         release = self.on_carrier(down_pose(self.opening(), down_yaw(grasp), self.release_tilt))
-        self.intercept(release, self.release_clearance, then=self.match_time + self.after_release,
+        self.intercept(Meeting(release), self.release_clearance, then=self.match_time + self.after_release,
                        descend=False)
         above = lambda t: lifted(release(t), self.release_clearance)  # noqa: E731
         self.track(above, int(round(self.match_time / self.dt)))

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import sapien
 
-from physmani_ms.experts.base import CLOSED, OPEN, Expert, down_pose, lifted
+from physmani_ms.experts.base import Meeting, CLOSED, OPEN, Expert, down_pose, lifted
 
 
 class InsertPegExpert(Expert):
@@ -46,7 +46,7 @@ class InsertPegExpert(Expert):
             return sapien.Pose(p=centre - ring_from_tcp, q=tcp.q)
 
         rise = self.hover + self.depth
-        self.intercept(tcp_for_ring_at, rise, then=self.lower_time + 0.6)
+        self.intercept(Meeting(tcp_for_ring_at), rise, then=self.lower_time + 0.6)
         self.descend_onto(tcp_for_ring_at, rise, self.lower_time)
         self.grip(OPEN, pose_at=tcp_for_ring_at)
         self.track(lambda t: lifted(tcp_for_ring_at(t), self.retreat), int(round(0.4 / self.dt)), ramp=6)

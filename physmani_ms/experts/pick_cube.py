@@ -7,7 +7,7 @@ import math
 import numpy as np
 import sapien
 
-from physmani_ms.experts.base import CLOSED, Expert, down_pose, lifted
+from physmani_ms.experts.base import Meeting, CLOSED, Expert, down_pose, lifted
 
 
 def yaw_of(pose: sapien.Pose) -> float:
@@ -31,7 +31,7 @@ class PickCubeExpert(Expert):
     def solve(self):
         cube = self.task.cube.pose.sp
         grasp = self.on_carrier(down_pose(cube.p, square_grasp_yaw(yaw_of(cube))))
-        self.intercept(grasp, self.hover, then=self.descend_time + 0.5)
+        self.intercept(Meeting(grasp), self.hover, then=self.descend_time + 0.5)
         self.descend_onto(grasp, self.hover, self.descend_time)
         self.grip(CLOSED, pose_at=grasp)
         self.move_screw(lifted(self.tcp_pose(), self.lift))

@@ -3,7 +3,7 @@ press down while tracking it."""
 
 from __future__ import annotations
 
-from physmani_ms.experts.base import CLOSED, Expert, down_pose
+from physmani_ms.experts.base import Meeting, CLOSED, Expert, down_pose
 
 
 class PushButtonExpert(Expert):
@@ -19,5 +19,5 @@ class PushButtonExpert(Expert):
         bottom = task.button_top()[0].cpu().numpy()
         bottom[2] -= depth
         press = self.on_carrier(down_pose(bottom))
-        self.intercept(press, self.hover + depth, then=self.press_time)
+        self.intercept(Meeting(press), self.hover + depth, then=self.press_time)
         self.descend_onto(press, self.hover + depth, self.press_time)

@@ -8,7 +8,7 @@ import numpy as np
 import sapien
 import torch
 
-from physmani_ms.experts.base import CLOSED, OPEN, Expert, PlanningFailed, down_pose, lifted
+from physmani_ms.experts.base import Meeting, CLOSED, OPEN, Expert, PlanningFailed, down_pose, lifted
 from physmani_ms.tasks.cup_rack import CUP_HEIGHT, CUP_INNER_RADIUS, CUP_WALL
 
 RIM_RADIUS = CUP_INNER_RADIUS + CUP_WALL / 2  # the wall's mid-line
@@ -52,7 +52,7 @@ class RemoveCupExpert(Expert):
         rate = abs(float(task.fixture_yaw_at(torch.tensor([self.now]))[1][0]))
         quicken = max(1.0, rate / 0.6)
         close_in, slide_time = self.close_in_time / quicken, self.slide_time / quicken
-        self.intercept(grasp, self.hover, then=close_in + 0.3 + slide_time, also=(slid,))
+        self.intercept(Meeting(grasp, also=(slid,)), self.hover, then=close_in + 0.3 + slide_time)
         self.descend_onto(grasp, self.hover, close_in)
         self.grip(CLOSED, pose_at=grasp)
         # Centre the handle's hole on the branch (as measured now, in hand), then slide it out
