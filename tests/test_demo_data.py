@@ -54,7 +54,7 @@ def test_files_are_maniskill_trajectories_with_keyposes(dataset):
 def test_replaying_actions_reaches_the_recorded_states_and_success(dataset):
     """Independent of the recorder: reset a fresh env with the episode's seed, step its actions,
     compare. (Fresh, because PhysX's CPU scene keeps contact state across resets, so an episode
-    replayed after another one drifts by a fraction of a millimetre.)"""
+    replayed after another one drifts by millimetres.)"""
     task_dir = dataset / ENV_ID
     meta = json.loads((task_dir / "trajectory.json").read_text())
     with h5py.File(task_dir / "trajectory.h5", "r") as f:

@@ -80,6 +80,17 @@ def validate_task(task_dir: Path) -> TaskSummary:
         env_id, episodes = meta["env_info"]["env_id"], meta["episodes"]
     except (KeyError, TypeError):
         raise _corrupt(meta_path, "no env_info.env_id or episodes") from None
+    keyposes = _check_trajectories(h5_path, episodes)
+    split = _check_split(task_dir / "split.json", episodes)
+    obs_path = task_dir / "observations.h5"
+    frames = _check_observations(obs_path, episodes) if obs_path.exists() else 0
+    size = sum(p.stat().st_size for p in task_dir.iterdir() if p.is_file())
+    return TaskSummary(env_id, len(episodes), {name: len(split[name]["seeds"]) for name in SPLITS},
+                       keyposes, frames, size)
+
+
+def _check_trajectories(h5_path: Path, episodes: list[dict]) -> int:
+    """Each episode's group is complete and matches its JSON entry; returns the keypose count."""
     keyposes = 0
     with _open_h5(h5_path) as f:
         for ep in episodes:
@@ -98,7 +109,11 @@ def validate_task(task_dir: Path) -> TaskSummary:
             if len(steps) == 0 or steps.max() > actions or not success:
                 raise _corrupt(h5_path, f"episode {name} has keyposes past its end, none, or no final success")
             keyposes += len(steps)
-    split_path = task_dir / "split.json"
+    return keyposes
+
+
+def _check_split(split_path: Path, episodes: list[dict]) -> dict:
+    """The split's seeds partition the episodes' seeds; returns the split."""
     split = _read_json(split_path)
     seeds = sorted(ep["episode_seed"] for ep in episodes)
     try:
@@ -107,24 +122,25 @@ def validate_task(task_dir: Path) -> TaskSummary:
         raise _corrupt(split_path, f"needs {', '.join(SPLITS)} with seeds") from None
     if split_seeds != seeds:
         raise _corrupt(split_path, "its seeds are not a partition of the episodes' seeds")
+    return split
+
+
+def _check_observations(obs_path: Path, episodes: list[dict]) -> int:
+    """Every episode has a group whose arrays agree on the frame count; returns the frames."""
     frames = 0
-    obs_path = task_dir / "observations.h5"
-    if obs_path.exists():
-        with _open_h5(obs_path) as f:
-            for ep in episodes:
-                name = f"traj_{ep['episode_id']}"
-                try:
-                    group = f[name]
-                    n = group["step"].shape[0]
-                    bad = [k for k in OBS_KEYS if group[k].shape[0] != n]
-                except (KeyError, OSError) as err:
-                    raise _corrupt(obs_path, f"episode {name} is incomplete ({err})") from None
-                if bad:
-                    raise _corrupt(obs_path, f"episode {name}: {', '.join(bad)} do not have {n} frames")
-                frames += n
-    size = sum(p.stat().st_size for p in task_dir.iterdir() if p.is_file())
-    return TaskSummary(env_id, len(episodes), {name: len(split[name]["seeds"]) for name in SPLITS},
-                       keyposes, frames, size)
+    with _open_h5(obs_path) as f:
+        for ep in episodes:
+            name = f"traj_{ep['episode_id']}"
+            try:
+                group = f[name]
+                n = group["step"].shape[0]
+                bad = [k for k in OBS_KEYS if group[k].shape[0] != n]
+            except (KeyError, OSError) as err:
+                raise _corrupt(obs_path, f"episode {name} is incomplete ({err})") from None
+            if bad:
+                raise _corrupt(obs_path, f"episode {name}: {', '.join(bad)} do not have {n} frames")
+            frames += n
+    return frames
 
 
 def summary_table(rows: list[TaskSummary]) -> str:
@@ -175,11 +191,14 @@ class KeyposeDataset:
         with h5py.File(task_dir / "observations.h5", "r") as f:
             obs = f[name]
             frame_steps = obs["step"][:]
-            # frame 0 is the reset; frame of keypose k is the one at its step
-            frame = int(np.searchsorted(frame_steps, 0 if j == 0 else steps[j - 1]))
+
+            def frame_of(i: int) -> int:
+                """Sample i's frame: the reset for i <= 0, else where keypose i - 1 was reached."""
+                return int(np.searchsorted(frame_steps, 0 if i <= 0 else steps[i - 1]))
+
+            frame = frame_of(j)
             sample = {k: obs[k][frame] for k in OBS_KEYS}
-            past = [int(np.searchsorted(frame_steps, 0 if i <= 0 else steps[i - 1]))
-                    for i in range(j - self.history + 1, j + 1)]
+            past = [frame_of(i) for i in range(j - self.history + 1, j + 1)]
             tcp, qpos = obs["tcp_pose"][:], obs["qpos"][:]
             sample["proprio_history"] = np.concatenate(
                 [tcp[past], (qpos[past, 7] + qpos[past, 8])[:, None]], axis=1).astype(np.float32)

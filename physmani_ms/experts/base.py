@@ -122,6 +122,10 @@ class Expert:
         raw = self.task.agent.tcp_pose.raw_pose[0].cpu().numpy()
         return sapien.Pose(p=raw[:3], q=raw[3:])
 
+    def turn_rate(self) -> float:
+        """The turntable's signed yaw rate now (rad/s, positive anticlockwise); rotating tasks."""
+        return float(self.task.fixture_yaw_at(torch.tensor([self.now]))[1][0])
+
     def on_carrier(self, pose: sapien.Pose) -> Callable[[float], sapien.Pose]:
         """The future of ``pose``, rigidly attached to the moving fixture's carrier now: a
         function of sim time ``t`` from the closed-form motion law (the expert's privileged
@@ -134,7 +138,7 @@ class Expert:
 
             def at(t: float) -> sapien.Pose:
                 yaw = float(task.fixture_yaw_at(torch.tensor([t]))[0][0])
-                turn = sapien.Pose(q=_yaw_quat(yaw - yaw_ref))
+                turn = sapien.Pose(q=yaw_quat(yaw - yaw_ref))
                 return sapien.Pose(p=axis) * turn * sapien.Pose(p=-axis) * pose
         else:
             offset_ref = task.fixture_offset_at(ref)[0][0].cpu().numpy()
@@ -150,7 +154,7 @@ class Expert:
         action = np.concatenate([arm_target, [self.gripper]]).astype(np.float32)
         _, _, terminated, truncated, info = self.env.step(action)
         self.steps += 1
-        self.success = bool(info["success"][0]) if torch.is_tensor(info["success"]) else bool(info["success"])
+        self.success = bool(info["success"][0])
         if bool(terminated) and not self.success:
             raise EpisodeOver(f"episode terminated at step {self.steps}")
         if bool(truncated):
@@ -284,10 +288,29 @@ def down_pose(p, yaw: float = 0.0, tilt: float = 0.0) -> sapien.Pose:
     orientation (yaw 0: TCP x along world +x, fingers closing along world y), its approach axis
     tilted by ``tilt`` (rad) from straight down toward the TCP's x axis, which reaches further
     out. The rotation is Rz(yaw) Ry(-tilt) Rx(pi)."""
-    rotation = (sapien.Pose(q=[math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+    rotation = (sapien.Pose(q=yaw_quat(yaw))
                 * sapien.Pose(q=[math.cos(tilt / 2), 0.0, -math.sin(tilt / 2), 0.0])
                 * sapien.Pose(q=[0.0, 1.0, 0.0, 0.0]))
     return sapien.Pose(p=np.asarray(p, dtype=np.float64), q=rotation.q)
+
+
+def closing_along(p, direction) -> sapien.Pose:
+    """The :func:`down_pose` at ``p`` whose fingers close along the horizontal part of
+    ``direction`` [3], with its yaw in [-pi/2, pi/2) (a pinch is the same turned by pi)."""
+    yaw = (math.atan2(direction[0], -direction[1]) + math.pi / 2) % math.pi - math.pi / 2
+    return down_pose(p, yaw)
+
+
+def yaw_of(pose: sapien.Pose) -> float:
+    """Yaw (rad) of a pose whose z axis is (about) world-vertical."""
+    w, _, _, z = pose.q
+    return 2 * math.atan2(z, w)
+
+
+def square_grasp_yaw(object_yaw: float) -> float:
+    """The gripper yaw, among those closing on faces of a square cross-section of yaw
+    ``object_yaw``, nearest the robot's neutral yaw 0 (in [-pi/4, pi/4])."""
+    return (object_yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
 
 
 def down_yaw(pose: sapien.Pose) -> float:
@@ -301,7 +324,8 @@ def lifted(pose: sapien.Pose, dz: float) -> sapien.Pose:
     return sapien.Pose(p=pose.p + np.array([0.0, 0.0, dz]), q=pose.q)
 
 
-def _yaw_quat(yaw: float) -> np.ndarray:
+def yaw_quat(yaw: float) -> np.ndarray:
+    """wxyz quaternion of a rotation by ``yaw`` (rad) about world z."""
     return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 

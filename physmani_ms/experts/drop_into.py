@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import sapien
 
-from physmani_ms.experts.base import Meeting, CLOSED, OPEN, Expert, down_pose, down_yaw, lifted
-from physmani_ms.experts.pick_cube import square_grasp_yaw, yaw_of
+from physmani_ms.experts.base import (CLOSED, OPEN, Expert, Meeting, down_pose, down_yaw, lifted, square_grasp_yaw,
+                                      yaw_of)
 
 
 class DropIntoExpert(Expert):

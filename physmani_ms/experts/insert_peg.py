@@ -8,7 +8,7 @@ import math
 import numpy as np
 import sapien
 
-from physmani_ms.experts.base import Meeting, CLOSED, OPEN, Expert, down_pose, lifted
+from physmani_ms.experts.base import CLOSED, OPEN, Expert, Meeting, down_pose, lifted
 
 
 class InsertPegExpert(Expert):

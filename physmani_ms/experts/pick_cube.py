@@ -2,24 +2,7 @@
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
-import sapien
-
-from physmani_ms.experts.base import Meeting, CLOSED, Expert, down_pose, lifted
-
-
-def yaw_of(pose: sapien.Pose) -> float:
-    """Yaw (rad) of a pose whose z axis is (about) world-vertical."""
-    w, _, _, z = pose.q
-    return 2 * math.atan2(z, w)
-
-
-def square_grasp_yaw(object_yaw: float) -> float:
-    """The gripper yaw, among those closing on faces of a square cross-section of yaw
-    ``object_yaw``, nearest the robot's neutral yaw 0 (in [-pi/4, pi/4])."""
-    return (object_yaw + math.pi / 4) % (math.pi / 2) - math.pi / 4
+from physmani_ms.experts.base import CLOSED, Expert, Meeting, down_pose, lifted, square_grasp_yaw, yaw_of
 
 
 class PickCubeExpert(Expert):

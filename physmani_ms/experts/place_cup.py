@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import sapien
-import torch
 
-from physmani_ms.experts.base import Meeting, CLOSED, OPEN, Expert, down_pose, lifted
+from physmani_ms.experts.base import CLOSED, OPEN, Expert, Meeting, closing_along, lifted
 from physmani_ms.experts.remove_cup import GRASP_BELOW_RIM, RIM_RADIUS
-from physmani_ms.tasks.cup_rack import BRANCH_LENGTH, CUP_HEIGHT, HANDLE_CENTER, KNOB_RADIUS, HANDLE_TUBE
+from physmani_ms.tasks.cup_rack import BRANCH_LENGTH, CUP_HEIGHT, HANDLE_CENTER, HANDLE_TUBE, KNOB_RADIUS
 
 
 def cup_on_branch(along: float, flip: bool) -> sapien.Pose:
@@ -46,16 +45,14 @@ class PlaceCupExpert(Expert):
         cup = task.cup.pose.sp
         frame = cup.to_transformation_matrix()
         rim = cup.p + frame[:3, :3] @ np.array([-RIM_RADIUS, 0.0, CUP_HEIGHT - GRASP_BELOW_RIM])
-        x_axis = frame[:3, 0]
-        yaw = (np.arctan2(x_axis[0], -x_axis[1]) + np.pi / 2) % np.pi - np.pi / 2
-        grasp = down_pose(rim, yaw)
+        grasp = closing_along(rim, frame[:3, 0])
         self.move_rrt(lifted(grasp, self.pregrasp))
         self.move_screw(grasp)
         self.grip(CLOSED)
         self.move_screw(lifted(grasp, self.lift))
 
         branch = self.on_carrier(task.target_branch.pose.sp)
-        rate = abs(float(task.fixture_yaw_at(torch.tensor([self.now]))[1][0]))
+        rate = abs(self.turn_rate())
         slide_time = self.slide_time / max(1.0, rate / 0.6)
         holding = self.tcp_pose().inv() * task.cup.pose.sp
 

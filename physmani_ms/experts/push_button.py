@@ -3,7 +3,7 @@ press down while tracking it."""
 
 from __future__ import annotations
 
-from physmani_ms.experts.base import Meeting, CLOSED, Expert, down_pose
+from physmani_ms.experts.base import CLOSED, Expert, Meeting, down_pose
 
 
 class PushButtonExpert(Expert):

@@ -6,9 +6,8 @@ from __future__ import annotations
 
 import numpy as np
 import sapien
-import torch
 
-from physmani_ms.experts.base import Meeting, CLOSED, OPEN, Expert, PlanningFailed, down_pose, lifted
+from physmani_ms.experts.base import CLOSED, OPEN, Expert, Meeting, PlanningFailed, closing_along, lifted, yaw_quat
 from physmani_ms.tasks.cup_rack import CUP_HEIGHT, CUP_INNER_RADIUS, CUP_WALL
 
 RIM_RADIUS = CUP_INNER_RADIUS + CUP_WALL / 2  # the wall's mid-line
@@ -24,9 +23,7 @@ def rim_grasp(cup: sapien.Pose, axis: np.ndarray) -> sapien.Pose:
     y_axis = frame[:3, 1]
     rim = [cup.p + frame[:3, :3] @ np.array([0.0, side * RIM_RADIUS, CUP_HEIGHT]) for side in (1.0, -1.0)]
     rim = max(rim, key=lambda p: np.linalg.norm((p - axis)[:2]))
-    # closing direction (sin yaw, -cos yaw) along the cup's y; the yaw in [-pi/2, pi/2)
-    yaw = (np.arctan2(y_axis[0], -y_axis[1]) + np.pi / 2) % np.pi - np.pi / 2
-    return down_pose(rim - np.array([0.0, 0.0, GRASP_BELOW_RIM]), yaw)
+    return closing_along(rim - np.array([0.0, 0.0, GRASP_BELOW_RIM]), y_axis)
 
 
 class RemoveCupExpert(Expert):
@@ -49,7 +46,7 @@ class RemoveCupExpert(Expert):
         outward_now = task.source_branch.pose.sp.to_transformation_matrix()[:3, 0]
         slid = self.on_carrier(sapien.Pose(p=rim.p + self.slide * outward_now, q=rim.q))
         # The reachable part of the cup's circle is short: at High speed get in and out faster.
-        rate = abs(float(task.fixture_yaw_at(torch.tensor([self.now]))[1][0]))
+        rate = abs(self.turn_rate())
         quicken = max(1.0, rate / 0.6)
         close_in, slide_time = self.close_in_time / quicken, self.slide_time / quicken
         self.intercept(Meeting(grasp, also=(slid,)), self.hover, then=close_in + 0.3 + slide_time)
@@ -90,7 +87,7 @@ class RemoveCupExpert(Expert):
     def wrist_room(self, pose: sapien.Pose) -> sapien.Pose:
         """``pose`` or ``pose`` turned by pi about the TCP axis (the same pinch), whichever
         leaves the wrist joint more room for the rack's turning while the grasp tracks it."""
-        rate = float(self.task.fixture_yaw_at(torch.tensor([self.now]))[1][0])
+        rate = self.turn_rate()
         low, high = self.arm.planner.joint_limits[6]
         best, room = pose, -np.inf
         for candidate in (pose, pose * sapien.Pose(q=[0.0, 0.0, 0.0, 1.0])):
@@ -111,7 +108,7 @@ class RemoveCupExpert(Expert):
         heading = float(np.arctan2(*cup.to_transformation_matrix()[:3, 0][[1, 0]]))
         for turn in (0.0, 0.785, -0.785, 1.571, -1.571, 2.356, -2.356, 3.142):
             yaw = heading + turn
-            upright = sapien.Pose(p=spot + np.array([0.0, 0.0, height]), q=[np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+            upright = sapien.Pose(p=spot + np.array([0.0, 0.0, height]), q=yaw_quat(yaw))
             target = upright * holding.inv()
             path = self.arm.plan_rrt(target, self.qpos()) if rrt else (
                 self.arm.plan_screw(target, self.qpos()) or self.arm.plan_rrt(target, self.qpos()))

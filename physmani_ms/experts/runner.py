@@ -38,7 +38,7 @@ def evaluate_expert(env_id: str, seeds: list[int], progress: bool = True) -> dic
     """Run the expert of ``env_id`` once per seed, each in a fresh env (so that an episode does
     not depend on the seeds run before it, as in collection): the report ``{"env_id",
     "episodes": [{"seed", "success", "steps", "wall_s", "failure"}], "success_rate"}``; wall
-    time includes making the env (~0.2 s on CPU)."""
+    time includes making the env."""
     expert_cls = expert_for(env_id)
     episodes = []
     for seed in tqdm(seeds, desc=env_id, disable=not progress):
