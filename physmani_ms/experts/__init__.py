@@ -4,6 +4,7 @@ env id. See ``base.py`` for the conventions and ``planning.py`` for motion gener
 from __future__ import annotations
 
 from physmani_ms.experts.base import Expert, ExpertOutcome, Keypose
+from physmani_ms.experts.beat_buzz import BeatBuzzExpert
 from physmani_ms.experts.drop_into import DepositRubbishExpert, DropHoopExpert
 from physmani_ms.experts.insert_peg import InsertPegExpert
 from physmani_ms.experts.pick_cube import PickCubeExpert
@@ -15,7 +16,7 @@ from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
 EXPERTS: dict[str, type[Expert]] = {
     name: cls
     for cls in (PickCubeExpert, PushButtonExpert, DropHoopExpert, DepositRubbishExpert, InsertPegExpert,
-                PlaceCupExpert, RemoveCupExpert)
+                PlaceCupExpert, RemoveCupExpert, BeatBuzzExpert)
     for name in cls.env_names
 }
 

@@ -30,6 +30,9 @@ from physmani_ms.tasks.base import PhysManiEnv, RotatingPhysManiEnv
 
 OPEN, CLOSED = 1.0, -1.0
 
+FIXTURE_POINT_RADIUS = 0.02
+"""m, the clearance of a planned path from each point of :meth:`Expert.fixture_points`."""
+
 TRACKING_LEAD = 0.1
 """Seconds ahead of the next control step at which tracking aims: the lag of the Panda's joint
 PD (damping / stiffness = 100 / 1000 s) on a target moving at constant velocity."""
@@ -56,11 +59,14 @@ class ExpertOutcome:
 @dataclass
 class Meeting:
     """One way for :meth:`Expert.intercept` to meet a moving target: the moving TCP pose
-    ``pose_at(t)`` to arrive at, and moving poses ``also`` that must be reachable once the
-    follow-up motion is done."""
+    ``pose_at(t)`` to arrive at, moving poses ``also`` that must be reachable once the
+    follow-up motion is done, and optionally that motion itself: ``follow_up(arrival)`` is the
+    moving TCP pose the arm will follow after arriving at time ``arrival``, which must be
+    reachable throughout."""
 
     pose_at: Callable[[float], sapien.Pose]
     also: tuple[Callable[[float], sapien.Pose], ...] = ()
+    follow_up: Callable[[float], Callable[[float], sapien.Pose]] | None = None
 
 
 class PlanningFailed(Exception):
@@ -148,6 +154,31 @@ class Expert:
                 return sapien.Pose(p=offset - offset_ref) * pose
         return at
 
+    def fixture_points(self, t: float) -> np.ndarray | None:
+        """World points [m, 3] covering the moving fixture at sim time ``t``, each a sphere of
+        ``FIXTURE_POINT_RADIUS``, against which planned paths are checked in time; ``None``
+        (the default): paths are not checked against the fixture."""
+        return None
+
+    def clear_of_fixture(self, positions: np.ndarray, start: float) -> bool:
+        """Does a joint path [n, 7] begun at sim time ``start`` keep the arm (and what it
+        carries) off the moving fixture? Row ``k`` is checked against the fixture at the time
+        the arm gets there: ``TRACKING_LEAD`` after the step that commands it."""
+        if self.fixture_points(start) is None:
+            return True
+        return self.arm.clear_of(positions, lambda k: self.fixture_points(start + (k + 1) * self.dt + TRACKING_LEAD),
+                                 FIXTURE_POINT_RADIUS)
+
+    def wait_until_clear(self, positions: np.ndarray, max_wait: float | None = None) -> None:
+        """Hold still, in 0.25 s steps up to ``max_wait`` (default :attr:`max_wait`), until a
+        joint path [n, 7] started now would keep off the moving fixture."""
+        max_wait = self.max_wait if max_wait is None else max_wait
+        for wait in np.arange(0.0, max_wait, 0.25):
+            if self.clear_of_fixture(positions, self.now + wait):
+                self.hold(int(round(wait / self.dt)))
+                return
+        raise PlanningFailed(f"the moving fixture stays in the path's way for {max_wait} s")
+
     # ------------------------------------------------------------------ primitives
     def step(self, arm_target: np.ndarray) -> None:
         self.target = arm_target
@@ -224,9 +255,13 @@ class Expert:
             if path is None:
                 return None
             arrival = depart + path.num_steps * self.dt
+        if not self.clear_of_fixture(path.positions, depart):
+            return None
         window = np.linspace(arrival, arrival + then, 5)
         checks = ([(meeting.pose_at, hover, window)] + [(meeting.pose_at, 0.0, window)] * descend
                   + [(other, 0.0, window[-1:]) for other in meeting.also])
+        if meeting.follow_up is not None:
+            checks.append((meeting.follow_up(arrival), 0.0, np.linspace(arrival, arrival + then, 9)))
         return path if self._reachable(checks, path.positions[-1]) else None
 
     def _reachable(self, checks, seed: np.ndarray) -> bool:
