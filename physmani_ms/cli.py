@@ -72,7 +72,7 @@ class Collect:
     """Dataset root; each task goes to OUT/<env_id>/."""
     env_id: str = "PhysManiPickCube-v1"
     all_tasks: bool = False
-    """Collect every task that has an expert (ignores --env-id)."""
+    """Collect every task (ignores --env-id)."""
     num_success: int = 160
     observations: str = "keyposes"
     """Frames to render: keyposes (step 0 + each keypose), all (every step) or none."""

@@ -9,17 +9,18 @@ import sapien
 from mani_skill.utils.registration import REGISTERED_ENVS
 
 from physmani_ms.cli import main
-from physmani_ms.experts import expert_env_ids, expert_for
+from physmani_ms.experts import EXPERTS, expert_for, task_name
 from physmani_ms.experts.base import down_pose, down_yaw
 from physmani_ms.experts.pick_cube import PickCubeExpert
 from physmani_ms.experts.runner import make_expert_env, parse_seeds
+from physmani_ms.tasks.base import ALL_ENV_IDS
 
 SEEDS = (0, 1, 2)
 # Remove Cup's expert is below the 90% bar (see the README's table): these are seeds it solves.
 FIXED_SEEDS = {"PhysManiRemoveCup-v1": (0, 3, 4), "PhysManiRemoveCupHigh-v1": (0, 1, 4)}
 
 
-@pytest.mark.parametrize("env_id", expert_env_ids())
+@pytest.mark.parametrize("env_id", ALL_ENV_IDS)
 def test_expert_solves_fixed_seeds(env_id):
     for seed in FIXED_SEEDS.get(env_id, SEEDS):
         env = make_expert_env(env_id)
@@ -95,10 +96,11 @@ def test_seed_specs():
             parse_seeds(bad)
 
 
-def test_expert_for_a_task_without_one_names_those_with_one():
+def test_every_task_has_an_expert_and_bad_ids_are_named():
+    assert set(EXPERTS) == {task_name(env_id) for env_id in ALL_ENV_IDS} and len(ALL_ENV_IDS) == 16
     with pytest.raises(ValueError) as err:
-        expert_for("PhysManiBeatBuzz-v1")
-    assert "'PhysManiBeatBuzz-v1'" in str(err.value) and "PhysManiPickCube-v1" in str(err.value)
+        expert_for("PhysManiBeatBuz-v1")
+    assert "'PhysManiBeatBuz-v1'" in str(err.value) and "PhysManiBeatBuzz-v1" in str(err.value)
 
 
 @pytest.mark.parametrize("yaw", [-2.0, 0.0, 0.7])

@@ -32,8 +32,9 @@ from tqdm import tqdm
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.data.instructions import instruction_for
 from physmani_ms.data.observations import FRAME_CHOICES, observations_done, replay_observations
-from physmani_ms.experts import Keypose, expert_env_ids, expert_for
+from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.tasks.base import ALL_ENV_IDS
 
 SPLIT_FRACTIONS = {"train": 100 / 160, "val": 20 / 160, "test": 40 / 160}
 SPLIT_SEED = 0
@@ -176,8 +177,8 @@ def collect(env_id: str, num_success: int, out: Path, observations: str | None =
 
 def collect_all(num_success: int, out: Path, observations: str | None = "keyposes",
                 env_ids: list[str] | None = None) -> list[Path]:
-    """:func:`collect` for every task with an expert (or ``env_ids``), with overall progress."""
-    env_ids = expert_env_ids() if not env_ids else env_ids
+    """:func:`collect` for every task (or ``env_ids``), with overall progress."""
+    env_ids = ALL_ENV_IDS if not env_ids else env_ids
     for env_id in env_ids:
         expert_for(env_id)
     return [collect(env_id, num_success, out, observations) for env_id in tqdm(env_ids, desc="tasks")]

@@ -11,12 +11,12 @@ from physmani_ms.experts.pick_cube import PickCubeExpert
 from physmani_ms.experts.place_cup import PlaceCupExpert
 from physmani_ms.experts.push_button import PushButtonExpert
 from physmani_ms.experts.remove_cup import RemoveCupExpert
-from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
+from physmani_ms.tasks.base import check_env_ids
 
 EXPERTS: dict[str, type[Expert]] = {
     name: cls
-    for cls in (PickCubeExpert, PushButtonExpert, DropHoopExpert, DepositRubbishExpert, InsertPegExpert,
-                PlaceCupExpert, RemoveCupExpert, BeatBuzzExpert)
+    for cls in (PickCubeExpert, PushButtonExpert, DropHoopExpert, DepositRubbishExpert, BeatBuzzExpert,
+                InsertPegExpert, PlaceCupExpert, RemoveCupExpert)
     for name in cls.env_names
 }
 
@@ -26,18 +26,11 @@ def task_name(env_id: str) -> str:
     return env_id.removeprefix("PhysMani").removesuffix("-v1").removesuffix("High")
 
 
-def expert_env_ids() -> list[str]:
-    """The env ids that have an expert, in registration order."""
-    return [env_id for env_id in ALL_ENV_IDS if task_name(env_id) in EXPERTS]
-
-
 def expert_for(env_id: str) -> type[Expert]:
-    """The expert class of ``env_id``; a one-line ``ValueError`` if it is unknown or has none."""
+    """The expert class of ``env_id`` (every task has one); a one-line ``ValueError`` naming the
+    known ids if ``env_id`` is not one."""
     check_env_ids([env_id])
-    cls = EXPERTS.get(task_name(env_id))
-    if cls is None:
-        raise ValueError(f"no expert for {env_id!r} yet; experts exist for: {', '.join(expert_env_ids())}")
-    return cls
+    return EXPERTS[task_name(env_id)]
 
 
-__all__ = ["EXPERTS", "Expert", "ExpertOutcome", "Keypose", "expert_env_ids", "expert_for", "task_name"]
+__all__ = ["EXPERTS", "Expert", "ExpertOutcome", "Keypose", "expert_for", "task_name"]

@@ -25,13 +25,17 @@ import numpy as np
 import sapien
 import torch
 
-from physmani_ms.experts.planning import ArmPlanner, JointPath
+from physmani_ms.experts.planning import PANDA_MAX_JOINT_VELOCITY, ArmPlanner, JointPath
 from physmani_ms.tasks.base import PhysManiEnv, RotatingPhysManiEnv
 
 OPEN, CLOSED = 1.0, -1.0
 
 FIXTURE_POINT_RADIUS = 0.02
 """m, the clearance of a planned path from each point of :meth:`Expert.fixture_points`."""
+
+BRANCH_JUMP = 2.0
+"""Joint speed, as a multiple of the Panda's limits, beyond which consecutive IK solutions of
+a moving pose count as a jump to another branch of the arm's redundancy, not a motion."""
 
 TRACKING_LEAD = 0.1
 """Seconds ahead of the next control step at which tracking aims: the lag of the Panda's joint
@@ -161,23 +165,37 @@ class Expert:
         return None
 
     def clear_of_fixture(self, positions: np.ndarray, start: float) -> bool:
-        """Does a joint path [n, 7] begun at sim time ``start`` keep the arm (and what it
-        carries) off the moving fixture? Row ``k`` is checked against the fixture at the time
-        the arm gets there: ``TRACKING_LEAD`` after the step that commands it."""
+        """Does a joint path [n, 7] begun at sim time ``start`` keep the arm and what it holds
+        off the moving fixture? Row ``k`` is checked against the fixture at the time the arm
+        gets there: ``TRACKING_LEAD`` after the step that commands it."""
         if self.fixture_points(start) is None:
             return True
-        return self.arm.clear_of(positions, lambda k: self.fixture_points(start + (k + 1) * self.dt + TRACKING_LEAD),
-                                 FIXTURE_POINT_RADIUS)
 
-    def wait_until_clear(self, positions: np.ndarray, max_wait: float | None = None) -> None:
-        """Hold still, in 0.25 s steps up to ``max_wait`` (default :attr:`max_wait`), until a
-        joint path [n, 7] started now would keep off the moving fixture."""
+        def points_at(k: int) -> np.ndarray:
+            return self.fixture_points(start + (k + 1) * self.dt + TRACKING_LEAD)
+
+        return (self.arm.clear_of(positions, points_at, FIXTURE_POINT_RADIUS)
+                and all(self.held_clear_of(self.arm.tcp_pose(row), points_at(k)) for k, row in enumerate(positions)))
+
+    def held_clear_of(self, tcp: sapien.Pose, points: np.ndarray) -> bool:
+        """Does what the gripper holds, with the TCP at ``tcp``, keep ``FIXTURE_POINT_RADIUS``
+        off each of ``points`` [m, 3]? The default holds nothing."""
+        return True
+
+    def clear_delay(self, positions: np.ndarray, start: float, max_wait: float | None = None) -> float | None:
+        """The shortest delay, in 0.25 s steps below ``max_wait`` (default :attr:`max_wait`),
+        after sim time ``start`` at which a joint path [n, 7] begun would keep off the moving
+        fixture; ``None`` if there is none."""
         max_wait = self.max_wait if max_wait is None else max_wait
-        for wait in np.arange(0.0, max_wait, 0.25):
-            if self.clear_of_fixture(positions, self.now + wait):
-                self.hold(int(round(wait / self.dt)))
-                return
-        raise PlanningFailed(f"the moving fixture stays in the path's way for {max_wait} s")
+        return next((float(wait) for wait in np.arange(0.0, max_wait, 0.25)
+                     if self.clear_of_fixture(positions, start + wait)), None)
+
+    def wait_until_clear(self, positions: np.ndarray) -> None:
+        """Hold still until a joint path [n, 7] started then keeps off the moving fixture."""
+        wait = self.clear_delay(positions, self.now)
+        if wait is None:
+            raise PlanningFailed(f"the moving fixture stays in the path's way for {self.max_wait} s")
+        self.hold(int(round(wait / self.dt)))
 
     # ------------------------------------------------------------------ primitives
     def step(self, arm_target: np.ndarray) -> None:
@@ -260,9 +278,12 @@ class Expert:
         window = np.linspace(arrival, arrival + then, 5)
         checks = ([(meeting.pose_at, hover, window)] + [(meeting.pose_at, 0.0, window)] * descend
                   + [(other, 0.0, window[-1:]) for other in meeting.also])
-        if meeting.follow_up is not None:
-            checks.append((meeting.follow_up(arrival), 0.0, np.linspace(arrival, arrival + then, 9)))
-        return path if self._reachable(checks, path.positions[-1]) else None
+        if not self._reachable(checks, path.positions[-1]):
+            return None
+        if meeting.follow_up is not None and not self._followable(
+                meeting.follow_up(arrival), np.arange(arrival, arrival + then + 1e-9, 2 * self.dt), path.positions[-1]):
+            return None
+        return path
 
     def _reachable(self, checks, seed: np.ndarray) -> bool:
         """Can IK follow each ``(pose_at, distance, times)`` of ``checks``, ``pose_at`` backed
@@ -274,6 +295,20 @@ class Expert:
                 if qpos is None:
                     return False
         return True
+
+    def _followable(self, pose_at: Callable[[float], sapien.Pose], times: np.ndarray, seed: np.ndarray) -> bool:
+        """Can IK follow the moving pose ``pose_at`` through ``times``, starting from ``seed``,
+        without jumping to another branch of the arm's redundancy on the way (a joint faster
+        than ``BRANCH_JUMP`` times the Panda's limit between consecutive times)?"""
+        qpos = self.arm.ik(pose_at(times[0]), seed)
+        for before, t in zip(times[:-1], times[1:]):
+            if qpos is None:
+                return False
+            nxt = self.arm.ik(pose_at(t), qpos)
+            if nxt is not None and np.any(np.abs(nxt - qpos) > BRANCH_JUMP * PANDA_MAX_JOINT_VELOCITY * (t - before)):
+                return False
+            qpos = nxt
+        return qpos is not None
 
     def back_off(self, pose: sapien.Pose, distance: float) -> sapien.Pose:
         """The hover pose ``distance`` metres away from ``pose`` that :meth:`intercept` arrives

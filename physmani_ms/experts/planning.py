@@ -82,7 +82,6 @@ class ArmPlanner:
         foot = np.linalg.norm(table[:, :2] - base[None, :2], axis=1) < 0.2
         self.table = table[~foot]
         self.planner.update_point_cloud(self.table, radius=TABLE_POINT_RADIUS)
-        self.carrying = False
 
     # ------------------------------------------------------------------ kinematics
     def _full(self, arm_qpos: np.ndarray) -> np.ndarray:
@@ -114,15 +113,8 @@ class ArmPlanner:
         error = np.linalg.norm(reached.p - pose.p) + _angle_between(reached.q, pose.q)
         return qpos if error < tolerance else None
 
-    def carry_box(self, size: np.ndarray, pose: sapien.Pose) -> None:
-        """From now on plan and check with a held box of full extents ``size`` [3] (m) at
-        ``pose`` in the TCP frame (a grasped object, or the part of it clear of the fingers)."""
-        self.planner.update_attached_box(np.asarray(size, dtype=np.float64),
-                                         np.concatenate([pose.p, pose.q]).astype(np.float64))
-        self.carrying = True
-
     def clear_of(self, positions: np.ndarray, points_at, radius: float) -> bool:
-        """Is the arm, with any carried box, clear at every row ``k`` of ``positions`` [n, 7] of
+        """Is the arm clear at every row ``k`` of ``positions`` [n, 7] of
         the moving obstacle whose world points at that row are ``points_at(k)`` [m, 3], each a
         sphere of ``radius`` (m)? (The collision cloud holds the obstacle during the check and
         the table again after it.) Each row is checked, and the midpoint from the row before."""
@@ -130,8 +122,7 @@ class ArmPlanner:
             for k, row in enumerate(positions):
                 self.planner.update_point_cloud(np.asarray(points_at(k), dtype=np.float64), radius)
                 for qpos in (row, (row + positions[max(0, k - 1)]) / 2):
-                    if self.planner.check_for_env_collision(qpos=self._full(qpos), with_point_cloud=True,
-                                                            use_attach=self.carrying):
+                    if self.planner.check_for_env_collision(qpos=self._full(qpos), with_point_cloud=True):
                         return False
             return True
         finally:
@@ -148,7 +139,7 @@ class ArmPlanner:
             return None
         result = self.planner.plan_qpos_to_qpos(
             [self._full(goal)], self._full(qpos), time_step=self.dt,
-            planning_time=self.planning_time, rrt_range=0.0, use_point_cloud=True, use_attach=self.carrying,
+            planning_time=self.planning_time, rrt_range=0.0, use_point_cloud=True,
         )
         return self._path(result)
 
