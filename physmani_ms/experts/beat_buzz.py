@@ -44,20 +44,25 @@ class BeatBuzzExpert(Expert):
     entry = 0.3  # m along the wire of the loop's centre on arrival: clear beyond the tip (0.24 m)
     end = 0.04  # m along the wire where the traverse ends: inside the end zone (0.06 m)
     hover = 0.08  # m above the entry pose on arrival
-    lower_time = 0.4  # s from hover down to the entry, at the normal speeds; shorter above 0.6 rad/s
-    traverse_time = 1.2  # s from the entry to the end: faster, and the joint PD's lag throws the loop off the axis
+    lower_time = 0.3  # s from hover down to the entry, at the normal speeds; shorter above 0.6 rad/s
+    traverse_time = 1.0  # s from the entry to the end: faster, and the joint PD's lag throws the loop off the axis
     max_wait = 8.0  # s: the wire may have to turn half round toward the robot
     grip_steps = 6
-    settle_time = 0.3  # s tracking the entry pose before the traverse: the loop centres on the wire
+    settle_time = 0.2  # s tracking the entry pose before the traverse: the loop centres on the wire
     centring_gain = 0.3  # of the loop's measured offset from the wire's axis, added up each step
     # (normal sign, pitch, roll) of the loop on the wire to try, in order: which is reachable
     # depends on the wire's heading.
     carries = ((-1.0, 0.4, 0.6), (-1.0, 0.4, -0.6), (-1.0, 0.3, 0.0), (1.0, 0.4, 0.6), (1.0, 0.4, -0.6))
 
+    def __init__(self, env):
+        super().__init__(env)
+        task = self.task
+        self.held: sapien.Pose | None = None  # the TCP in the wand's frame, once grasped
+        # The wire's frame (origin on the turntable's axis at wire height, x out along the wire).
+        self.wire_frame = self.on_carrier(task.wire.pose.sp * sapien.Pose(p=[-task.wire_mid, 0.0, 0.0]))
+
     def solve(self):
         task = self.task
-        self.held = None  # the TCP in the wand's frame, once grasped
-        self.wire_frame = self.on_carrier(task.wire.pose.sp * sapien.Pose(p=[-task.wire_mid, 0.0, 0.0]))
         self.grasp_wand()
         self.held = task.wand.pose.sp.inv() * self.tcp_pose()
         lower_time = self.lower_time / max(1.0, abs(self.turn_rate()) / 0.6)
