@@ -52,7 +52,8 @@ class BeatBuzzExpert(Expert):
     centring_gain = 0.3  # of the loop's measured offset from the wire's axis, added up each step
     # (normal sign, pitch, roll) of the loop on the wire to try, in order: which is reachable
     # depends on the wire's heading.
-    carries = ((-1.0, 0.4, 0.6), (-1.0, 0.4, -0.6), (-1.0, 0.3, 0.0), (1.0, 0.4, 0.6), (1.0, 0.4, -0.6))
+    carries = ((-1.0, 0.4, 0.6), (-1.0, 0.4, -0.6), (-1.0, 0.3, 0.0), (1.0, 0.4, 0.6), (1.0, 0.4, -0.6),
+               (-1.0, 0.5, 1.0), (-1.0, 0.5, -1.0), (1.0, 0.3, 0.0))
 
     def __init__(self, env):
         super().__init__(env)
