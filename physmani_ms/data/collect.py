@@ -34,7 +34,7 @@ from physmani_ms.data.instructions import instruction_for
 from physmani_ms.data.observations import FRAME_CHOICES, observations_done, replay_observations
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.runner import make_expert_env
-from physmani_ms.tasks.base import ALL_ENV_IDS
+from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
 
 SPLIT_FRACTIONS = {"train": 100 / 160, "val": 20 / 160, "test": 40 / 160}
 SPLIT_SEED = 0
@@ -179,6 +179,5 @@ def collect_all(num_success: int, out: Path, observations: str | None = "keypose
                 env_ids: list[str] | None = None) -> list[Path]:
     """:func:`collect` for every task (or ``env_ids``), with overall progress."""
     env_ids = ALL_ENV_IDS if not env_ids else env_ids
-    for env_id in env_ids:
-        expert_for(env_id)
+    check_env_ids(env_ids)
     return [collect(env_id, num_success, out, observations) for env_id in tqdm(env_ids, desc="tasks")]

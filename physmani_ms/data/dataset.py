@@ -89,26 +89,35 @@ def validate_task(task_dir: Path) -> TaskSummary:
                        keyposes, frames, size)
 
 
-def _check_trajectories(h5_path: Path, episodes: list[dict]) -> int:
-    """Each episode's group is complete and matches its JSON entry; returns the keypose count."""
-    keyposes = 0
-    with _open_h5(h5_path) as f:
+def _read_episodes(path: Path, episodes: list[dict], read) -> list[tuple[dict, str, object]]:
+    """``(episode, group name, read(group))`` for each episode's group of the HDF5 file at
+    ``path``, in order; a missing group or dataset is a one-line error naming the file."""
+    out = []
+    with _open_h5(path) as f:
         for ep in episodes:
             name = f"traj_{ep['episode_id']}"
             try:
-                traj = f[name]
-                actions = traj["actions"].shape[0]
-                states = traj["env_states/actors"][next(iter(traj["env_states/actors"]))].shape[0]
-                steps = traj["keyposes/step"][:]
-                success = bool(traj["success"][-1])
+                out.append((ep, name, read(f[name])))
             except (KeyError, OSError, StopIteration) as err:
-                raise _corrupt(h5_path, f"episode {name} is incomplete ({err})") from None
-            if actions != ep["elapsed_steps"] or states != actions + 1:
-                raise _corrupt(h5_path, f"episode {name} has {actions} actions and {states} states, "
-                                        f"expected {ep['elapsed_steps']} and {ep['elapsed_steps'] + 1}")
-            if len(steps) == 0 or steps.max() > actions or not success:
-                raise _corrupt(h5_path, f"episode {name} has keyposes past its end, none, or no final success")
-            keyposes += len(steps)
+                raise _corrupt(path, f"episode {name} is incomplete ({err})") from None
+    return out
+
+
+def _check_trajectories(h5_path: Path, episodes: list[dict]) -> int:
+    """Each episode's group is complete and matches its JSON entry; returns the keypose count."""
+    def read(traj):
+        actors = traj["env_states/actors"]
+        return (traj["actions"].shape[0], actors[next(iter(actors))].shape[0], traj["keyposes/step"][:],
+                bool(traj["success"][-1]))
+
+    keyposes = 0
+    for ep, name, (actions, states, steps, success) in _read_episodes(h5_path, episodes, read):
+        if actions != ep["elapsed_steps"] or states != actions + 1:
+            raise _corrupt(h5_path, f"episode {name} has {actions} actions and {states} states, "
+                                    f"expected {ep['elapsed_steps']} and {ep['elapsed_steps'] + 1}")
+        if len(steps) == 0 or steps.max() > actions or not success:
+            raise _corrupt(h5_path, f"episode {name} has keyposes past its end, none, or no final success")
+        keyposes += len(steps)
     return keyposes
 
 
@@ -127,19 +136,15 @@ def _check_split(split_path: Path, episodes: list[dict]) -> dict:
 
 def _check_observations(obs_path: Path, episodes: list[dict]) -> int:
     """Every episode has a group whose arrays agree on the frame count; returns the frames."""
+    def read(group):
+        n = group["step"].shape[0]
+        return n, [k for k in OBS_KEYS if group[k].shape[0] != n]
+
     frames = 0
-    with _open_h5(obs_path) as f:
-        for ep in episodes:
-            name = f"traj_{ep['episode_id']}"
-            try:
-                group = f[name]
-                n = group["step"].shape[0]
-                bad = [k for k in OBS_KEYS if group[k].shape[0] != n]
-            except (KeyError, OSError) as err:
-                raise _corrupt(obs_path, f"episode {name} is incomplete ({err})") from None
-            if bad:
-                raise _corrupt(obs_path, f"episode {name}: {', '.join(bad)} do not have {n} frames")
-            frames += n
+    for _, name, (n, bad) in _read_episodes(obs_path, episodes, read):
+        if bad:
+            raise _corrupt(obs_path, f"episode {name}: {', '.join(bad)} do not have {n} frames")
+        frames += n
     return frames
 
 

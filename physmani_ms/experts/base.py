@@ -168,14 +168,13 @@ class Expert:
         """Does a joint path [n, 7] begun at sim time ``start`` keep the arm and what it holds
         off the moving fixture? Row ``k`` is checked against the fixture at the time the arm
         gets there: ``TRACKING_LEAD`` after the step that commands it."""
-        if self.fixture_points(start) is None:
+        times = start + (np.arange(len(positions)) + 1) * self.dt + TRACKING_LEAD
+        first = self.fixture_points(times[0])
+        if first is None:
             return True
-
-        def points_at(k: int) -> np.ndarray:
-            return self.fixture_points(start + (k + 1) * self.dt + TRACKING_LEAD)
-
-        return (self.arm.clear_of(positions, points_at, FIXTURE_POINT_RADIUS)
-                and all(self.held_clear_of(self.arm.tcp_pose(row), points_at(k)) for k, row in enumerate(positions)))
+        points = [first] + [self.fixture_points(t) for t in times[1:]]
+        return (self.arm.clear_of(positions, points.__getitem__, FIXTURE_POINT_RADIUS)
+                and all(self.held_clear_of(self.arm.tcp_pose(row), pts) for row, pts in zip(positions, points)))
 
     def held_clear_of(self, tcp: sapien.Pose, points: np.ndarray) -> bool:
         """Does what the gripper holds, with the TCP at ``tcp``, keep ``FIXTURE_POINT_RADIUS``
@@ -288,27 +287,25 @@ class Expert:
     def _reachable(self, checks, seed: np.ndarray) -> bool:
         """Can IK follow each ``(pose_at, distance, times)`` of ``checks``, ``pose_at`` backed
         off by the distance at those times, going on from ``seed``?"""
-        for pose_at, distance, times in checks:
-            qpos = seed
-            for t in times:
-                qpos = self.arm.ik(self.back_off(pose_at(t), distance), qpos)
-                if qpos is None:
-                    return False
-        return True
+        return all(self._followable(lambda t, pose_at=pose_at, distance=distance: self.back_off(pose_at(t), distance),
+                                    times, seed, bounded=False)
+                   for pose_at, distance, times in checks)
 
-    def _followable(self, pose_at: Callable[[float], sapien.Pose], times: np.ndarray, seed: np.ndarray) -> bool:
-        """Can IK follow the moving pose ``pose_at`` through ``times``, starting from ``seed``,
-        without jumping to another branch of the arm's redundancy on the way (a joint faster
-        than ``BRANCH_JUMP`` times the Panda's limit between consecutive times)?"""
-        qpos = self.arm.ik(pose_at(times[0]), seed)
-        for before, t in zip(times[:-1], times[1:]):
-            if qpos is None:
-                return False
+    def _followable(self, pose_at: Callable[[float], sapien.Pose], times: np.ndarray, seed: np.ndarray,
+                    bounded: bool = True) -> bool:
+        """Can IK follow the moving pose ``pose_at`` through ``times``, going on from ``seed``?
+        ``bounded``: also without jumping to another branch of the arm's redundancy on the way
+        (a joint faster than ``BRANCH_JUMP`` times the Panda's limit between consecutive times)."""
+        qpos, before = seed, None
+        for t in times:
             nxt = self.arm.ik(pose_at(t), qpos)
-            if nxt is not None and np.any(np.abs(nxt - qpos) > BRANCH_JUMP * PANDA_MAX_JOINT_VELOCITY * (t - before)):
+            if nxt is None:
                 return False
-            qpos = nxt
-        return qpos is not None
+            if bounded and before is not None and np.any(
+                    np.abs(nxt - qpos) > BRANCH_JUMP * PANDA_MAX_JOINT_VELOCITY * (t - before)):
+                return False
+            qpos, before = nxt, t
+        return True
 
     def back_off(self, pose: sapien.Pose, distance: float) -> sapien.Pose:
         """The hover pose ``distance`` metres away from ``pose`` that :meth:`intercept` arrives

@@ -121,7 +121,7 @@ class ArmPlanner:
         try:
             for k, row in enumerate(positions):
                 self.planner.update_point_cloud(np.asarray(points_at(k), dtype=np.float64), radius)
-                for qpos in (row, (row + positions[max(0, k - 1)]) / 2):
+                for qpos in ((row, (row + positions[k - 1]) / 2) if k else (row,)):
                     if self.planner.check_for_env_collision(qpos=self._full(qpos), with_point_cloud=True):
                         return False
             return True
