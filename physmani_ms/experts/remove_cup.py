@@ -12,6 +12,9 @@ from physmani_ms.tasks.cup_rack import CUP_HEIGHT, CUP_INNER_RADIUS, CUP_WALL
 
 RIM_RADIUS = CUP_INNER_RADIUS + CUP_WALL / 2  # the wall's mid-line
 GRASP_BELOW_RIM = 0.008  # m
+GRASP_OUTSIDE_WALL = 0.005
+"""m the hanging cup's grasp centre lies outside the wall's mid-line: the inner finger, open,
+then clears the far side of the rim (an open Panda finger's inner face is 0.04 m from the TCP)."""
 
 
 def rim_grasp(cup: sapien.Pose, axis: np.ndarray) -> sapien.Pose:
@@ -21,7 +24,7 @@ def rim_grasp(cup: sapien.Pose, axis: np.ndarray) -> sapien.Pose:
     is a vertical strip, whatever the tilt."""
     frame = cup.to_transformation_matrix()
     y_axis = frame[:3, 1]
-    rim = [cup.p + frame[:3, :3] @ np.array([0.0, side * RIM_RADIUS, CUP_HEIGHT]) for side in (1.0, -1.0)]
+    rim = [cup.p + frame[:3, :3] @ np.array([0.0, side * (RIM_RADIUS + GRASP_OUTSIDE_WALL), CUP_HEIGHT]) for side in (1.0, -1.0)]
     rim = max(rim, key=lambda p: np.linalg.norm((p - axis)[:2]))
     return closing_along(rim - np.array([0.0, 0.0, GRASP_BELOW_RIM]), y_axis)
 
@@ -37,19 +40,30 @@ class RemoveCupExpert(Expert):
     place_clearance = 0.004  # m of the cup's bottom above the table at release
     place_hover = 0.06  # m above the place pose, reached by RRT-Connect
     max_wait = 7.0  # s: the cup hangs tilted, so only some headings of the branch are reachable
+    follow_slack = 0.4
+    """s longer than it lasts that a meeting's grasp-and-slide must stay followable by IK: the
+    tracking aims ahead (``TRACKING_LEAD``), and IK fails short of a joint's limit."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        task = self.task
+        self.axis = task.fixture_center[0].cpu().numpy()
+        # The hanging cup's axis, as (up, anticlockwise-tangential) components: it tilts about
+        # the branch, away from its handle. The grasp is approached along it (:meth:`back_off`).
+        cup_axis = task.cup.pose.sp.to_transformation_matrix()[:3, 2]
+        self.approach = (float(cup_axis[2]), float(cup_axis @ self.tangent(task.cup.pose.sp.p)))
 
     def solve(self):
         task = self.task
-        axis = task.fixture_center[0].cpu().numpy()
-        rim = self.wrist_room(rim_grasp(task.cup.pose.sp, axis))
-        grasp = self.on_carrier(rim)
         outward_now = task.source_branch.pose.sp.to_transformation_matrix()[:3, 0]
-        slid = self.on_carrier(sapien.Pose(p=rim.p + self.slide * outward_now, q=rim.q))
         # The reachable part of the cup's circle is short: at High speed get in and out faster.
         rate = abs(self.turn_rate())
         quicken = max(1.0, rate / 0.6)
         close_in, slide_time = self.close_in_time / quicken, self.slide_time / quicken
-        self.intercept(Meeting(grasp, also=(slid,)), self.hover, then=close_in + 0.3 + slide_time)
+        meetings = tuple(self.rim_meeting(rim, outward_now, close_in, slide_time)
+                         for rim in self.wrist_order(rim_grasp(task.cup.pose.sp, self.axis)))
+        then = close_in + 0.3 + slide_time + self.follow_slack
+        grasp = meetings[self.intercept(meetings, self.hover, then=then)].pose_at
         self.descend_onto(grasp, self.hover, close_in)
         self.grip(CLOSED, pose_at=grasp)
         # Centre the handle's hole on the branch (as measured now, in hand), then slide it out
@@ -73,7 +87,7 @@ class RemoveCupExpert(Expert):
         # there; planned by RRT-Connect to above it, then re-aimed with the cup as held on
         # arrival (the pinch lets it turn a little in hand) for the final straight move down.
         for angle in self.place_angles:
-            spot = axis + np.array([self.place_distance * np.cos(angle), self.place_distance * np.sin(angle),
+            spot = self.axis + np.array([self.place_distance * np.cos(angle), self.place_distance * np.sin(angle),
                                     self.place_clearance])
             if self.place_upright(spot, self.place_hover, rrt=True):
                 break
@@ -84,20 +98,52 @@ class RemoveCupExpert(Expert):
         self.grip(OPEN)
         self.move_screw(lifted(self.tcp_pose(), 0.1))
 
-    def wrist_room(self, pose: sapien.Pose) -> sapien.Pose:
-        """``pose`` or ``pose`` turned by pi about the TCP axis (the same pinch), whichever
-        leaves the wrist joint more room for the rack's turning while the grasp tracks it."""
+    def tangent(self, p: np.ndarray) -> np.ndarray:
+        """Unit anticlockwise tangent (world, horizontal) of the circle about the rack's axis
+        through ``p``."""
+        radial = (p - self.axis)[:2]
+        return np.array([-radial[1], radial[0], 0.0]) / np.linalg.norm(radial)
+
+    def back_off(self, pose: sapien.Pose, distance: float) -> sapien.Pose:
+        """Backed off along the hanging cup's axis (which turns with the rack), so the fingers
+        come in through the cup's opening, not over its handle."""
+        up, along = self.approach
+        return sapien.Pose(p=pose.p + distance * (up * np.array([0.0, 0.0, 1.0]) + along * self.tangent(pose.p)),
+                           q=pose.q)
+
+    def rim_meeting(self, rim: sapien.Pose, outward: np.ndarray, close_in: float, slide_time: float) -> Meeting:
+        """The :class:`Meeting` at the rim grasp ``rim`` (now; it turns with the rack), followed
+        by what :meth:`solve` does on arrival: close in on it over ``close_in`` s, grip for 0.3 s,
+        then slide ``slide`` m out along the branch (``outward`` now) over ``slide_time`` s."""
+        grasp = self.on_carrier(rim)
+        slid = self.on_carrier(sapien.Pose(p=rim.p + self.slide * outward, q=rim.q))
+
+        def follow_up(arrival: float):
+            def pose_at(t: float) -> sapien.Pose:
+                since = t - arrival
+                if since < close_in:
+                    return self.back_off(grasp(t), self.hover * (1.0 - since / close_in))
+                s = min(1.0, max(0.0, since - close_in - 0.3) / slide_time)
+                start, end = grasp(t), slid(t)
+                return sapien.Pose(p=(1.0 - s) * start.p + s * end.p, q=start.q)
+            return pose_at
+
+        return Meeting(grasp, follow_up=follow_up)
+
+    def wrist_order(self, pose: sapien.Pose) -> list[sapien.Pose]:
+        """``pose`` and ``pose`` turned by pi about the TCP axis (the same pinch), the one that
+        leaves the wrist joint more room for the rack's turning (from the arm's IK now) first."""
         rate = self.turn_rate()
         low, high = self.arm.planner.joint_limits[6]
-        best, room = pose, -np.inf
-        for candidate in (pose, pose * sapien.Pose(q=[0.0, 0.0, 0.0, 1.0])):
+
+        def room(candidate: sapien.Pose) -> float:
             qpos = self.arm.ik(candidate, self.qpos())
-            if qpos is not None:
-                # The wrist turns against the TCP's yaw: q7 falls while the rack turns anticlockwise.
-                candidate_room = qpos[6] - low if rate > 0 else high - qpos[6]
-                if candidate_room > room:
-                    best, room = candidate, candidate_room
-        return best
+            if qpos is None:
+                return -np.inf
+            # The wrist turns against the TCP's yaw: q7 falls while the rack turns anticlockwise.
+            return qpos[6] - low if rate > 0 else high - qpos[6]
+
+        return sorted((pose, pose * sapien.Pose(q=[0.0, 0.0, 0.0, 1.0])), key=room, reverse=True)
 
     def place_upright(self, spot: np.ndarray, height: float, rrt: bool) -> bool:
         """Move the held cup upright to ``height`` above ``spot`` (by RRT-Connect, or a screw
