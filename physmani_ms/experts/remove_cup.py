@@ -32,9 +32,9 @@ def rim_grasp(cup: sapien.Pose, axis: np.ndarray) -> sapien.Pose:
 class RemoveCupExpert(Expert):
     env_names = ("RemoveCup",)
     hover = 0.08  # m above the rim grasp
-    close_in_time = 0.6  # s, at the normal speeds; shorter in proportion above 0.6 rad/s
-    slide = 0.075  # m the handle moves out along the branch: past its tip and knob
-    slide_time = 0.8  # s, likewise
+    close_in_time = 0.35  # s, at most; less above 1 rad/s, so the rack turns at most 0.35 rad meanwhile
+    slide = 0.11  # m the handle moves out along the branch: past its tip and knob, and the cup past the reach of the branch tip sweeping round
+    slide_time = 0.45  # s, likewise
     place_distance = 0.23  # m from the rack's axis to where the cup is stood
     place_angles = (np.pi, 0.75 * np.pi, 1.25 * np.pi)  # rad about the axis: toward the robot first
     place_clearance = 0.004  # m of the cup's bottom above the table at release
@@ -57,13 +57,12 @@ class RemoveCupExpert(Expert):
         task = self.task
         outward_now = task.source_branch.pose.sp.to_transformation_matrix()[:3, 0]
         # The reachable part of the cup's circle is short: at High speed get in and out faster.
-        rate = abs(self.turn_rate())
-        quicken = max(1.0, rate / 0.6)
+        quicken = max(1.0, abs(self.turn_rate()))
         close_in, slide_time = self.close_in_time / quicken, self.slide_time / quicken
         meetings = tuple(self.rim_meeting(rim, outward_now, close_in, slide_time)
                          for rim in self.wrist_order(rim_grasp(task.cup.pose.sp, self.axis)))
         then = close_in + 0.3 + slide_time + self.follow_slack
-        grasp = meetings[self.intercept(meetings, self.hover, then=then)].pose_at
+        grasp = meetings[self.intercept(meetings, self.hover, then=then, iterations=6)].pose_at
         self.descend_onto(grasp, self.hover, close_in)
         self.grip(CLOSED, pose_at=grasp)
         # Centre the handle's hole on the branch (as measured now, in hand), then slide it out
