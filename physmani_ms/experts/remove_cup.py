@@ -31,10 +31,13 @@ def rim_grasp(cup: sapien.Pose, axis: np.ndarray) -> sapien.Pose:
 
 class RemoveCupExpert(Expert):
     env_names = ("RemoveCup",)
-    hover = 0.08  # m above the rim grasp
+    hover = 0.08  # m out from the rim grasp along the cup's axis (:meth:`back_off`)
     close_in_time = 0.35  # s, at most; less above 1 rad/s, so the rack turns at most 0.35 rad meanwhile
-    slide = 0.11  # m the handle moves out along the branch: past its tip and knob, and the cup past the reach of the branch tip sweeping round
     slide_time = 0.45  # s, likewise
+    slide_past_knob = 0.075  # m the handle moves out along the branch: past its tip and knob
+    sweep_clearance = 0.035
+    """m further out where the rack turns anticlockwise, toward the hanging cup's body: once the
+    cup stops turning with it, the branch tip sweeps round into where the body was."""
     place_distance = 0.23  # m from the rack's axis to where the cup is stood
     place_angles = (np.pi, 0.75 * np.pi, 1.25 * np.pi)  # rad about the axis: toward the robot first
     place_clearance = 0.004  # m of the cup's bottom above the table at release
@@ -52,6 +55,7 @@ class RemoveCupExpert(Expert):
         # the branch, away from its handle. The grasp is approached along it (:meth:`back_off`).
         cup_axis = task.cup.pose.sp.to_transformation_matrix()[:3, 2]
         self.approach = (float(cup_axis[2]), float(cup_axis @ self.tangent(task.cup.pose.sp.p)))
+        self.slide = self.slide_past_knob + (self.sweep_clearance if self.turn_rate() > 0 else 0.0)
 
     def solve(self):
         task = self.task
