@@ -66,11 +66,12 @@ class Meeting:
     ``pose_at(t)`` to arrive at, moving poses ``also`` that must be reachable once the
     follow-up motion is done, and optionally that motion itself: ``follow_up(arrival)`` is the
     moving TCP pose the arm will follow after arriving at time ``arrival``, which must be
-    reachable throughout."""
+    reachable throughout: for ``follow_up_time`` seconds (default: the intercept's ``then``)."""
 
     pose_at: Callable[[float], sapien.Pose]
     also: tuple[Callable[[float], sapien.Pose], ...] = ()
     follow_up: Callable[[float], Callable[[float], sapien.Pose]] | None = None
+    follow_up_time: float | None = None
 
 
 class PlanningFailed(Exception):
@@ -279,8 +280,10 @@ class Expert:
                   + [(other, 0.0, window[-1:]) for other in meeting.also])
         if not self._reachable(checks, path.positions[-1]):
             return None
+        follow_up_time = then if meeting.follow_up_time is None else meeting.follow_up_time
         if meeting.follow_up is not None and not self._followable(
-                meeting.follow_up(arrival), np.arange(arrival, arrival + then + 1e-9, 2 * self.dt), path.positions[-1]):
+                meeting.follow_up(arrival), np.arange(arrival, arrival + follow_up_time + 1e-9, 2 * self.dt),
+                path.positions[-1]):
             return None
         return path
 

@@ -54,6 +54,13 @@ class JointPath:
     def num_steps(self) -> int:
         return len(self.positions)
 
+    def slowed(self, factor: float) -> JointPath:
+        """The same path taken ``factor`` (>= 1) times slower: rows resampled linearly, so joint
+        velocities fall by ``factor`` and accelerations by its square."""
+        steps = np.linspace(0.0, self.num_steps - 1, int(round((self.num_steps - 1) * factor)) + 1)
+        rows = np.arange(self.num_steps)
+        return JointPath(np.stack([np.interp(steps, rows, joint) for joint in self.positions.T], axis=1))
+
 
 class ArmPlanner:
     """mplib planner of one env's Panda, with the table top as a collision point cloud."""

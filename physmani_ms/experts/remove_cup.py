@@ -42,6 +42,7 @@ class RemoveCupExpert(Expert):
     place_angles = (np.pi, 0.75 * np.pi, 1.25 * np.pi)  # rad about the axis: toward the robot first
     place_clearance = 0.004  # m of the cup's bottom above the table at release
     place_hover = 0.06  # m above the place pose, reached by RRT-Connect
+    carry_slowdown = 1.6  # times slower than the Panda's planning limits: a rim pinch lets a fast-swung cup slip
     max_wait = 7.0  # s: the cup hangs tilted, so only some headings of the branch are reachable
     follow_slack = 0.4
     """s longer than it lasts that a meeting's grasp-and-slide must stay followable by IK: the
@@ -65,8 +66,7 @@ class RemoveCupExpert(Expert):
         close_in, slide_time = self.close_in_time / quicken, self.slide_time / quicken
         meetings = tuple(self.rim_meeting(rim, outward_now, close_in, slide_time)
                          for rim in self.wrist_order(rim_grasp(task.cup.pose.sp, self.axis)))
-        then = close_in + 0.3 + slide_time + self.follow_slack
-        grasp = meetings[self.intercept(meetings, self.hover, then=then, iterations=6)].pose_at
+        grasp = meetings[self.intercept(meetings, self.hover, iterations=6)].pose_at
         self.descend_onto(grasp, self.hover, close_in)
         self.grip(CLOSED, pose_at=grasp)
         # Centre the handle's hole on the branch (as measured now, in hand), then slide it out
@@ -131,7 +131,7 @@ class RemoveCupExpert(Expert):
                 return sapien.Pose(p=(1.0 - s) * start.p + s * end.p, q=start.q)
             return pose_at
 
-        return Meeting(grasp, follow_up=follow_up)
+        return Meeting(grasp, follow_up=follow_up, follow_up_time=close_in + 0.3 + slide_time + self.follow_slack)
 
     def wrist_order(self, pose: sapien.Pose) -> list[sapien.Pose]:
         """``pose`` and ``pose`` turned by pi about the TCP axis (the same pinch), the one that
@@ -162,7 +162,7 @@ class RemoveCupExpert(Expert):
             path = self.arm.plan_rrt(target, self.qpos()) if rrt else (
                 self.arm.plan_screw(target, self.qpos()) or self.arm.plan_rrt(target, self.qpos()))
             if path is not None:
-                self.follow(path)
+                self.follow(path.slowed(self.carry_slowdown))
                 self.record_keypose()
                 return True
         return False
