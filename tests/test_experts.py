@@ -17,7 +17,7 @@ from physmani_ms.tasks.base import ALL_ENV_IDS
 
 SEEDS = (0, 1, 2)
 # Where an expert misses one of seeds 0-2 (see the README's table and docs/experts/), seeds it solves.
-FIXED_SEEDS = {"PhysManiRemoveCup-v1": (0, 3, 4), "PhysManiRemoveCupHigh-v1": (0, 1, 4), "PhysManiBeatBuzz-v1": (0, 1, 3)}
+FIXED_SEEDS = {"PhysManiBeatBuzz-v1": (0, 1, 3)}
 
 
 @pytest.mark.parametrize("env_id", ALL_ENV_IDS)

@@ -31,7 +31,11 @@ def rim_grasp(cup: sapien.Pose, axis: np.ndarray) -> sapien.Pose:
 
 class RemoveCupExpert(Expert):
     env_names = ("RemoveCup",)
-    hover = 0.08  # m out from the rim grasp along the cup's axis (:meth:`back_off`)
+    hover = 0.08  # m out from the rim grasp along the approach (:meth:`back_off`)
+    approach_lean = 0.28
+    """rad the approach to the rim grasp leans from the hanging cup's axis toward its centre line:
+    the fingers come in over the opening and move out onto the wall. Over seeds 0-99, straight
+    along the axis (0) solved 83 normal / 97 High episodes, this lean 91 / 98."""
     close_in_time = 0.35  # s, at most; less above 1 rad/s, so the rack turns at most 0.35 rad meanwhile
     slide_time = 0.45  # s, likewise
     slide_past_knob = 0.075  # m the handle moves out along the branch: past its tip and knob
@@ -42,7 +46,7 @@ class RemoveCupExpert(Expert):
     place_angles = (np.pi, 0.75 * np.pi, 1.25 * np.pi)  # rad about the axis: toward the robot first
     place_clearance = 0.004  # m of the cup's bottom above the table at release
     place_hover = 0.06  # m above the place pose, reached by RRT-Connect
-    carry_slowdown = 1.6  # times slower than the Panda's planning limits: a rim pinch lets a fast-swung cup slip
+    carry_slowdown = 1.4  # times slower than the Panda's planning limits: a rim pinch lets a fast-swung cup slip
     max_wait = 7.0  # s: the cup hangs tilted, so only some headings of the branch are reachable
     follow_slack = 0.4
     """s longer than it lasts that a meeting's grasp-and-slide must stay followable by IK: the
@@ -52,10 +56,13 @@ class RemoveCupExpert(Expert):
         super().__init__(env)
         task = self.task
         self.axis = task.fixture_center[0].cpu().numpy()
-        # The hanging cup's axis, as (up, anticlockwise-tangential) components: it tilts about
-        # the branch, away from its handle. The grasp is approached along it (:meth:`back_off`).
-        cup_axis = task.cup.pose.sp.to_transformation_matrix()[:3, 2]
-        self.approach = (float(cup_axis[2]), float(cup_axis @ self.tangent(task.cup.pose.sp.p)))
+        # The approach to the rim grasp (:meth:`back_off`), in the rack-fixed frame there: the
+        # hanging cup's axis, leant toward the cup's centre line.
+        cup, grasp = task.cup.pose.sp, rim_grasp(task.cup.pose.sp, self.axis).p
+        frame = cup.to_transformation_matrix()[:3, :3]
+        outward = frame[:, 1] * np.sign((grasp - cup.p) @ frame[:, 1])
+        direction = np.cos(self.approach_lean) * frame[:, 2] - np.sin(self.approach_lean) * outward
+        self.approach = self.rack_frame(grasp).T @ direction
         self.slide = self.slide_past_knob + (self.sweep_clearance if self.turn_rate() > 0 else 0.0)
 
     def solve(self):
@@ -101,18 +108,17 @@ class RemoveCupExpert(Expert):
         self.grip(OPEN)
         self.move_screw(lifted(self.tcp_pose(), 0.1))
 
-    def tangent(self, p: np.ndarray) -> np.ndarray:
-        """Unit anticlockwise tangent (world, horizontal) of the circle about the rack's axis
-        through ``p``."""
-        radial = (p - self.axis)[:2]
-        return np.array([-radial[1], radial[0], 0.0]) / np.linalg.norm(radial)
+    def rack_frame(self, p: np.ndarray) -> np.ndarray:
+        """[3, 3] columns: the outward radial, anticlockwise tangent and up unit vectors (world)
+        at ``p`` about the rack's axis; a frame that turns with the rack, for points on it."""
+        radial = (p - self.axis) * np.array([1.0, 1.0, 0.0])
+        radial /= np.linalg.norm(radial)
+        return np.stack([radial, [-radial[1], radial[0], 0.0], [0.0, 0.0, 1.0]], axis=1)
 
     def back_off(self, pose: sapien.Pose, distance: float) -> sapien.Pose:
-        """Backed off along the hanging cup's axis (which turns with the rack), so the fingers
-        come in through the cup's opening, not over its handle."""
-        up, along = self.approach
-        return sapien.Pose(p=pose.p + distance * (up * np.array([0.0, 0.0, 1.0]) + along * self.tangent(pose.p)),
-                           q=pose.q)
+        """Backed off along ``approach`` (turning with the rack): the fingers come in through the
+        cup's opening, not over its handle."""
+        return sapien.Pose(p=pose.p + distance * self.rack_frame(pose.p) @ self.approach, q=pose.q)
 
     def rim_meeting(self, rim: sapien.Pose, outward: np.ndarray, close_in: float, slide_time: float) -> Meeting:
         """The :class:`Meeting` at the rim grasp ``rim`` (now; it turns with the rack), followed
