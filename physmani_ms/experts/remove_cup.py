@@ -1,6 +1,6 @@
-"""Expert for Remove Cup: grasp the hanging cup's rim from above while tracking the rotating
-rack, slide the handle off the red branch over its knob, and stand the cup upright on the
-table clear of the turntable."""
+"""Expert for Remove Cup: pinch the hanging cup's rim, coming in along its tilted axis while
+tracking the rotating rack, slide the handle off the red branch over its knob, and stand the cup
+upright on the table clear of the turntable."""
 
 from __future__ import annotations
 
@@ -20,8 +20,9 @@ then clears the far side of the rim (an open Panda finger's inner face is 0.04 m
 def rim_grasp(cup: sapien.Pose, axis: np.ndarray) -> sapien.Pose:
     """A vertical top-down TCP pose that straddles the wall of a cup hanging on a branch: at the
     rim point on the cup's y axis (the branch's direction, level, since a hanging cup tilts about
-    it) farther from the rack ``axis``, with the fingers closing along that axis. There the wall
-    is a vertical strip, whatever the tilt."""
+    it) farther from the rack ``axis``, ``GRASP_OUTSIDE_WALL`` beyond the wall's mid-line and
+    ``GRASP_BELOW_RIM`` below the rim (world z), with the fingers closing along that axis. There
+    the wall is a vertical strip, whatever the tilt."""
     frame = cup.to_transformation_matrix()
     y_axis = frame[:3, 1]
     rim = [cup.p + frame[:3, :3] @ np.array([0.0, side * (RIM_RADIUS + GRASP_OUTSIDE_WALL), CUP_HEIGHT]) for side in (1.0, -1.0)]
@@ -37,7 +38,8 @@ class RemoveCupExpert(Expert):
     the fingers come in over the opening and move out onto the wall. Over seeds 0-99, straight
     along the axis (0) solved 83 normal / 97 High episodes, this lean 91 / 98."""
     close_in_time = 0.35  # s, at most; less above 1 rad/s, so the rack turns at most 0.35 rad meanwhile
-    slide_time = 0.45  # s, likewise
+    grip_steps = 6  # control steps the fingers take to close on the rim, tracking it
+    slide_time = 0.45  # s, at most; likewise
     slide_past_knob = 0.075  # m the handle moves out along the branch: past its tip and knob
     sweep_clearance = 0.035
     """m further out where the rack turns anticlockwise, toward the hanging cup's body: once the
@@ -75,7 +77,7 @@ class RemoveCupExpert(Expert):
                          for rim in self.wrist_order(rim_grasp(task.cup.pose.sp, self.axis)))
         grasp = meetings[self.intercept(meetings, self.hover, iterations=6)].pose_at
         self.descend_onto(grasp, self.hover, close_in)
-        self.grip(CLOSED, pose_at=grasp)
+        self.grip(CLOSED, steps=self.grip_steps, pose_at=grasp)
         # Centre the handle's hole on the branch (as measured now, in hand), then slide it out
         # along the rotating branch.
         tcp, branch = self.tcp_pose(), task.source_branch.pose.sp
@@ -97,8 +99,8 @@ class RemoveCupExpert(Expert):
         # there; planned by RRT-Connect to above it, then re-aimed with the cup as held on
         # arrival (the pinch lets it turn a little in hand) for the final straight move down.
         for angle in self.place_angles:
-            spot = self.axis + np.array([self.place_distance * np.cos(angle), self.place_distance * np.sin(angle),
-                                    self.place_clearance])
+            spot = self.axis + np.array([self.place_distance * np.cos(angle),
+                                         self.place_distance * np.sin(angle), self.place_clearance])
             if self.place_upright(spot, self.place_hover, rrt=True):
                 break
         else:
@@ -122,22 +124,23 @@ class RemoveCupExpert(Expert):
 
     def rim_meeting(self, rim: sapien.Pose, outward: np.ndarray, close_in: float, slide_time: float) -> Meeting:
         """The :class:`Meeting` at the rim grasp ``rim`` (now; it turns with the rack), followed
-        by what :meth:`solve` does on arrival: close in on it over ``close_in`` s, grip for 0.3 s,
-        then slide ``slide`` m out along the branch (``outward`` now) over ``slide_time`` s."""
+        by what :meth:`solve` does on arrival: close in on it over ``close_in`` s, grip, then slide
+        ``slide`` m out along the branch (``outward`` now) over ``slide_time`` s."""
         grasp = self.on_carrier(rim)
         slid = self.on_carrier(sapien.Pose(p=rim.p + self.slide * outward, q=rim.q))
+        gripped = close_in + self.grip_steps * self.dt
 
         def follow_up(arrival: float):
             def pose_at(t: float) -> sapien.Pose:
                 since = t - arrival
                 if since < close_in:
                     return self.back_off(grasp(t), self.hover * (1.0 - since / close_in))
-                s = min(1.0, max(0.0, since - close_in - 0.3) / slide_time)
+                s = min(1.0, max(0.0, since - gripped) / slide_time)
                 start, end = grasp(t), slid(t)
                 return sapien.Pose(p=(1.0 - s) * start.p + s * end.p, q=start.q)
             return pose_at
 
-        return Meeting(grasp, follow_up=follow_up, follow_up_time=close_in + 0.3 + slide_time + self.follow_slack)
+        return Meeting(grasp, follow_up=follow_up, follow_up_time=gripped + slide_time + self.follow_slack)
 
     def wrist_order(self, pose: sapien.Pose) -> list[sapien.Pose]:
         """``pose`` and ``pose`` turned by pi about the TCP axis (the same pinch), the one that
@@ -156,8 +159,8 @@ class RemoveCupExpert(Expert):
 
     def place_upright(self, spot: np.ndarray, height: float, rrt: bool) -> bool:
         """Move the held cup upright to ``height`` above ``spot`` (by RRT-Connect, or a screw
-        move where one reaches), trying cup yaws from its current heading in 45 deg steps; False if none is
-        reachable."""
+        move where one reaches; ``carry_slowdown`` times slower than planned), trying cup yaws
+        from its current heading in 45 deg steps; False if none is reachable."""
         cup = self.task.cup.pose.sp
         holding = self.tcp_pose().inv() * cup
         heading = float(np.arctan2(*cup.to_transformation_matrix()[:3, 0][[1, 0]]))
