@@ -275,7 +275,7 @@ class Expert:
             arrival = depart + path.num_steps * self.dt
         if not self.clear_of_fixture(path.positions, depart):
             return None
-        window = np.linspace(arrival, arrival + then, 5)
+        window = np.linspace(arrival, arrival + then, 5 if then > 0 else 1)
         checks = ([(meeting.pose_at, hover, window)] + [(meeting.pose_at, 0.0, window)] * descend
                   + [(other, 0.0, window[-1:]) for other in meeting.also])
         if not self._reachable(checks, path.positions[-1]):
@@ -315,15 +315,16 @@ class Expert:
         at and :meth:`descend_onto` descends from: straight above it (world z) by default."""
         return lifted(pose, distance)
 
+    def closing_in(self, pose_at: Callable[[float], sapien.Pose], hover: float, start: float,
+                   duration: float) -> Callable[[float], sapien.Pose]:
+        """The moving pose ``hover`` away from the moving ``pose_at`` (:meth:`back_off`) at sim
+        time ``start``, closing in on it at constant speed to reach it ``duration`` s later."""
+        return lambda t: self.back_off(pose_at(t), hover * max(0.0, 1.0 - (t - start) / duration))
+
     def descend_onto(self, pose_at: Callable[[float], sapien.Pose], hover: float, duration: float) -> None:
-        """From ``hover`` away from the moving ``pose_at`` (:meth:`back_off`), track it while
-        closing in on it at constant speed over ``duration`` seconds, then a keypose."""
-        start = self.now
-
-        def descending(t):
-            return self.back_off(pose_at(t), hover * max(0.0, 1.0 - (t - start) / duration))
-
-        self.track(descending, int(round(duration / self.dt)) + 2)
+        """From ``hover`` away from the moving ``pose_at``, track :meth:`closing_in` from now
+        for ``duration`` seconds, then a keypose."""
+        self.track(self.closing_in(pose_at, hover, self.now, duration), int(round(duration / self.dt)) + 2)
         self.record_keypose()
 
     def grip(self, state: float, steps: int = 6, pose_at: Callable[[float], sapien.Pose] | None = None) -> None:

@@ -131,10 +131,12 @@ class RemoveCupExpert(Expert):
         gripped = close_in + self.grip_steps * self.dt
 
         def follow_up(arrival: float):
+            descending = self.closing_in(grasp, self.hover, arrival, close_in)
+
             def pose_at(t: float) -> sapien.Pose:
                 since = t - arrival
                 if since < close_in:
-                    return self.back_off(grasp(t), self.hover * (1.0 - since / close_in))
+                    return descending(t)
                 s = min(1.0, max(0.0, since - gripped) / slide_time)
                 start, end = grasp(t), slid(t)
                 return sapien.Pose(p=(1.0 - s) * start.p + s * end.p, q=start.q)
