@@ -1,4 +1,5 @@
-# Newcomer commands: `make demo` and `make test`. Both run the idempotent `make setup` first.
+# Newcomer commands: `make demo` and `make test`. Both run the idempotent `make setup` first, which
+# also builds (or checks, in a few seconds) the native CPU rasteriser; it needs a C++ compiler.
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -8,6 +9,7 @@ STAMP := $(VENV)/.physmani-installed
 
 setup: $(STAMP)
 	@bash scripts/setup_vulkan.sh
+	@$(VENV)/bin/physmani-ms build-native
 
 # torch==2.13.0 (the CPU wheel) goes in first, and stays pinned through constraints.txt, so that
 # pip never pulls a multi-GB CUDA build onto a machine without a GPU.

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from physmani_ms.atomic_io import write_text_atomic
-from physmani_ms.world_model.rasterizer import rasterize, rasterize_torch
+from physmani_ms.world_model.rasterizer import rasterize
 
 
 def scene(n: int, cameras: int, size: int, device: str):

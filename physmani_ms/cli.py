@@ -85,6 +85,15 @@ class DatasetInfo:
     root: tyro.conf.Positional[Path]
 
 
+@dataclass
+class BuildNative:
+    """Build the native CPU rasteriser (a C++ extension; needs a C++ compiler, no GPU toolkit) into
+    torch's extension cache, or check that the built one is current."""
+
+    verbose: bool = False
+    """Show the compiler's commands and output."""
+
+
 def _tasks(_: Tasks) -> None:
     from physmani_ms.tasks import ALL_ENV_IDS
     from mani_skill.utils.registration import REGISTERED_ENVS
@@ -141,9 +150,15 @@ def _dataset_info(args: DatasetInfo) -> None:
     print(summary_table([validate_task(d) for d in task_dirs(args.root)]))
 
 
+def _build_native(args: BuildNative) -> None:
+    from physmani_ms.world_model.native_rasterizer import build
+
+    print(f"native CPU rasteriser ready: {build(verbose=args.verbose).__file__}")
+
+
 COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
             "expert": (Expert, _expert), "collect": (Collect, _collect),
-            "dataset-info": (DatasetInfo, _dataset_info)}
+            "dataset-info": (DatasetInfo, _dataset_info), "build-native": (BuildNative, _build_native)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -151,11 +166,16 @@ def main(argv: list[str] | None = None) -> int:
         {name: cls for name, (cls, _) in COMMANDS.items()}, args=argv, prog="physmani-ms"
     )
     run = next(fn for cls, fn in COMMANDS.values() if isinstance(args, cls))
+    from physmani_ms.world_model.native_rasterizer import NativeBuildError
+
     try:
         run(args)
     except ValueError as err:
         print(f"physmani-ms: error: {err}", file=sys.stderr)
         return 2
+    except NativeBuildError as err:
+        print(f"physmani-ms: error: {err}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -79,6 +79,7 @@ class WorldModelConfig:
     lr_pose_in_velocity_stage: float = 1e-4  # positions / rotations at t' while f_vel is fitted
     divergence_factor: float = 20.0
     compile: bool = False
+    rasterizer: str | None = None  # rasterize()'s backend; None: gsplat on CUDA, native on CPU
     seed: int = 0
     velocity: VelocityFieldConfig = field(default_factory=VelocityFieldConfig)
 
@@ -229,7 +230,8 @@ class WorldModel:
 
     def _loss(self, frame: RGBDFrame, views: torch.Tensor, means=None, quats=None) -> torch.Tensor:
         width, height = frame.size
-        out = render(self.gaussians, frame.viewmats[views], frame.Ks[views], width, height, means=means, quats=quats)
+        out = render(self.gaussians, frame.viewmats[views], frame.Ks[views], width, height, means=means, quats=quats,
+                     backend=self.config.rasterizer)
         return render_loss(out.rgb, out.depth, frame.rgb[views], frame.depth[views],
                            lambda_ssim=self.config.lambda_ssim, depth_scale=self.config.depth_scale)
 
@@ -352,4 +354,5 @@ class WorldModel:
         Ks = self.Ks if Ks is None else Ks
         width = width or self.width
         height = height or self.height
-        return render(self.gaussians, viewmats, Ks, width, height, means=state.means, quats=state.quats, colors=colors)
+        return render(self.gaussians, viewmats, Ks, width, height, means=state.means, quats=state.quats, colors=colors,
+                      backend=self.config.rasterizer)
