@@ -1,10 +1,12 @@
-"""Forward+backward time of the Gaussian rasteriser: the pure-torch path on CPU, and on CUDA
-(where present) gsplat beside the same torch path on the same GPU, in one process.
+"""Forward+backward time of the Gaussian rasteriser: the native CPU kernel against the pure-torch
+path on the same scenes in one process, and on CUDA (where present) gsplat against both, with
+gsplat's outputs and gradients compared to the native kernel's.
 
-    .venv/bin/python benchmarks/rasterizer.py [--gaussians 5000] [--size 64 128] [--cameras 4]
+    .venv/bin/python benchmarks/rasterizer.py [--gaussians 5000 30000] [--size 64 128] [--cameras 4]
 
 Writes rasterizer.{json,md} under --out. Scenes are random Gaussians (scales 1-4 cm) in front of
-the cameras, as in a table-top view; cost grows with splat size.
+the cameras, as in a table-top view; cost grows with splat size. Times are means over
+--repeats calls after one warm-up (--torch-repeats for the slow torch path).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import time
 from pathlib import Path
 
 import torch
+from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.world_model.rasterizer import rasterize
@@ -32,46 +35,68 @@ def scene(n: int, cameras: int, size: int, device: str):
     return [p.to(device).requires_grad_(True) for p in params], viewmats.to(device), Ks.to(device)
 
 
-def time_fn(fn, params, viewmats, Ks, size, repeats: int, device: str) -> float:
-    def once():
-        colors, alphas = fn(*params, viewmats, Ks, size, size, render_mode="RGB+ED")
-        (colors.sum() + alphas.sum()).backward()
+def render_and_grads(params, viewmats, Ks, size: int, backend: str):
+    """Outputs [C, H, W, 5] (RGB, expected depth, alpha) and the gradients of their sum."""
+    colors, alphas = rasterize(*params, viewmats, Ks, size, size, render_mode="RGB+ED", backend=backend)
+    out = torch.cat([colors, alphas], -1)
+    return out.detach(), torch.autograd.grad(out.sum(), params)
 
-    once()  # warm-up
-    if device == "cuda":
-        torch.cuda.synchronize()
+
+def time_ms(params, viewmats, Ks, size: int, backend: str, repeats: int) -> float:
+    sync = torch.cuda.synchronize if params[0].is_cuda else (lambda: None)
+    render_and_grads(params, viewmats, Ks, size, backend)  # warm-up
+    sync()
     start = time.perf_counter()
     for _ in range(repeats):
-        once()
-    if device == "cuda":
-        torch.cuda.synchronize()
+        render_and_grads(params, viewmats, Ks, size, backend)
+    sync()
     return 1000 * (time.perf_counter() - start) / repeats
+
+
+def max_rel_grad_diff(grads, ref_grads) -> float:
+    """Largest gradient difference over any parameter, relative to that parameter's largest entry."""
+    return max(float((g.cpu() - r.cpu()).abs().max() / r.abs().max().clamp_min(1e-30)) for g, r in zip(grads, ref_grads))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--gaussians", type=int, default=5000)
+    parser.add_argument("--gaussians", type=int, nargs="+", default=[5000, 30000])
     parser.add_argument("--size", type=int, nargs="+", default=[64, 128])
     parser.add_argument("--cameras", type=int, default=4)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--torch-repeats", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("outputs/bench"))
     args = parser.parse_args()
-    rows, results = [], {}
-    for size in args.size:
-        params, viewmats, Ks = scene(args.gaussians, args.cameras, size, "cpu")
-        cpu = time_fn(rasterize_torch, params, viewmats, Ks, size, args.repeats, "cpu")
-        results[f"cpu_torch_{size}"] = cpu
-        rows.append(f"| CPU | torch | {size} | {cpu:.0f} | 1.00 |")
+    cpu = f"CPU, {torch.get_num_threads()} threads"
+    rows, gpu_rows, results = [], [], []
+    cases = [(n, size) for n in args.gaussians for size in args.size]
+    for n, size in tqdm(cases, desc="scenes"):
+        params, viewmats, Ks = scene(n, args.cameras, size, "cpu")
+        native = time_ms(params, viewmats, Ks, size, "native", args.repeats)
+        torch_ms = time_ms(params, viewmats, Ks, size, "torch", args.torch_repeats)
+        result = {"gaussians": n, "size": size, "cameras": args.cameras, "device": cpu,
+                  "native_ms": native, "torch_ms": torch_ms, "torch_over_native": torch_ms / native}
+        rows.append(f"| {n} | {size} | {torch_ms:.0f} | {native:.1f} | {torch_ms / native:.1f} |")
         if torch.cuda.is_available():
-            params, viewmats, Ks = scene(args.gaussians, args.cameras, size, "cuda")
-            torch_gpu = time_fn(rasterize_torch, params, viewmats, Ks, size, args.repeats, "cuda")
-            gsplat = time_fn(rasterize, params, viewmats, Ks, size, args.repeats, "cuda")
-            results.update({f"cuda_torch_{size}": torch_gpu, f"cuda_gsplat_{size}": gsplat})
-            rows.append(f"| {torch.cuda.get_device_name()} | torch | {size} | {torch_gpu:.1f} | 1.00 |")
-            rows.append(f"| {torch.cuda.get_device_name()} | gsplat | {size} | {gsplat:.1f} | {gsplat / torch_gpu:.2f} |")
-    table = "\n".join([
-        f"{args.gaussians} Gaussians, {args.cameras} cameras, forward+backward, mean of {args.repeats}.", "",
-        "| device | path | px | ms | x torch on that device |", "|---|---|---:|---:|---:|", *rows]) + "\n"
+            ref_out, ref_grads = render_and_grads(params, viewmats, Ks, size, "native")
+            gparams, gviewmats, gKs = scene(n, args.cameras, size, "cuda")
+            out, grads = render_and_grads(gparams, gviewmats, gKs, size, "gsplat")
+            gsplat = time_ms(gparams, gviewmats, gKs, size, "gsplat", args.repeats)
+            torch_gpu = time_ms(gparams, gviewmats, gKs, size, "torch", args.repeats)
+            result.update({"gpu": torch.cuda.get_device_name(), "gsplat_ms": gsplat, "torch_cuda_ms": torch_gpu,
+                           "gsplat_vs_native_max_abs_out": float((out.cpu() - ref_out).abs().max()),
+                           "gsplat_vs_native_max_rel_grad": max_rel_grad_diff(grads, ref_grads)})
+            gpu_rows.append(f"| {n} | {size} | {torch_gpu:.1f} | {gsplat:.2f} | {native:.1f} | "
+                            f"{result['gsplat_vs_native_max_abs_out']:.2e} | {result['gsplat_vs_native_max_rel_grad']:.2e} |")
+        results.append(result)
+    lines = [f"{args.cameras} cameras, forward+backward, {cpu}; native: mean of {args.repeats}, "
+             f"torch: mean of {args.torch_repeats}, after one warm-up each.", "",
+             "| Gaussians | px | torch ms | native ms | torch / native |", "|---:|---:|---:|---:|---:|", *rows]
+    if gpu_rows:
+        lines += ["", f"On {torch.cuda.get_device_name()}, against the native kernel on the CPU above:", "",
+                  "| Gaussians | px | torch (CUDA) ms | gsplat ms | native (CPU) ms | max abs out diff | max rel grad diff |",
+                  "|---:|---:|---:|---:|---:|---:|---:|", *gpu_rows]
+    table = "\n".join(lines) + "\n"
     print(table)
     write_text_atomic(args.out / "rasterizer.json", json.dumps(results, indent=2))
     write_text_atomic(args.out / "rasterizer.md", table)
