@@ -11,9 +11,8 @@ state with random output gradients, forward + backward:
 - losses: L1 + SSIM on RGB and depth (Eq. 4);
 - optimiser: the Adam steps of f_vel and the pose.
 
-It also times whole iterations and whole updates; what the parts leave of an iteration is Python
-and autograd overhead, and what iterations leave of an update is its snapshot and checks. Writes
-world_model_profile.{json,md} under --out.
+It also times whole iterations (what the parts leave of one is Python and autograd overhead)
+and whole updates. Writes world_model_profile.{json,md} under --out.
 """
 
 from __future__ import annotations
@@ -125,9 +124,8 @@ def main() -> None:
         "| part | ms | share of an iteration |", "|---|---:|---:|", *rows,
         f"| **iteration** | **{iteration_ms:.1f}** | 100% |", "",
         f"- of the rasteriser, the torch projection: {projection_ms:.1f} ms",
-        f"- one update ({iterations} iterations, mean of {len(update_ms)}): {update:.0f} ms; "
-        f"{iterations} x iteration = {iterations * iteration_ms:.0f} ms, the rest is the update's snapshot, "
-        "checks and its move to t",
+        f"- one update (T = {cfg.velocity_iters} iterations as above, then T' = {cfg.refine_iters} without the "
+        f"field), mean of {len(update_ms)}: {update:.0f} ms",
     ]) + "\n"
     print(text)
     out = {"env_id": args.env_id, "seed": args.seed, "preset": args.preset, "rasterizer": cfg.rasterizer,

@@ -15,7 +15,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from physmani_ms.world_model import native_rasterizer
-from physmani_ms.world_model.rasterizer import rasterize
+from physmani_ms.world_model.rasterizer import rasterize, splat
 
 W, H = 10, 8
 ALPHA_MAX, ALPHA_MIN, T_MIN = 0.999, 1.0 / 255.0, 1e-4  # gsplat's values (module docstring)
@@ -166,6 +166,22 @@ def test_native_matches_torch_path(dtype):
     assert (outs["torch"][..., 4] > 0.5).float().mean() > 0.5
     torch.testing.assert_close(outs["native"], outs["torch"], atol=1e-5, rtol=0)
     _assert_grads_close(_grads(outs["native"], params), _grads(outs["torch"], params), rtol=1e-4)
+
+
+def test_native_projection_matches_torch_splat():
+    """The C++ projection against the torch one (``splat``): the same pixel boxes and depth order,
+    means, conics and depths to float32 precision, on the reference scene and a dense one."""
+    for seed in (0, 1):
+        params, viewmats, Ks = _scene(seed=seed)
+        means, quats, scales = params[:3]
+        ref = splat(means, quats, scales, viewmats, Ks, W, H)
+        means2d, conics, depths, boxes, order = native_rasterizer.project(means, quats, scales, viewmats, Ks, W, H,
+                                                                          0.01, 1e10, 0.3)
+        assert torch.equal(boxes, ref.boxes) and torch.equal(order, ref.order)
+        assert (boxes[..., 1] > boxes[..., 0]).sum() >= 20  # most Gaussians are seen
+        torch.testing.assert_close(means2d, ref.means2d, atol=1e-5, rtol=1e-6)
+        torch.testing.assert_close(depths, ref.depths, atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(conics, ref.conics, atol=1e-6, rtol=1e-5)
 
 
 def test_native_is_independent_of_thread_count():

@@ -1,22 +1,26 @@
-"""The native CPU compositor behind ``rasterize(..., backend="native")``: a C++ extension built
+"""The native CPU rasteriser behind ``rasterize(..., backend="native")``: a C++ extension built
 once with torch's own extension builder, wrapped in a ``torch.autograd.Function``.
 
-It takes Gaussians already projected by :func:`~physmani_ms.world_model.rasterizer.splat`
-(2D means [C, N, 2] px, conics [C, N, 3], camera depths [C, N] m, pixel boxes [C, N, 4] and the
-per-camera depth order) with opacities [N] and colours [N, 3], and composites them as gsplat's
-``rasterize_to_pixels`` does: bin into 16x16 tiles, depth-sorted per tile; composite each tile
-front to back, saving each pixel's final transmittance and last contributing Gaussian; run the
-backward back to front from those, with hand-written gradients for the means, conics, depths,
-opacities and colours. The projection before it stays in torch (autograd carries those gradients
-on to the means, quaternions and scales). Work is spread over ``torch.get_num_threads()``
-threads by (camera, tile); per-Gaussian gradients are summed in a fixed order, so results do
-not depend on the thread count.
+It follows gsplat's design in two kernels, each with a hand-written backward:
+
+1. *project*: the EWA projection of every Gaussian into every camera, the same computation as
+   :func:`~physmani_ms.world_model.rasterizer.splat` (2D means [C, N, 2] px, conics [C, N, 3],
+   camera depths [C, N] m, 3-sigma pixel boxes [C, N, 4], per-camera depth order); its backward
+   carries the gradients of means2d, conics and depths to the means, quaternions (wxyz) and
+   scales;
+2. *composite*: bin into 16x16 tiles, depth-sorted per tile; composite each tile front to back,
+   saving each pixel's final transmittance and last contributing Gaussian; run the backward back
+   to front from those, for the 2D means, conics, depths, opacities and colours.
+
+Work is spread over ``torch.get_num_threads()`` threads, by blocks of Gaussians and by
+(camera, tile); per-Gaussian gradients are summed in a fixed order, so results do not depend on
+the thread count. Conventions and shapes are ``rasterizer.rasterize``'s; float32 and float64.
 
 The build needs a C++ compiler and ninja (the ``ninja`` package from PyPI, installed with
 physmani-ms) and no GPU toolkit. ``make setup`` builds it, as does ``physmani-ms build-native``;
-otherwise the first call does (about 40 s on 2 cores).
-The library lands in torch's extension cache (``$TORCH_EXTENSIONS_DIR``, by default
-``~/.cache/torch_extensions``) and is rebuilt when the source changes.
+otherwise the first call does (about 40 s on 2 cores). The library lands in torch's extension
+cache (``$TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``) and is rebuilt when
+the source changes.
 """
 
 from __future__ import annotations
@@ -60,33 +64,52 @@ def build(verbose: bool = False):
 extension = functools.cache(build)
 
 
-class NativeComposite(torch.autograd.Function):
-    """Differentiable in means2d, conics, depths, opacities and colours; see the module docstring."""
+class NativeRasterize(torch.autograd.Function):
+    """Differentiable in means, quats, scales, opacities and colours; see the module docstring."""
 
     @staticmethod
-    def forward(ctx, means2d, conics, depths, opacities, colors, boxes, order, width, height, with_depth,
+    def forward(ctx, means, quats, scales, opacities, colors, viewmats, Ks, width, height, with_depth, planes,
                 constants):
         ext = extension()
-        floats = [t.contiguous() for t in (means2d, conics, depths, opacities, colors)]
-        out, alpha, t_final, last, offsets, entries = ext.forward(*floats, boxes, order, width, height,
-                                                                  with_depth, *constants)
-        ctx.save_for_backward(*floats, boxes, offsets, entries, out, alpha, t_final, last)
-        ctx.size, ctx.constants = (width, height), constants
+        dtype = means.dtype
+        inputs = [t.to(dtype).contiguous() for t in (means, quats, scales, opacities, colors, viewmats, Ks)]
+        means, quats, scales, opacities, colors, viewmats, Ks = inputs
+        near_plane, far_plane, eps2d = planes
+        means2d, conics, depths, boxes, order = ext.project(means, quats, scales, viewmats, Ks, width, height,
+                                                            near_plane, far_plane, eps2d)
+        out, alpha, t_final, last, offsets, entries = ext.forward(means2d, conics, depths, opacities, colors, boxes,
+                                                                  order, width, height, with_depth, *constants)
+        ctx.save_for_backward(*inputs, means2d, conics, depths, boxes, offsets, entries, out, alpha, t_final, last)
+        ctx.size, ctx.eps2d, ctx.constants = (width, height), eps2d, constants
         return out, alpha
 
     @staticmethod
     def backward(ctx, v_out, v_alpha):
-        *floats, boxes, offsets, entries, out, alpha, t_final, last = ctx.saved_tensors
+        (means, quats, scales, opacities, colors, viewmats, Ks, means2d, conics, depths, boxes, offsets, entries, out,
+         alpha, t_final, last) = ctx.saved_tensors
         v_out = torch.zeros_like(out) if v_out is None else v_out.contiguous()
         v_alpha = torch.zeros_like(alpha) if v_alpha is None else v_alpha.contiguous()
-        grads = extension().backward(*floats, boxes, offsets, entries, out, alpha, t_final, last, v_out, v_alpha,
-                                     *ctx.size, *ctx.constants)
-        return (*grads, None, None, None, None, None, None)
+        ext = extension()
+        v_means2d, v_conics, v_depths, v_opacities, v_colors = ext.backward(
+            means2d, conics, depths, opacities, colors, boxes, offsets, entries, out, alpha, t_final, last, v_out,
+            v_alpha, *ctx.size, *ctx.constants)
+        v_means, v_quats, v_scales = ext.project_backward(means, quats, scales, viewmats, Ks, *ctx.size, ctx.eps2d,
+                                                          v_means2d, v_conics, v_depths)
+        return v_means, v_quats, v_scales, v_opacities, v_colors, None, None, None, None, None, None, None
 
 
-def composite(means2d, conics, depths, opacities, colors, boxes, order, width: int, height: int,
-              with_depth: bool, alpha_min: float, alpha_max: float, t_min: float):
-    """Rendered colours [C, H, W, 3 (+1 expected depth)] and alphas [C, H, W, 1]."""
-    return NativeComposite.apply(means2d, conics, depths, opacities, colors, boxes.to(torch.int32).contiguous(),
-                                 order.contiguous(), width, height, with_depth, (alpha_min, alpha_max, t_min))
+def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width: int, height: int, with_depth: bool,
+              near_plane: float, far_plane: float, eps2d: float, alpha_min: float, alpha_max: float, t_min: float):
+    """Rendered colours [C, H, W, 3 (+1 expected depth)] and alphas [C, H, W, 1] of N Gaussians
+    (inputs as ``rasterizer.rasterize``'s)."""
+    return NativeRasterize.apply(means, quats, scales, opacities, colors, viewmats, Ks, width, height, with_depth,
+                                 (near_plane, far_plane, eps2d), (alpha_min, alpha_max, t_min))
 
+
+def project(means, quats, scales, viewmats, Ks, width: int, height: int, near_plane: float, far_plane: float,
+            eps2d: float):
+    """The native projection alone, no gradient: (means2d, conics, depths, boxes, order), the
+    fields of ``rasterizer.Splats`` in the same conventions."""
+    dtype = means.dtype
+    args = [t.detach().to(dtype).contiguous() for t in (means, quats, scales, viewmats, Ks)]
+    return extension().project(*args, width, height, near_plane, far_plane, eps2d)

@@ -24,8 +24,9 @@ The CPU paths follow gsplat's rules: EWA projection with an ``eps2d`` = 0.3 px l
 gsplat's 1.3x-frustum clamp of the Jacobian; alpha = opacity * exp(-sigma) clamped to 0.999
 (no gradient where clamped) and dropped below 1/255 or where sigma < 0; front-to-back
 compositing that stops, exclusively, at the pair that would bring the transmittance to 1e-4 or
-below. Both share :func:`splat` and evaluate exactly the same (pixel, Gaussian) pairs: those
-whose pixel lies inside the Gaussian's 3-sigma box, of half-width ceil(3 sqrt(lambda)), with
+below. Both project as :func:`splat` does (the native kernel in C++, checked against it) and
+evaluate exactly the same (pixel, Gaussian) pairs: those whose pixel lies inside the
+Gaussian's 3-sigma box, of half-width ceil(3 sqrt(lambda)), with
 lambda the larger eigenvalue of the 2D covariance, its discriminant floored at 0.1 (3DGS's
 rule). This box, not gsplat's whole-tile evaluation, is a deliberate choice: it keeps the native
 kernel pair-for-pair equal to the torch reference and to the brute-force renderer of the tests,
@@ -65,11 +66,11 @@ def rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width: int,
             near_plane=near_plane, far_plane=far_plane, eps2d=eps2d, render_mode=render_mode,
         )
         return render_colors, render_alphas
-    splats = splat(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
     if backend == "native":
-        return native_rasterizer.composite(splats.means2d, splats.conics, splats.depths, opacities, colors,
-                                           splats.boxes, splats.order, width, height, render_mode == "RGB+ED",
+        return native_rasterizer.rasterize(means, quats, scales, opacities, colors, viewmats, Ks, width, height,
+                                           render_mode == "RGB+ED", near_plane, far_plane, eps2d,
                                            ALPHA_MIN, ALPHA_MAX, T_MIN)
+    splats = splat(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d)
     return composite_torch(splats, opacities, colors, width, height, render_mode)
 
 
@@ -177,7 +178,7 @@ class Splats(NamedTuple):
 def splat(means, quats, scales, viewmats, Ks, width: int, height: int, near_plane: float = 0.01,
           far_plane: float = 1e10, eps2d: float = 0.3) -> Splats:
     """Project, invert the 2D covariances and bound each splat by its 3-sigma box (module
-    docstring): the input of both CPU compositors."""
+    docstring): the torch compositor's input, and what the native kernel's projection matches."""
     depth, mean2d, cov2d = project(means, quats, scales, viewmats, Ks, width, height, eps2d)
     a, b, c = cov2d.unbind(-1)
     det = a * c - b * b

@@ -1,22 +1,24 @@
-// Tile-based CPU compositing of projected 3D Gaussians, forward and backward.
+// Native CPU rasterisation of 3D Gaussians: projection and tile compositing, forward and backward.
 //
-// The native half of physmani_ms.world_model.native_rasterizer (see its docstring for the
-// conventions). Python projects the Gaussians (2D means, conics, camera depths, pixel boxes,
-// per-camera depth order); this file bins them into 16x16 tiles, composites each tile front to
-// back, and runs the backward back to front from the saved final transmittance, as gsplat's
-// rasterize_to_pixels does on the GPU.
+// The C++ half of physmani_ms.world_model.native_rasterizer (see its docstring). project() does
+// the EWA projection of rasterizer.py's splat(); forward() bins the projected Gaussians into 16x16
+// tiles, composites each tile front to back, and backward() runs back to front from the saved
+// final transmittance, as gsplat's rasterize_to_pixels does on the GPU; project_backward() carries
+// the 2D gradients on to the means, quaternions and scales.
 //
 // Shapes (C cameras, N Gaussians, D = 3 colour channels, 4 with expected depth):
-//   means2d [C, N, 2] px, conics [C, N, 3] (A, B, C of the inverse 2D covariance),
+//   means [N, 3] m, quats [N, 4] wxyz, scales [N, 3] m, viewmats [C, 4, 4] OpenCV world-to-camera,
+//   Ks [C, 3, 3]; means2d [C, N, 2] px, conics [C, N, 3] (A, B, C of the inverse 2D covariance),
 //   depths [C, N] camera z (m), opacities [N], colors [N, 3],
 //   boxes [C, N, 4] int32 pixel box (x0, x1, y0, y1), half-open, empty where not visible,
 //   order [C, N] int64 Gaussians of each camera sorted by depth (ties by index).
 // Pixel (px, py) has its centre at (px + 0.5, py + 0.5); a pair (pixel, Gaussian) is evaluated
 // only where the pixel lies inside the Gaussian's box.
 //
-// Work items are (camera, tile); threads take them from a shared counter. Each item writes only
-// its own pixels, and in the backward its own slice of per-entry gradients, which are summed per
-// Gaussian afterwards in a fixed order: results do not depend on the number of threads.
+// Work items are blocks of Gaussians (projection) and (camera, tile) (compositing); threads take
+// them from a shared counter. Each item writes only its own outputs, and the compositing backward
+// its own slice of per-entry gradients, which are summed per Gaussian afterwards in a fixed order:
+// results do not depend on the number of threads.
 
 #include <torch/extension.h>
 
@@ -24,8 +26,8 @@
 
 #include <algorithm>
 #include <atomic>
-#include <thread>
 #include <cmath>
+#include <thread>
 #include <vector>
 
 namespace {
@@ -311,15 +313,222 @@ void backward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, cons
   });
 }
 
+
+// ---- projection ------------------------------------------------------------------------------
+// EWA projection of one Gaussian into one camera, as rasterizer.py's project() and splat():
+// camera point p = R_cam m + t; 2D mean (fx x / z + cx, fy y / z + cy) with z clamped to 1e-6;
+// M = J R_cam R(q) diag(s) with J taken at (x, y) clamped to 1.3x the field of view; 2D
+// covariance M M^T + eps2d I; conic its inverse. Quaternions wxyz, normalised here.
+
+template <typename scalar_t>
+struct Camera {
+  scalar_t R[3][3], t[3], fx, fy, cx, cy, lim_x_neg, lim_x_pos, lim_y_neg, lim_y_pos;
+};
+
+template <typename scalar_t>
+Camera<scalar_t> load_camera(const scalar_t* viewmats, const scalar_t* Ks, int64_t c, int64_t width, int64_t height) {
+  Camera<scalar_t> cam;
+  const scalar_t* V = viewmats + c * 16;
+  const scalar_t* K = Ks + c * 9;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) cam.R[i][j] = V[i * 4 + j];
+    cam.t[i] = V[i * 4 + 3];
+  }
+  cam.fx = K[0], cam.fy = K[4], cam.cx = K[2], cam.cy = K[5];
+  const scalar_t tan_x = static_cast<scalar_t>(0.5 * width) / cam.fx, tan_y = static_cast<scalar_t>(0.5 * height) / cam.fy;
+  cam.lim_x_pos = (static_cast<scalar_t>(width) - cam.cx) / cam.fx + static_cast<scalar_t>(0.3) * tan_x;
+  cam.lim_x_neg = cam.cx / cam.fx + static_cast<scalar_t>(0.3) * tan_x;
+  cam.lim_y_pos = (static_cast<scalar_t>(height) - cam.cy) / cam.fy + static_cast<scalar_t>(0.3) * tan_y;
+  cam.lim_y_neg = cam.cy / cam.fy + static_cast<scalar_t>(0.3) * tan_y;
+  return cam;
+}
+
+// Rotation of the normalised wxyz quaternion q / |q|, with its columns scaled by s.
+template <typename scalar_t>
+void rotation_scaled(const scalar_t* q, const scalar_t* s, scalar_t qn[4], scalar_t& norm, scalar_t R[3][3],
+                     scalar_t RS[3][3]) {
+  norm = std::sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+  const scalar_t inv = scalar_t(1) / std::max(norm, static_cast<scalar_t>(1e-12));
+  for (int k = 0; k < 4; ++k) qn[k] = q[k] * inv;
+  const scalar_t w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+  const scalar_t M[3][3] = {{1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)},
+                            {2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)},
+                            {2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)}};
+  for (int i = 0; i < 3; ++i)
+    for (int k = 0; k < 3; ++k) R[i][k] = M[i][k], RS[i][k] = M[i][k] * s[k];
+}
+
+// The intermediates of one (camera, Gaussian) projection that the backward reuses.
+template <typename scalar_t>
+struct Projected {
+  scalar_t p[3], zs, tx, ty, W[3][3], m0[3], m1[3], cov[3], det;
+  bool x_clamped, y_clamped;
+};
+
+template <typename scalar_t>
+Projected<scalar_t> project_one(const Camera<scalar_t>& cam, const scalar_t* mean, const scalar_t RS[3][3],
+                                scalar_t eps2d) {
+  Projected<scalar_t> o;
+  for (int i = 0; i < 3; ++i)
+    o.p[i] = cam.R[i][0] * mean[0] + cam.R[i][1] * mean[1] + cam.R[i][2] * mean[2] + cam.t[i];
+  o.zs = std::max(o.p[2], static_cast<scalar_t>(1e-6));
+  const scalar_t ux = o.p[0] / o.zs, uy = o.p[1] / o.zs;
+  const scalar_t cx = std::min(std::max(ux, -cam.lim_x_neg), cam.lim_x_pos);
+  const scalar_t cy = std::min(std::max(uy, -cam.lim_y_neg), cam.lim_y_pos);
+  o.x_clamped = cx != ux, o.y_clamped = cy != uy;
+  o.tx = o.zs * cx, o.ty = o.zs * cy;
+  for (int i = 0; i < 3; ++i)
+    for (int k = 0; k < 3; ++k) o.W[i][k] = cam.R[i][0] * RS[0][k] + cam.R[i][1] * RS[1][k] + cam.R[i][2] * RS[2][k];
+  const scalar_t p0 = cam.fx / o.zs, p2 = cam.fx * o.tx / (o.zs * o.zs);
+  const scalar_t q1 = cam.fy / o.zs, q2 = cam.fy * o.ty / (o.zs * o.zs);
+  for (int k = 0; k < 3; ++k) o.m0[k] = p0 * o.W[0][k] - p2 * o.W[2][k], o.m1[k] = q1 * o.W[1][k] - q2 * o.W[2][k];
+  o.cov[0] = o.m0[0] * o.m0[0] + o.m0[1] * o.m0[1] + o.m0[2] * o.m0[2] + eps2d;
+  o.cov[1] = o.m0[0] * o.m1[0] + o.m0[1] * o.m1[1] + o.m0[2] * o.m1[2];
+  o.cov[2] = o.m1[0] * o.m1[0] + o.m1[1] * o.m1[1] + o.m1[2] * o.m1[2] + eps2d;
+  o.det = o.cov[0] * o.cov[2] - o.cov[1] * o.cov[1];
+  return o;
+}
+
+template <typename scalar_t>
+void project_forward_impl(const at::Tensor& means_t, const at::Tensor& quats_t, const at::Tensor& scales_t,
+                          const at::Tensor& viewmats_t, const at::Tensor& Ks_t, int64_t width, int64_t height,
+                          double near_plane, double far_plane, double eps2d, at::Tensor& means2d_t,
+                          at::Tensor& conics_t, at::Tensor& depths_t, at::Tensor& boxes_t) {
+  const int64_t N = means_t.size(0), C = viewmats_t.size(0);
+  const scalar_t *means = means_t.data_ptr<scalar_t>(), *quats = quats_t.data_ptr<scalar_t>(),
+                 *scales = scales_t.data_ptr<scalar_t>(), *viewmats = viewmats_t.data_ptr<scalar_t>(),
+                 *Ks = Ks_t.data_ptr<scalar_t>();
+  scalar_t *means2d = means2d_t.data_ptr<scalar_t>(), *conics = conics_t.data_ptr<scalar_t>(),
+           *depths = depths_t.data_ptr<scalar_t>();
+  int32_t* boxes = boxes_t.data_ptr<int32_t>();
+  std::vector<Camera<scalar_t>> cams;
+  for (int64_t c = 0; c < C; ++c) cams.push_back(load_camera(viewmats, Ks, c, width, height));
+  const int64_t block = 256;
+  parallel_items((N + block - 1) / block, [&](int64_t b) {
+    for (int64_t n = b * block; n < std::min(N, (b + 1) * block); ++n) {
+      scalar_t qn[4], norm, R[3][3], RS[3][3];
+      rotation_scaled(quats + n * 4, scales + n * 3, qn, norm, R, RS);
+      for (int64_t c = 0; c < C; ++c) {
+        const Projected<scalar_t> o = project_one(cams[c], means + n * 3, RS, static_cast<scalar_t>(eps2d));
+        const int64_t cn = c * N + n;
+        const scalar_t mx = cams[c].fx * o.p[0] / o.zs + cams[c].cx, my = cams[c].fy * o.p[1] / o.zs + cams[c].cy;
+        means2d[cn * 2] = mx, means2d[cn * 2 + 1] = my;
+        conics[cn * 3] = o.cov[2] / o.det, conics[cn * 3 + 1] = -o.cov[1] / o.det, conics[cn * 3 + 2] = o.cov[0] / o.det;
+        depths[cn] = o.p[2];
+        // The 3-sigma box of the larger eigenvalue, its discriminant floored at 0.1 (no gradient).
+        const scalar_t mid = static_cast<scalar_t>(0.5) * (o.cov[0] + o.cov[2]);
+        const scalar_t lam = mid + std::sqrt(std::max(mid * mid - o.det, static_cast<scalar_t>(0.1)));
+        const scalar_t r = std::ceil(3 * std::sqrt(lam));
+        auto clampi = [](scalar_t v, int64_t hi) {
+          return static_cast<int32_t>(std::min<scalar_t>(std::max<scalar_t>(v, 0), static_cast<scalar_t>(hi)));
+        };
+        const bool visible = o.p[2] > near_plane && o.p[2] < far_plane && o.det > 0;
+        int32_t* box = boxes + cn * 4;
+        box[0] = clampi(std::floor(mx - r), width), box[2] = clampi(std::floor(my - r), height);
+        box[1] = visible ? clampi(std::ceil(mx + r), width) : box[0];
+        box[3] = visible ? clampi(std::ceil(my + r), height) : box[2];
+      }
+    }
+  });
+}
+
+template <typename scalar_t>
+void project_backward_impl(const at::Tensor& means_t, const at::Tensor& quats_t, const at::Tensor& scales_t,
+                           const at::Tensor& viewmats_t, const at::Tensor& Ks_t, int64_t width, int64_t height,
+                           double eps2d, const at::Tensor& v_means2d_t, const at::Tensor& v_conics_t,
+                           const at::Tensor& v_depths_t, at::Tensor& v_means_t, at::Tensor& v_quats_t,
+                           at::Tensor& v_scales_t) {
+  const int64_t N = means_t.size(0), C = viewmats_t.size(0);
+  const scalar_t *means = means_t.data_ptr<scalar_t>(), *quats = quats_t.data_ptr<scalar_t>(),
+                 *scales = scales_t.data_ptr<scalar_t>(), *viewmats = viewmats_t.data_ptr<scalar_t>(),
+                 *Ks = Ks_t.data_ptr<scalar_t>(), *v_means2d = v_means2d_t.data_ptr<scalar_t>(),
+                 *v_conics = v_conics_t.data_ptr<scalar_t>(), *v_depths = v_depths_t.data_ptr<scalar_t>();
+  scalar_t *v_means = v_means_t.data_ptr<scalar_t>(), *v_quats = v_quats_t.data_ptr<scalar_t>(),
+           *v_scales = v_scales_t.data_ptr<scalar_t>();
+  std::vector<Camera<scalar_t>> cams;
+  for (int64_t c = 0; c < C; ++c) cams.push_back(load_camera(viewmats, Ks, c, width, height));
+  const int64_t block = 256;
+  parallel_items((N + block - 1) / block, [&](int64_t b) {
+    for (int64_t n = b * block; n < std::min(N, (b + 1) * block); ++n) {
+      scalar_t qn[4], norm, R[3][3], RS[3][3];
+      rotation_scaled(quats + n * 4, scales + n * 3, qn, norm, R, RS);
+      double v_mean[3] = {}, v_RS[3][3] = {};
+      for (int64_t c = 0; c < C; ++c) {
+        const Camera<scalar_t>& cam = cams[c];
+        const Projected<scalar_t> o = project_one(cam, means + n * 3, RS, static_cast<scalar_t>(eps2d));
+        const int64_t cn = c * N + n;
+        const double vA = v_conics[cn * 3], vB = v_conics[cn * 3 + 1], vC = v_conics[cn * 3 + 2];
+        const double vu = v_means2d[cn * 2], vv = v_means2d[cn * 2 + 1];
+        if (vA == 0 && vB == 0 && vC == 0 && vu == 0 && vv == 0 && v_depths[cn] == 0) continue;
+        // conic = (c, -b, a) / det with det = a c - b^2.
+        const double a = o.cov[0], bb = o.cov[1], cc = o.cov[2], det = o.det, det2 = det * det;
+        const double va = vA * (-cc * cc / det2) + vB * (bb * cc / det2) + vC * (-bb * bb / det2);
+        const double vb = vA * (2 * bb * cc / det2) + vB * (-1 / det - 2 * bb * bb / det2) + vC * (2 * a * bb / det2);
+        const double vc = vA * (-bb * bb / det2) + vB * (a * bb / det2) + vC * (-a * a / det2);
+        // cov = (m0.m0 + eps, m0.m1, m1.m1 + eps).
+        double v_m0[3], v_m1[3];
+        for (int k = 0; k < 3; ++k) v_m0[k] = 2 * va * o.m0[k] + vb * o.m1[k], v_m1[k] = vb * o.m0[k] + 2 * vc * o.m1[k];
+        // m0 = p0 W0 - p2 W2, m1 = q1 W1 - q2 W2.
+        const double zs = o.zs, p0 = cam.fx / zs, p2 = cam.fx * o.tx / (zs * zs);
+        const double q1 = cam.fy / zs, q2 = cam.fy * o.ty / (zs * zs);
+        double v_W[3][3], v_p0 = 0, v_p2 = 0, v_q1 = 0, v_q2 = 0;
+        for (int k = 0; k < 3; ++k) {
+          v_W[0][k] = p0 * v_m0[k], v_W[1][k] = q1 * v_m1[k], v_W[2][k] = -p2 * v_m0[k] - q2 * v_m1[k];
+          v_p0 += v_m0[k] * o.W[0][k], v_p2 -= v_m0[k] * o.W[2][k];
+          v_q1 += v_m1[k] * o.W[1][k], v_q2 -= v_m1[k] * o.W[2][k];
+        }
+        double v_zs = -cam.fx / (zs * zs) * v_p0 - 2 * cam.fx * o.tx / (zs * zs * zs) * v_p2
+                      - cam.fy / (zs * zs) * v_q1 - 2 * cam.fy * o.ty / (zs * zs * zs) * v_q2;
+        const double v_tx = cam.fx / (zs * zs) * v_p2, v_ty = cam.fy / (zs * zs) * v_q2;
+        double v_p[3] = {0, 0, v_depths[cn]};
+        // tx = zs * clamp(x / zs): x itself inside the clamp, zs * limit outside it.
+        if (o.x_clamped) v_zs += v_tx * (o.tx / zs); else v_p[0] += v_tx;
+        if (o.y_clamped) v_zs += v_ty * (o.ty / zs); else v_p[1] += v_ty;
+        // The 2D mean (fx x / zs + cx, fy y / zs + cy).
+        v_p[0] += cam.fx / zs * vu, v_p[1] += cam.fy / zs * vv;
+        v_zs -= cam.fx * o.p[0] / (zs * zs) * vu + cam.fy * o.p[1] / (zs * zs) * vv;
+        if (o.p[2] >= 1e-6) v_p[2] += v_zs;  // zs = max(z, 1e-6)
+        // p = R_cam m + t and W = R_cam RS.
+        for (int j = 0; j < 3; ++j) {
+          v_mean[j] += cam.R[0][j] * v_p[0] + cam.R[1][j] * v_p[1] + cam.R[2][j] * v_p[2];
+          for (int k = 0; k < 3; ++k) v_RS[j][k] += cam.R[0][j] * v_W[0][k] + cam.R[1][j] * v_W[1][k] + cam.R[2][j] * v_W[2][k];
+        }
+      }
+      // RS = R diag(s).
+      double v_R[3][3];
+      for (int k = 0; k < 3; ++k) {
+        double vs = 0;
+        for (int i = 0; i < 3; ++i) vs += v_RS[i][k] * R[i][k], v_R[i][k] = v_RS[i][k] * scales[n * 3 + k];
+        v_scales[n * 3 + k] = static_cast<scalar_t>(vs);
+      }
+      // R(qn), then qn = q / |q|.
+      const double w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+      const double dw = 2 * (-z * v_R[0][1] + y * v_R[0][2] + z * v_R[1][0] - x * v_R[1][2] - y * v_R[2][0] + x * v_R[2][1]);
+      const double dx = 2 * (y * v_R[0][1] + z * v_R[0][2] + y * v_R[1][0] - 2 * x * v_R[1][1] - w * v_R[1][2]
+                             + z * v_R[2][0] + w * v_R[2][1] - 2 * x * v_R[2][2]);
+      const double dy = 2 * (-2 * y * v_R[0][0] + x * v_R[0][1] + w * v_R[0][2] + x * v_R[1][0] + z * v_R[1][2]
+                             - w * v_R[2][0] + z * v_R[2][1] - 2 * y * v_R[2][2]);
+      const double dz = 2 * (-2 * z * v_R[0][0] - w * v_R[0][1] + x * v_R[0][2] + w * v_R[1][0] - 2 * z * v_R[1][1]
+                             + y * v_R[1][2] + x * v_R[2][0] + y * v_R[2][1]);
+      const double dq[4] = {dw, dx, dy, dz};
+      const double along = w * dw + x * dx + y * dy + z * dz;
+      for (int k = 0; k < 4; ++k) v_quats[n * 4 + k] = static_cast<scalar_t>((dq[k] - qn[k] * along) / norm);
+      for (int j = 0; j < 3; ++j) v_means[n * 3 + j] = static_cast<scalar_t>(v_mean[j]);
+    }
+  });
+}
+
 Constants constants(double alpha_min, double alpha_max, double t_min) { return {alpha_min, alpha_max, t_min}; }
 
-void check_inputs(const std::vector<at::Tensor>& floats, const at::Tensor& boxes, const at::Tensor& order) {
+void check_inputs(const std::vector<at::Tensor>& floats) {
   for (const auto& t : floats) {
     TORCH_CHECK(t.device().is_cpu() && t.is_contiguous(), "native rasteriser: inputs must be contiguous CPU tensors");
     TORCH_CHECK(t.scalar_type() == floats[0].scalar_type(), "native rasteriser: float inputs must share one dtype");
   }
-  TORCH_CHECK(boxes.scalar_type() == at::kInt && boxes.is_contiguous(), "native rasteriser: boxes must be contiguous int32");
-  TORCH_CHECK(order.scalar_type() == at::kLong && order.is_contiguous(), "native rasteriser: order must be contiguous int64");
+}
+
+void check_index(const at::Tensor& t, at::ScalarType type) {
+  TORCH_CHECK(t.scalar_type() == type && t.is_contiguous(), "native rasteriser: index tensors must be contiguous");
 }
 
 }  // namespace
@@ -330,7 +539,8 @@ std::vector<at::Tensor> forward(const at::Tensor& means2d, const at::Tensor& con
                                 const at::Tensor& opacities, const at::Tensor& colors, const at::Tensor& boxes,
                                 const at::Tensor& order, int64_t width, int64_t height, bool with_depth,
                                 double alpha_min, double alpha_max, double t_min) {
-  check_inputs({means2d, conics, depths, opacities, colors}, boxes, order);
+  check_inputs({means2d, conics, depths, opacities, colors});
+  check_index(boxes, at::kInt), check_index(order, at::kLong);
   const int64_t C = means2d.size(0);
   const Bins bins = bin_tiles(boxes, order, (width + TILE - 1) / TILE, (height + TILE - 1) / TILE);
   auto out = at::empty({C, height, width, with_depth ? 4 : 3}, means2d.options());
@@ -352,7 +562,8 @@ std::vector<at::Tensor> backward(const at::Tensor& means2d, const at::Tensor& co
                                  const at::Tensor& alpha, const at::Tensor& t_final, const at::Tensor& last,
                                  const at::Tensor& v_out, const at::Tensor& v_alpha, int64_t width, int64_t height,
                                  double alpha_min, double alpha_max, double t_min) {
-  check_inputs({means2d, conics, depths, opacities, colors, out, alpha, v_out, v_alpha}, boxes, offsets);
+  check_inputs({means2d, conics, depths, opacities, colors, out, alpha, v_out, v_alpha});
+  check_index(boxes, at::kInt), check_index(offsets, at::kLong), check_index(entries, at::kInt);
   const int64_t C = means2d.size(0), N = means2d.size(1), E = entries.size(0);
   auto entry_grads = at::empty({E, ENTRY_GRADS}, means2d.options().dtype(at::kDouble));
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "native_rasterizer_backward", [&] {
@@ -384,7 +595,51 @@ std::vector<at::Tensor> backward(const at::Tensor& means2d, const at::Tensor& co
   return {v_means2d.to(dtype), v_conics.to(dtype), v_depths.to(dtype), v_opacities.to(dtype), v_colors.to(dtype)};
 }
 
+
+// Returns (means2d [C, N, 2], conics [C, N, 3], depths [C, N], boxes [C, N, 4] int32, order [C, N]
+// int64: each camera's Gaussians by depth, stable).
+std::vector<at::Tensor> project(const at::Tensor& means, const at::Tensor& quats, const at::Tensor& scales,
+                                const at::Tensor& viewmats, const at::Tensor& Ks, int64_t width, int64_t height,
+                                double near_plane, double far_plane, double eps2d) {
+  check_inputs({means, quats, scales, viewmats, Ks});
+  const int64_t N = means.size(0), C = viewmats.size(0);
+  auto means2d = at::empty({C, N, 2}, means.options()), conics = at::empty({C, N, 3}, means.options());
+  auto depths = at::empty({C, N}, means.options()), boxes = at::empty({C, N, 4}, means.options().dtype(at::kInt));
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "native_rasterizer_project", [&] {
+    project_forward_impl<scalar_t>(means, quats, scales, viewmats, Ks, width, height, near_plane, far_plane, eps2d,
+                                   means2d, conics, depths, boxes);
+  });
+  auto order = at::empty({C, N}, means.options().dtype(at::kLong));
+  int64_t* ord = order.data_ptr<int64_t>();
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "native_rasterizer_order", [&] {
+    const scalar_t* z = depths.data_ptr<scalar_t>();
+    parallel_items(C, [&](int64_t c) {
+      int64_t* o = ord + c * N;
+      for (int64_t n = 0; n < N; ++n) o[n] = n;
+      std::stable_sort(o, o + N, [&](int64_t i, int64_t j) { return z[c * N + i] < z[c * N + j]; });
+    });
+  });
+  return {means2d, conics, depths, boxes, order};
+}
+
+// Returns the gradients of (means [N, 3], quats [N, 4], scales [N, 3]) given those of project()'s
+// means2d, conics and depths.
+std::vector<at::Tensor> project_backward(const at::Tensor& means, const at::Tensor& quats, const at::Tensor& scales,
+                                         const at::Tensor& viewmats, const at::Tensor& Ks, int64_t width,
+                                         int64_t height, double eps2d, const at::Tensor& v_means2d,
+                                         const at::Tensor& v_conics, const at::Tensor& v_depths) {
+  check_inputs({means, quats, scales, viewmats, Ks, v_means2d, v_conics, v_depths});
+  auto v_means = at::empty_like(means), v_quats = at::empty_like(quats), v_scales = at::empty_like(scales);
+  AT_DISPATCH_FLOATING_TYPES(means.scalar_type(), "native_rasterizer_project_backward", [&] {
+    project_backward_impl<scalar_t>(means, quats, scales, viewmats, Ks, width, height, eps2d, v_means2d, v_conics,
+                                    v_depths, v_means, v_quats, v_scales);
+  });
+  return {v_means, v_quats, v_scales};
+}
+
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("project", &project, "EWA projection of Gaussians into C cameras (CPU)");
+  m.def("project_backward", &project_backward, "Gradients of the projection (CPU)");
   m.def("forward", &forward, "Composite projected Gaussians into C views (CPU)");
   m.def("backward", &backward, "Gradients of the composite (CPU)");
 }
