@@ -358,6 +358,27 @@ void rotation_scaled(const scalar_t* q, const scalar_t* s, scalar_t qn[4], scala
     for (int k = 0; k < 3; ++k) R[i][k] = M[i][k], RS[i][k] = M[i][k] * s[k];
 }
 
+template <typename scalar_t>
+std::vector<Camera<scalar_t>> load_cameras(const scalar_t* viewmats, const scalar_t* Ks, int64_t C, int64_t width,
+                                           int64_t height) {
+  std::vector<Camera<scalar_t>> cams;
+  for (int64_t c = 0; c < C; ++c) cams.push_back(load_camera(viewmats, Ks, c, width, height));
+  return cams;
+}
+
+// Runs fn(n, q / |q|, |q|, R, R diag(s)) for every Gaussian n, in blocks spread over the threads.
+template <typename scalar_t, typename F>
+void for_each_gaussian(int64_t N, const scalar_t* quats, const scalar_t* scales, const F& fn) {
+  const int64_t block = 256;
+  parallel_items((N + block - 1) / block, [&](int64_t b) {
+    for (int64_t n = b * block; n < std::min(N, (b + 1) * block); ++n) {
+      scalar_t qn[4], norm, R[3][3], RS[3][3];
+      rotation_scaled(quats + n * 4, scales + n * 3, qn, norm, R, RS);
+      fn(n, qn, norm, R, RS);
+    }
+  });
+}
+
 // The intermediates of one (camera, Gaussian) projection that the backward reuses.
 template <typename scalar_t>
 struct Projected {
@@ -401,33 +422,28 @@ void project_forward_impl(const at::Tensor& means_t, const at::Tensor& quats_t, 
   scalar_t *means2d = means2d_t.data_ptr<scalar_t>(), *conics = conics_t.data_ptr<scalar_t>(),
            *depths = depths_t.data_ptr<scalar_t>();
   int32_t* boxes = boxes_t.data_ptr<int32_t>();
-  std::vector<Camera<scalar_t>> cams;
-  for (int64_t c = 0; c < C; ++c) cams.push_back(load_camera(viewmats, Ks, c, width, height));
-  const int64_t block = 256;
-  parallel_items((N + block - 1) / block, [&](int64_t b) {
-    for (int64_t n = b * block; n < std::min(N, (b + 1) * block); ++n) {
-      scalar_t qn[4], norm, R[3][3], RS[3][3];
-      rotation_scaled(quats + n * 4, scales + n * 3, qn, norm, R, RS);
-      for (int64_t c = 0; c < C; ++c) {
-        const Projected<scalar_t> o = project_one(cams[c], means + n * 3, RS, static_cast<scalar_t>(eps2d));
-        const int64_t cn = c * N + n;
-        const scalar_t mx = cams[c].fx * o.p[0] / o.zs + cams[c].cx, my = cams[c].fy * o.p[1] / o.zs + cams[c].cy;
-        means2d[cn * 2] = mx, means2d[cn * 2 + 1] = my;
-        conics[cn * 3] = o.cov[2] / o.det, conics[cn * 3 + 1] = -o.cov[1] / o.det, conics[cn * 3 + 2] = o.cov[0] / o.det;
-        depths[cn] = o.p[2];
-        // The 3-sigma box of the larger eigenvalue, its discriminant floored at 0.1 (no gradient).
-        const scalar_t mid = static_cast<scalar_t>(0.5) * (o.cov[0] + o.cov[2]);
-        const scalar_t lam = mid + std::sqrt(std::max(mid * mid - o.det, static_cast<scalar_t>(0.1)));
-        const scalar_t r = std::ceil(3 * std::sqrt(lam));
-        auto clampi = [](scalar_t v, int64_t hi) {
-          return static_cast<int32_t>(std::min<scalar_t>(std::max<scalar_t>(v, 0), static_cast<scalar_t>(hi)));
-        };
-        const bool visible = o.p[2] > near_plane && o.p[2] < far_plane && o.det > 0;
-        int32_t* box = boxes + cn * 4;
-        box[0] = clampi(std::floor(mx - r), width), box[2] = clampi(std::floor(my - r), height);
-        box[1] = visible ? clampi(std::ceil(mx + r), width) : box[0];
-        box[3] = visible ? clampi(std::ceil(my + r), height) : box[2];
-      }
+  const auto cams = load_cameras(viewmats, Ks, C, width, height);
+  for_each_gaussian(N, quats, scales, [&](int64_t n, const scalar_t qn[4], scalar_t norm, const scalar_t R[3][3],
+                                          const scalar_t RS[3][3]) {
+    for (int64_t c = 0; c < C; ++c) {
+      const Projected<scalar_t> o = project_one(cams[c], means + n * 3, RS, static_cast<scalar_t>(eps2d));
+      const int64_t cn = c * N + n;
+      const scalar_t mx = cams[c].fx * o.p[0] / o.zs + cams[c].cx, my = cams[c].fy * o.p[1] / o.zs + cams[c].cy;
+      means2d[cn * 2] = mx, means2d[cn * 2 + 1] = my;
+      conics[cn * 3] = o.cov[2] / o.det, conics[cn * 3 + 1] = -o.cov[1] / o.det, conics[cn * 3 + 2] = o.cov[0] / o.det;
+      depths[cn] = o.p[2];
+      // The 3-sigma box of the larger eigenvalue, its discriminant floored at 0.1 (no gradient).
+      const scalar_t mid = static_cast<scalar_t>(0.5) * (o.cov[0] + o.cov[2]);
+      const scalar_t lam = mid + std::sqrt(std::max(mid * mid - o.det, static_cast<scalar_t>(0.1)));
+      const scalar_t r = std::ceil(3 * std::sqrt(lam));
+      auto clampi = [](scalar_t v, int64_t hi) {
+        return static_cast<int32_t>(std::min<scalar_t>(std::max<scalar_t>(v, 0), static_cast<scalar_t>(hi)));
+      };
+      const bool visible = o.p[2] > near_plane && o.p[2] < far_plane && o.det > 0;
+      int32_t* box = boxes + cn * 4;
+      box[0] = clampi(std::floor(mx - r), width), box[2] = clampi(std::floor(my - r), height);
+      box[1] = visible ? clampi(std::ceil(mx + r), width) : box[0];
+      box[3] = visible ? clampi(std::ceil(my + r), height) : box[2];
     }
   });
 }
@@ -445,76 +461,71 @@ void project_backward_impl(const at::Tensor& means_t, const at::Tensor& quats_t,
                  *v_conics = v_conics_t.data_ptr<scalar_t>(), *v_depths = v_depths_t.data_ptr<scalar_t>();
   scalar_t *v_means = v_means_t.data_ptr<scalar_t>(), *v_quats = v_quats_t.data_ptr<scalar_t>(),
            *v_scales = v_scales_t.data_ptr<scalar_t>();
-  std::vector<Camera<scalar_t>> cams;
-  for (int64_t c = 0; c < C; ++c) cams.push_back(load_camera(viewmats, Ks, c, width, height));
-  const int64_t block = 256;
-  parallel_items((N + block - 1) / block, [&](int64_t b) {
-    for (int64_t n = b * block; n < std::min(N, (b + 1) * block); ++n) {
-      scalar_t qn[4], norm, R[3][3], RS[3][3];
-      rotation_scaled(quats + n * 4, scales + n * 3, qn, norm, R, RS);
-      double v_mean[3] = {}, v_RS[3][3] = {};
-      for (int64_t c = 0; c < C; ++c) {
-        const Camera<scalar_t>& cam = cams[c];
-        const Projected<scalar_t> o = project_one(cam, means + n * 3, RS, static_cast<scalar_t>(eps2d));
-        const int64_t cn = c * N + n;
-        const double vA = v_conics[cn * 3], vB = v_conics[cn * 3 + 1], vC = v_conics[cn * 3 + 2];
-        const double vu = v_means2d[cn * 2], vv = v_means2d[cn * 2 + 1];
-        if (vA == 0 && vB == 0 && vC == 0 && vu == 0 && vv == 0 && v_depths[cn] == 0) continue;
-        // conic = (c, -b, a) / det with det = a c - b^2.
-        const double a = o.cov[0], bb = o.cov[1], cc = o.cov[2], det = o.det, det2 = det * det;
-        const double va = vA * (-cc * cc / det2) + vB * (bb * cc / det2) + vC * (-bb * bb / det2);
-        const double vb = vA * (2 * bb * cc / det2) + vB * (-1 / det - 2 * bb * bb / det2) + vC * (2 * a * bb / det2);
-        const double vc = vA * (-bb * bb / det2) + vB * (a * bb / det2) + vC * (-a * a / det2);
-        // cov = (m0.m0 + eps, m0.m1, m1.m1 + eps).
-        double v_m0[3], v_m1[3];
-        for (int k = 0; k < 3; ++k) v_m0[k] = 2 * va * o.m0[k] + vb * o.m1[k], v_m1[k] = vb * o.m0[k] + 2 * vc * o.m1[k];
-        // m0 = p0 W0 - p2 W2, m1 = q1 W1 - q2 W2.
-        const double zs = o.zs, p0 = cam.fx / zs, p2 = cam.fx * o.tx / (zs * zs);
-        const double q1 = cam.fy / zs, q2 = cam.fy * o.ty / (zs * zs);
-        double v_W[3][3], v_p0 = 0, v_p2 = 0, v_q1 = 0, v_q2 = 0;
-        for (int k = 0; k < 3; ++k) {
-          v_W[0][k] = p0 * v_m0[k], v_W[1][k] = q1 * v_m1[k], v_W[2][k] = -p2 * v_m0[k] - q2 * v_m1[k];
-          v_p0 += v_m0[k] * o.W[0][k], v_p2 -= v_m0[k] * o.W[2][k];
-          v_q1 += v_m1[k] * o.W[1][k], v_q2 -= v_m1[k] * o.W[2][k];
-        }
-        double v_zs = -cam.fx / (zs * zs) * v_p0 - 2 * cam.fx * o.tx / (zs * zs * zs) * v_p2
-                      - cam.fy / (zs * zs) * v_q1 - 2 * cam.fy * o.ty / (zs * zs * zs) * v_q2;
-        const double v_tx = cam.fx / (zs * zs) * v_p2, v_ty = cam.fy / (zs * zs) * v_q2;
-        double v_p[3] = {0, 0, v_depths[cn]};
-        // tx = zs * clamp(x / zs): x itself inside the clamp, zs * limit outside it.
-        if (o.x_clamped) v_zs += v_tx * (o.tx / zs); else v_p[0] += v_tx;
-        if (o.y_clamped) v_zs += v_ty * (o.ty / zs); else v_p[1] += v_ty;
-        // The 2D mean (fx x / zs + cx, fy y / zs + cy).
-        v_p[0] += cam.fx / zs * vu, v_p[1] += cam.fy / zs * vv;
-        v_zs -= cam.fx * o.p[0] / (zs * zs) * vu + cam.fy * o.p[1] / (zs * zs) * vv;
-        if (o.p[2] >= 1e-6) v_p[2] += v_zs;  // zs = max(z, 1e-6)
-        // p = R_cam m + t and W = R_cam RS.
-        for (int j = 0; j < 3; ++j) {
-          v_mean[j] += cam.R[0][j] * v_p[0] + cam.R[1][j] * v_p[1] + cam.R[2][j] * v_p[2];
-          for (int k = 0; k < 3; ++k) v_RS[j][k] += cam.R[0][j] * v_W[0][k] + cam.R[1][j] * v_W[1][k] + cam.R[2][j] * v_W[2][k];
-        }
-      }
-      // RS = R diag(s).
-      double v_R[3][3];
+  const auto cams = load_cameras(viewmats, Ks, C, width, height);
+  for_each_gaussian(N, quats, scales, [&](int64_t n, const scalar_t qn[4], scalar_t norm, const scalar_t R[3][3],
+                                          const scalar_t RS[3][3]) {
+    double v_mean[3] = {}, v_RS[3][3] = {};
+    for (int64_t c = 0; c < C; ++c) {
+      const Camera<scalar_t>& cam = cams[c];
+      const Projected<scalar_t> o = project_one(cam, means + n * 3, RS, static_cast<scalar_t>(eps2d));
+      const int64_t cn = c * N + n;
+      const double vA = v_conics[cn * 3], vB = v_conics[cn * 3 + 1], vC = v_conics[cn * 3 + 2];
+      const double vu = v_means2d[cn * 2], vv = v_means2d[cn * 2 + 1];
+      if (vA == 0 && vB == 0 && vC == 0 && vu == 0 && vv == 0 && v_depths[cn] == 0) continue;
+      // conic = (c, -b, a) / det with det = a c - b^2.
+      const double a = o.cov[0], bb = o.cov[1], cc = o.cov[2], det = o.det, det2 = det * det;
+      const double va = vA * (-cc * cc / det2) + vB * (bb * cc / det2) + vC * (-bb * bb / det2);
+      const double vb = vA * (2 * bb * cc / det2) + vB * (-1 / det - 2 * bb * bb / det2) + vC * (2 * a * bb / det2);
+      const double vc = vA * (-bb * bb / det2) + vB * (a * bb / det2) + vC * (-a * a / det2);
+      // cov = (m0.m0 + eps, m0.m1, m1.m1 + eps).
+      double v_m0[3], v_m1[3];
+      for (int k = 0; k < 3; ++k) v_m0[k] = 2 * va * o.m0[k] + vb * o.m1[k], v_m1[k] = vb * o.m0[k] + 2 * vc * o.m1[k];
+      // m0 = p0 W0 - p2 W2, m1 = q1 W1 - q2 W2.
+      const double zs = o.zs, p0 = cam.fx / zs, p2 = cam.fx * o.tx / (zs * zs);
+      const double q1 = cam.fy / zs, q2 = cam.fy * o.ty / (zs * zs);
+      double v_W[3][3], v_p0 = 0, v_p2 = 0, v_q1 = 0, v_q2 = 0;
       for (int k = 0; k < 3; ++k) {
-        double vs = 0;
-        for (int i = 0; i < 3; ++i) vs += v_RS[i][k] * R[i][k], v_R[i][k] = v_RS[i][k] * scales[n * 3 + k];
-        v_scales[n * 3 + k] = static_cast<scalar_t>(vs);
+        v_W[0][k] = p0 * v_m0[k], v_W[1][k] = q1 * v_m1[k], v_W[2][k] = -p2 * v_m0[k] - q2 * v_m1[k];
+        v_p0 += v_m0[k] * o.W[0][k], v_p2 -= v_m0[k] * o.W[2][k];
+        v_q1 += v_m1[k] * o.W[1][k], v_q2 -= v_m1[k] * o.W[2][k];
       }
-      // R(qn), then qn = q / |q|.
-      const double w = qn[0], x = qn[1], y = qn[2], z = qn[3];
-      const double dw = 2 * (-z * v_R[0][1] + y * v_R[0][2] + z * v_R[1][0] - x * v_R[1][2] - y * v_R[2][0] + x * v_R[2][1]);
-      const double dx = 2 * (y * v_R[0][1] + z * v_R[0][2] + y * v_R[1][0] - 2 * x * v_R[1][1] - w * v_R[1][2]
-                             + z * v_R[2][0] + w * v_R[2][1] - 2 * x * v_R[2][2]);
-      const double dy = 2 * (-2 * y * v_R[0][0] + x * v_R[0][1] + w * v_R[0][2] + x * v_R[1][0] + z * v_R[1][2]
-                             - w * v_R[2][0] + z * v_R[2][1] - 2 * y * v_R[2][2]);
-      const double dz = 2 * (-2 * z * v_R[0][0] - w * v_R[0][1] + x * v_R[0][2] + w * v_R[1][0] - 2 * z * v_R[1][1]
-                             + y * v_R[1][2] + x * v_R[2][0] + y * v_R[2][1]);
-      const double dq[4] = {dw, dx, dy, dz};
-      const double along = w * dw + x * dx + y * dy + z * dz;
-      for (int k = 0; k < 4; ++k) v_quats[n * 4 + k] = static_cast<scalar_t>((dq[k] - qn[k] * along) / norm);
-      for (int j = 0; j < 3; ++j) v_means[n * 3 + j] = static_cast<scalar_t>(v_mean[j]);
+      double v_zs = -cam.fx / (zs * zs) * v_p0 - 2 * cam.fx * o.tx / (zs * zs * zs) * v_p2
+                    - cam.fy / (zs * zs) * v_q1 - 2 * cam.fy * o.ty / (zs * zs * zs) * v_q2;
+      const double v_tx = cam.fx / (zs * zs) * v_p2, v_ty = cam.fy / (zs * zs) * v_q2;
+      double v_p[3] = {0, 0, v_depths[cn]};
+      // tx = zs * clamp(x / zs): x itself inside the clamp, zs * limit outside it.
+      if (o.x_clamped) v_zs += v_tx * (o.tx / zs); else v_p[0] += v_tx;
+      if (o.y_clamped) v_zs += v_ty * (o.ty / zs); else v_p[1] += v_ty;
+      // The 2D mean (fx x / zs + cx, fy y / zs + cy).
+      v_p[0] += cam.fx / zs * vu, v_p[1] += cam.fy / zs * vv;
+      v_zs -= cam.fx * o.p[0] / (zs * zs) * vu + cam.fy * o.p[1] / (zs * zs) * vv;
+      if (o.p[2] >= 1e-6) v_p[2] += v_zs;  // zs = max(z, 1e-6)
+      // p = R_cam m + t and W = R_cam RS.
+      for (int j = 0; j < 3; ++j) {
+        v_mean[j] += cam.R[0][j] * v_p[0] + cam.R[1][j] * v_p[1] + cam.R[2][j] * v_p[2];
+        for (int k = 0; k < 3; ++k) v_RS[j][k] += cam.R[0][j] * v_W[0][k] + cam.R[1][j] * v_W[1][k] + cam.R[2][j] * v_W[2][k];
+      }
     }
+    // RS = R diag(s).
+    double v_R[3][3];
+    for (int k = 0; k < 3; ++k) {
+      double vs = 0;
+      for (int i = 0; i < 3; ++i) vs += v_RS[i][k] * R[i][k], v_R[i][k] = v_RS[i][k] * scales[n * 3 + k];
+      v_scales[n * 3 + k] = static_cast<scalar_t>(vs);
+    }
+    // R(qn), then qn = q / |q|.
+    const double w = qn[0], x = qn[1], y = qn[2], z = qn[3];
+    const double dw = 2 * (-z * v_R[0][1] + y * v_R[0][2] + z * v_R[1][0] - x * v_R[1][2] - y * v_R[2][0] + x * v_R[2][1]);
+    const double dx = 2 * (y * v_R[0][1] + z * v_R[0][2] + y * v_R[1][0] - 2 * x * v_R[1][1] - w * v_R[1][2]
+                           + z * v_R[2][0] + w * v_R[2][1] - 2 * x * v_R[2][2]);
+    const double dy = 2 * (-2 * y * v_R[0][0] + x * v_R[0][1] + w * v_R[0][2] + x * v_R[1][0] + z * v_R[1][2]
+                           - w * v_R[2][0] + z * v_R[2][1] - 2 * y * v_R[2][2]);
+    const double dz = 2 * (-2 * z * v_R[0][0] - w * v_R[0][1] + x * v_R[0][2] + w * v_R[1][0] - 2 * z * v_R[1][1]
+                           + y * v_R[1][2] + x * v_R[2][0] + y * v_R[2][1]);
+    const double dq[4] = {dw, dx, dy, dz};
+    const double along = w * dw + x * dx + y * dy + z * dz;
+    for (int k = 0; k < 4; ++k) v_quats[n * 4 + k] = static_cast<scalar_t>((dq[k] - qn[k] * along) / norm);
+    for (int j = 0; j < 3; ++j) v_means[n * 3 + j] = static_cast<scalar_t>(v_mean[j]);
   });
 }
 
