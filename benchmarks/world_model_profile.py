@@ -7,7 +7,7 @@ update: T of its T + T' iterations) is taken apart, each part timed alone on the
 state with random output gradients, forward + backward:
 
 - field + integrator: f_vel and the RK2 step from t' to t;
-- rasteriser: projection (torch) and compositing of the update's views;
+- rasteriser: projection and compositing of the update's views;
 - losses: L1 + SSIM on RGB and depth (Eq. 4);
 - optimiser: the Adam steps of f_vel and the pose.
 
@@ -27,7 +27,7 @@ import torch
 from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.world_model.losses import render_loss
 from physmani_ms.world_model.online import WorldModel, preset
-from physmani_ms.world_model.rasterizer import render, splat
+from physmani_ms.world_model.rasterizer import render
 from physmani_ms.world_model.streams import record_stream
 
 
@@ -82,10 +82,6 @@ def main() -> None:
                      backend=cfg.rasterizer)
         backward_from([out.rgb, out.depth, out.alpha], gen)
 
-    def projection():
-        s = splat(means, quats, g.scales, frame.viewmats[views], frame.Ks[views], width, height)
-        backward_from([s.depths, s.means2d, s.conics], gen)
-
     with torch.no_grad():
         view = render(g, frame.viewmats[views], frame.Ks[views], width, height, means=means, quats=quats,
                       backend=cfg.rasterizer)
@@ -107,7 +103,6 @@ def main() -> None:
              "losses (L1 + SSIM)": mean_ms(losses, args.repeats)}
     field_and_integrator()  # gradients for the optimiser steps
     parts["optimiser (Adam)"] = mean_ms(optimiser, args.repeats)
-    projection_ms = mean_ms(projection, args.repeats)
     iteration_ms = mean_ms(iteration, args.repeats)
     parts["Python and autograd overhead"] = iteration_ms - sum(parts.values())
     update_ms = []
@@ -123,13 +118,12 @@ def main() -> None:
         f"forward + backward, mean of {args.repeats}.", "",
         "| part | ms | share of an iteration |", "|---|---:|---:|", *rows,
         f"| **iteration** | **{iteration_ms:.1f}** | 100% |", "",
-        f"- of the rasteriser, the torch projection: {projection_ms:.1f} ms",
         f"- one update (T = {cfg.velocity_iters} iterations as above, then T' = {cfg.refine_iters} without the "
         f"field), mean of {len(update_ms)}: {update:.0f} ms",
     ]) + "\n"
     print(text)
     out = {"env_id": args.env_id, "seed": args.seed, "preset": args.preset, "rasterizer": cfg.rasterizer,
-           "device": device, "parts_ms": parts, "projection_ms": projection_ms, "iteration_ms": iteration_ms,
+           "device": device, "parts_ms": parts, "iteration_ms": iteration_ms,
            "update_ms": update, "iterations_per_update": iterations}
     write_text_atomic(args.out / "world_model_profile.json", json.dumps(out, indent=2))
     write_text_atomic(args.out / "world_model_profile.md", text)

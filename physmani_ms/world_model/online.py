@@ -85,7 +85,8 @@ class WorldModelConfig:
 
 
 PRESETS: dict[str, WorldModelConfig] = {
-    # 2 CPU cores: 2-3.5 s per update at 64x64 (README; benchmarks/world_model.py).
+    # 2 CPU cores: about 0.4-0.6 s per update at 64x64 with the native rasteriser (README;
+    # benchmarks/world_model.py).
     "small": WorldModelConfig(),
     # The paper's Appendix A.1: 25k -> 30k Gaussians, 3500 canonical iterations (densified at
     # 3000) on one view each, T = 50, T' = 7, full resolution.
