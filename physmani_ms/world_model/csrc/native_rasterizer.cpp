@@ -114,37 +114,67 @@ Splat<scalar_t> load_splat(const scalar_t* means2d, const scalar_t* conics, cons
           boxes[cg * 4], boxes[cg * 4 + 1], boxes[cg * 4 + 2], boxes[cg * 4 + 3]};
 }
 
-// The pixels of row py, within [x0, x1), where this splat can reach alpha >= alpha_min: the
-// row's chord of the ellipse sigma <= log(opacity / alpha_min), widened by a relative margin and
-// a pixel on each side, so that it only skips pairs that the exact test would drop. Returns
-// false where the row (or the whole splat, opacity < alpha_min) has none.
-template <typename scalar_t>
-inline bool row_span(const Splat<scalar_t>& s, double alpha_min, int64_t py, int64_t x0, int64_t x1,
-                     int64_t& lo, int64_t& hi) {
-  if (s.opacity < alpha_min) return false;  // alpha <= opacity everywhere
-  const double cut = std::log(static_cast<double>(s.opacity) / alpha_min);
-  const double reach = cut + 1e-4 * (1.0 + cut);
-  const double A = s.A, B = s.B, Cc = s.Cc, dy = py + 0.5 - static_cast<double>(s.my);
-  // 0.5 A dx^2 + B dy dx + 0.5 C dy^2 <= reach, solved for dx (A > 0 for a visible splat).
-  const double disc = (B * B - A * Cc) * dy * dy + 2.0 * A * reach;
-  if (!(A > 0)) {  // not an ellipse: leave every pixel to the exact test
-    lo = x0, hi = x1;
-    return true;
-  }
-  if (disc < 0) return false;
-  const double root = std::sqrt(disc), centre = static_cast<double>(s.mx) - 0.5 - B * dy / A;
-  lo = std::max<int64_t>(x0, static_cast<int64_t>(std::floor(centre - root / A)) - 1);
-  hi = std::min<int64_t>(x1, static_cast<int64_t>(std::ceil(centre + root / A)) + 2);
-  return lo < hi;
-}
+// Per row py, the pixels within [x0, x1) where a splat can reach alpha >= alpha_min: the row's
+// chord of the ellipse sigma <= log(opacity / alpha_min), widened by a relative margin and a
+// pixel on each side, so that it only skips pairs that the exact test would drop. Set up once
+// per splat; span() is false where the row (or the whole splat, opacity < alpha_min) has none.
+struct RowSpans {
+  // With dy = py + 0.5 - my: chord centre mx - 0.5 - b_a dy, half-width sqrt(k1 dy^2 + k2).
+  double mx, my, b_a, k1, k2;
+  bool none, ellipse;
 
-// sigma = 0.5 (A dx^2 + C dy^2) + B dx dy, with (dx, dy) = pixel centre - mean.
+  template <typename scalar_t>
+  RowSpans(const Splat<scalar_t>& s, double alpha_min)
+      : mx(s.mx), my(s.my), b_a(0), k1(0), k2(0), none(s.opacity < alpha_min), ellipse(s.A > 0) {
+    if (none || !ellipse) return;  // none: alpha <= opacity everywhere
+    const double A = s.A, B = s.B, Cc = s.Cc, cut = std::log(static_cast<double>(s.opacity) / alpha_min);
+    const double reach = cut + 1e-4 * (1.0 + cut);
+    // 0.5 A dx^2 + B dy dx + 0.5 C dy^2 <= reach, solved for dx.
+    b_a = B / A, k1 = (B * B - A * Cc) / (A * A), k2 = 2.0 * reach / A;
+  }
+
+  // The rows within [y0, y1) that the ellipse reaches (all of them where it is not one).
+  void rows(int64_t y0, int64_t y1, int64_t& lo, int64_t& hi) const {
+    if (none) {
+      lo = hi = y0;
+      return;
+    }
+    lo = y0, hi = y1;
+    if (!ellipse || !(k1 < 0)) return;
+    const double reach_y = std::sqrt(-k2 / k1);  // k1 dy^2 + k2 >= 0
+    lo = std::max<int64_t>(y0, static_cast<int64_t>(my - 0.5 - reach_y) - 2);
+    hi = std::min<int64_t>(y1, static_cast<int64_t>(my - 0.5 + reach_y) + 3);
+  }
+
+  // Truncation toward zero with a two-pixel margin stands in for floor / ceil with one.
+  bool span(int64_t py, int64_t x0, int64_t x1, int64_t& lo, int64_t& hi) const {
+    if (!ellipse) {  // not an ellipse: leave every pixel to the exact test
+      lo = x0, hi = x1;
+      return true;
+    }
+    const double dy = py + 0.5 - my, half2 = k1 * dy * dy + k2;
+    if (half2 < 0) return false;
+    const double half = std::sqrt(half2), centre = mx - 0.5 - b_a * dy;
+    lo = std::max<int64_t>(x0, static_cast<int64_t>(centre - half) - 2);
+    hi = std::min<int64_t>(x1, static_cast<int64_t>(centre + half) + 3);
+    return lo < hi;
+  }
+};
+
+// sigma = 0.5 (A dx^2 + C dy^2) + B dx dy, with (dx, dy) = pixel centre - mean, in the torch
+// path's order of operations; the row's terms are set up once per row.
 template <typename scalar_t>
-inline scalar_t splat_sigma(const Splat<scalar_t>& s, int64_t px, int64_t py, scalar_t& dx, scalar_t& dy) {
-  dx = static_cast<scalar_t>(px + 0.5) - s.mx;
-  dy = static_cast<scalar_t>(py + 0.5) - s.my;
-  return static_cast<scalar_t>(0.5) * (s.A * (dx * dx) + s.Cc * (dy * dy)) + s.B * dx * dy;
-}
+struct RowSigma {
+  scalar_t dy, c_term;
+
+  RowSigma(const Splat<scalar_t>& s, int64_t py)
+      : dy(static_cast<scalar_t>(py) + static_cast<scalar_t>(0.5) - s.my), c_term(s.Cc * (dy * dy)) {}
+
+  scalar_t operator()(const Splat<scalar_t>& s, int64_t px, scalar_t& dx) const {
+    dx = static_cast<scalar_t>(px) + static_cast<scalar_t>(0.5) - s.mx;
+    return static_cast<scalar_t>(0.5) * (s.A * (dx * dx) + c_term) + s.B * dx * dy;
+  }
+};
 
 template <typename scalar_t>
 void forward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, const at::Tensor& depths_t,
@@ -176,16 +206,21 @@ void forward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, const
     const int64_t begin = offsets[item], end = offsets[item + 1];
     for (int64_t e = begin; e < end && remaining > 0; ++e) {
       const Splat<scalar_t> s = load_splat(means2d, conics, depths, opacities, colors, boxes, c, N, entries[e]);
+      const double channel[5] = {static_cast<double>(s.color[0]), static_cast<double>(s.color[1]),
+                                 static_cast<double>(s.color[2]), 1.0, static_cast<double>(s.z)};
       const int64_t x0 = std::max<int64_t>(s.x0, ox), x1 = std::min<int64_t>(s.x1, ox + tw);
       const int64_t y0 = std::max<int64_t>(s.y0, oy), y1 = std::min<int64_t>(s.y1, oy + th);
-      int64_t lo, hi;
-      for (int64_t py = y0; py < y1; ++py) {
-        if (!row_span(s, k.alpha_min, py, x0, x1, lo, hi)) continue;
+      const RowSpans spans(s, k.alpha_min);
+      int64_t lo, hi, r0, r1;
+      spans.rows(y0, y1, r0, r1);
+      for (int64_t py = r0; py < r1; ++py) {
+        if (!spans.span(py, x0, x1, lo, hi)) continue;
+        const RowSigma<scalar_t> row(s, py);
         for (int64_t px = lo; px < hi; ++px) {
           const int64_t i = (py - oy) * TILE + (px - ox);
           if (done[i]) continue;
-          scalar_t dx, dy;
-          const scalar_t sigma = splat_sigma(s, px, py, dx, dy);
+          scalar_t dx;
+          const scalar_t sigma = row(s, px, dx);
           if (sigma < 0) continue;
           const scalar_t alpha = std::min(static_cast<scalar_t>(k.alpha_max), s.opacity * std::exp(-sigma));
           if (alpha < static_cast<scalar_t>(k.alpha_min)) continue;
@@ -196,11 +231,11 @@ void forward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, const
             continue;
           }
           const double w = static_cast<double>(alpha) * T[i];
-          acc[i][0] += w * s.color[0];
-          acc[i][1] += w * s.color[1];
-          acc[i][2] += w * s.color[2];
+          acc[i][0] += w * channel[0];
+          acc[i][1] += w * channel[1];
+          acc[i][2] += w * channel[2];
           acc[i][3] += w;
-          acc[i][4] += w * s.z;
+          acc[i][4] += w * channel[4];
           T[i] = next_T;
           last[i] = static_cast<int32_t>(e - begin);
         }
@@ -273,14 +308,18 @@ void backward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, cons
       const int64_t x0 = std::max<int64_t>(s.x0, ox), x1 = std::min<int64_t>(s.x1, ox + tw);
       const int64_t y0 = std::max<int64_t>(s.y0, oy), y1 = std::min<int64_t>(s.y1, oy + th);
       double g[ENTRY_GRADS] = {};
-      int64_t lo, hi;
-      for (int64_t py = y0; py < y1; ++py) {
-        if (!row_span(s, k.alpha_min, py, x0, x1, lo, hi)) continue;
+      const RowSpans spans(s, k.alpha_min);
+      int64_t lo, hi, r0, r1;
+      spans.rows(y0, y1, r0, r1);
+      for (int64_t py = r0; py < r1; ++py) {
+        if (!spans.span(py, x0, x1, lo, hi)) continue;
+        const RowSigma<scalar_t> row(s, py);
+        const double ddy = row.dy;
         for (int64_t px = lo; px < hi; ++px) {
           const int64_t i = (py - oy) * TILE + (px - ox);
           if (position > last[i]) continue;
-          scalar_t dx, dy;
-          const scalar_t sigma = splat_sigma(s, px, py, dx, dy);
+          scalar_t dx;
+          const scalar_t sigma = row(s, px, dx);
           if (sigma < 0) continue;
           const scalar_t vis = std::exp(-sigma), raw = s.opacity * vis;
           const scalar_t alpha = std::min(static_cast<scalar_t>(k.alpha_max), raw);
@@ -298,7 +337,7 @@ void backward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, cons
           g[8] += w * v[i][2];
           g[9] += w * v[i][4];
           if (raw <= static_cast<scalar_t>(k.alpha_max)) {  // the clamp passes no gradient
-            const double v_sigma = -static_cast<double>(raw) * v_a, ddx = dx, ddy = dy;
+            const double v_sigma = -static_cast<double>(raw) * v_a, ddx = dx;
             g[5] += static_cast<double>(vis) * v_a;
             g[2] += 0.5 * ddx * ddx * v_sigma;
             g[3] += ddx * ddy * v_sigma;
