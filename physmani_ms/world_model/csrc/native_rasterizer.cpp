@@ -118,17 +118,26 @@ Splat<scalar_t> load_splat(const scalar_t* means2d, const scalar_t* conics, cons
 // chord of the ellipse sigma <= log(opacity / alpha_min), widened by a relative margin and a
 // pixel on each side, so that it only skips pairs that the exact test would drop. Set up once
 // per splat; span() is false where the row (or the whole splat, opacity < alpha_min) has none.
+// floor(v) for |v| < 2^30 without a libm call (the baseline x86-64 target has no roundsd).
+inline int64_t floor_to_int(double v) {
+  v = std::min(std::max(v, -1073741824.0), 1073741824.0);
+  const int64_t t = static_cast<int64_t>(v);
+  return t - (static_cast<double>(t) > v);
+}
+
 struct RowSpans {
   // With dy = py + 0.5 - my: chord centre mx - 0.5 - b_a dy, half-width sqrt(k1 dy^2 + k2).
-  double mx, my, b_a, k1, k2;
+  double mx, my, b_a, k1, k2, reach;
   bool none, ellipse;
 
   template <typename scalar_t>
   RowSpans(const Splat<scalar_t>& s, double alpha_min)
-      : mx(s.mx), my(s.my), b_a(0), k1(0), k2(0), none(s.opacity < alpha_min), ellipse(s.A > 0) {
-    if (none || !ellipse) return;  // none: alpha <= opacity everywhere
+      : mx(s.mx), my(s.my), b_a(0), k1(0), k2(0), reach(INFINITY), none(s.opacity < alpha_min),
+        ellipse(s.A > 0) {
+    if (none) return;  // alpha <= opacity everywhere
     const double A = s.A, B = s.B, Cc = s.Cc, cut = std::log(static_cast<double>(s.opacity) / alpha_min);
-    const double reach = cut + 1e-4 * (1.0 + cut);
+    reach = cut + 1e-4 * (1.0 + cut);  // sigma above it: alpha < alpha_min for sure
+    if (!ellipse) return;
     // 0.5 A dx^2 + B dy dx + 0.5 C dy^2 <= reach, solved for dx.
     b_a = B / A, k1 = (B * B - A * Cc) / (A * A), k2 = 2.0 * reach / A;
   }
@@ -142,11 +151,10 @@ struct RowSpans {
     lo = y0, hi = y1;
     if (!ellipse || !(k1 < 0)) return;
     const double reach_y = std::sqrt(-k2 / k1);  // k1 dy^2 + k2 >= 0
-    lo = std::max<int64_t>(y0, static_cast<int64_t>(my - 0.5 - reach_y) - 2);
-    hi = std::min<int64_t>(y1, static_cast<int64_t>(my - 0.5 + reach_y) + 3);
+    lo = std::max<int64_t>(y0, floor_to_int(my - 0.5 - reach_y));
+    hi = std::min<int64_t>(y1, floor_to_int(my - 0.5 + reach_y) + 2);
   }
 
-  // Truncation toward zero with a two-pixel margin stands in for floor / ceil with one.
   bool span(int64_t py, int64_t x0, int64_t x1, int64_t& lo, int64_t& hi) const {
     if (!ellipse) {  // not an ellipse: leave every pixel to the exact test
       lo = x0, hi = x1;
@@ -155,8 +163,8 @@ struct RowSpans {
     const double dy = py + 0.5 - my, half2 = k1 * dy * dy + k2;
     if (half2 < 0) return false;
     const double half = std::sqrt(half2), centre = mx - 0.5 - b_a * dy;
-    lo = std::max<int64_t>(x0, static_cast<int64_t>(centre - half) - 2);
-    hi = std::min<int64_t>(x1, static_cast<int64_t>(centre + half) + 3);
+    lo = std::max<int64_t>(x0, floor_to_int(centre - half));
+    hi = std::min<int64_t>(x1, floor_to_int(centre + half) + 2);
     return lo < hi;
   }
 };
@@ -221,7 +229,7 @@ void forward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, const
           if (done[i]) continue;
           scalar_t dx;
           const scalar_t sigma = row(s, px, dx);
-          if (sigma < 0) continue;
+          if (sigma < 0 || sigma > spans.reach) continue;
           const scalar_t alpha = std::min(static_cast<scalar_t>(k.alpha_max), s.opacity * std::exp(-sigma));
           if (alpha < static_cast<scalar_t>(k.alpha_min)) continue;
           const double next_T = T[i] * (1.0 - static_cast<double>(alpha));
@@ -320,7 +328,7 @@ void backward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, cons
           if (position > last[i]) continue;
           scalar_t dx;
           const scalar_t sigma = row(s, px, dx);
-          if (sigma < 0) continue;
+          if (sigma < 0 || sigma > spans.reach) continue;
           const scalar_t vis = std::exp(-sigma), raw = s.opacity * vis;
           const scalar_t alpha = std::min(static_cast<scalar_t>(k.alpha_max), raw);
           if (alpha < static_cast<scalar_t>(k.alpha_min)) continue;
