@@ -55,7 +55,7 @@ def build(verbose: bool = False):
 
     try:
         return load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=["-O3"], verbose=verbose)
-    except (RuntimeError, OSError) as err:  # a compiler or linker error: its output went to stderr
+    except (RuntimeError, OSError) as err:  # a compiler or linker error; its output is in the chained error
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise NativeBuildError(f"building the native CPU rasteriser failed ({first}); run `physmani-ms "
                                "build-native --verbose` for the compiler's output, or pass backend='torch'") from err
