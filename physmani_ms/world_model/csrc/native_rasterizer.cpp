@@ -184,6 +184,35 @@ struct RowSigma {
   }
 };
 
+// Calls visit(i, dx, dy, vis, raw, alpha) for each pixel i (row-major index in the tile at ox, oy
+// of tw x th pixels) that lies in the box of splat s and is not skip(i), where sigma >= 0 and
+// alpha = min(alpha_max, raw) >= alpha_min, with raw = opacity * vis and vis = exp(-sigma):
+// the pairs that forward and backward composite, in the same order.
+template <typename scalar_t, typename Skip, typename Visit>
+inline void for_each_pair(const Splat<scalar_t>& s, int64_t ox, int64_t oy, int64_t tw, int64_t th,
+                          const Constants& k, const Skip& skip, const Visit& visit) {
+  const int64_t x0 = std::max<int64_t>(s.x0, ox), x1 = std::min<int64_t>(s.x1, ox + tw);
+  const int64_t y0 = std::max<int64_t>(s.y0, oy), y1 = std::min<int64_t>(s.y1, oy + th);
+  const RowSpans spans(s, k.alpha_min);
+  int64_t lo, hi, r0, r1;
+  spans.rows(y0, y1, r0, r1);
+  for (int64_t py = r0; py < r1; ++py) {
+    if (!spans.span(py, x0, x1, lo, hi)) continue;
+    const RowSigma<scalar_t> row(s, py);
+    for (int64_t px = lo; px < hi; ++px) {
+      const int64_t i = (py - oy) * TILE + (px - ox);
+      if (skip(i)) continue;
+      scalar_t dx;
+      const scalar_t sigma = row(s, px, dx);
+      if (sigma < 0 || sigma > spans.reach) continue;
+      const scalar_t vis = std::exp(-sigma), raw = s.opacity * vis;
+      const scalar_t alpha = std::min(static_cast<scalar_t>(k.alpha_max), raw);
+      if (alpha < static_cast<scalar_t>(k.alpha_min)) continue;
+      visit(i, dx, row.dy, vis, raw, alpha);
+    }
+  }
+}
+
 template <typename scalar_t>
 void forward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, const at::Tensor& depths_t,
                   const at::Tensor& opacities_t, const at::Tensor& colors_t, const at::Tensor& boxes_t,
@@ -216,38 +245,23 @@ void forward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, const
       const Splat<scalar_t> s = load_splat(means2d, conics, depths, opacities, colors, boxes, c, N, entries[e]);
       const double channel[5] = {static_cast<double>(s.color[0]), static_cast<double>(s.color[1]),
                                  static_cast<double>(s.color[2]), 1.0, static_cast<double>(s.z)};
-      const int64_t x0 = std::max<int64_t>(s.x0, ox), x1 = std::min<int64_t>(s.x1, ox + tw);
-      const int64_t y0 = std::max<int64_t>(s.y0, oy), y1 = std::min<int64_t>(s.y1, oy + th);
-      const RowSpans spans(s, k.alpha_min);
-      int64_t lo, hi, r0, r1;
-      spans.rows(y0, y1, r0, r1);
-      for (int64_t py = r0; py < r1; ++py) {
-        if (!spans.span(py, x0, x1, lo, hi)) continue;
-        const RowSigma<scalar_t> row(s, py);
-        for (int64_t px = lo; px < hi; ++px) {
-          const int64_t i = (py - oy) * TILE + (px - ox);
-          if (done[i]) continue;
-          scalar_t dx;
-          const scalar_t sigma = row(s, px, dx);
-          if (sigma < 0 || sigma > spans.reach) continue;
-          const scalar_t alpha = std::min(static_cast<scalar_t>(k.alpha_max), s.opacity * std::exp(-sigma));
-          if (alpha < static_cast<scalar_t>(k.alpha_min)) continue;
-          const double next_T = T[i] * (1.0 - static_cast<double>(alpha));
-          if (next_T <= k.t_min) {  // exclusive, as gsplat: this pair and all behind it are dropped
-            done[i] = true;
-            --remaining;
-            continue;
-          }
-          const double w = static_cast<double>(alpha) * T[i];
-          acc[i][0] += w * channel[0];
-          acc[i][1] += w * channel[1];
-          acc[i][2] += w * channel[2];
-          acc[i][3] += w;
-          acc[i][4] += w * channel[4];
-          T[i] = next_T;
-          last[i] = static_cast<int32_t>(e - begin);
+      const auto skip = [&](int64_t i) { return done[i]; };
+      for_each_pair(s, ox, oy, tw, th, k, skip, [&](int64_t i, scalar_t, scalar_t, scalar_t, scalar_t, scalar_t alpha) {
+        const double next_T = T[i] * (1.0 - static_cast<double>(alpha));
+        if (next_T <= k.t_min) {  // exclusive, as gsplat: this pair and all behind it are dropped
+          done[i] = true;
+          --remaining;
+          return;
         }
-      }
+        const double w = static_cast<double>(alpha) * T[i];
+        acc[i][0] += w * channel[0];
+        acc[i][1] += w * channel[1];
+        acc[i][2] += w * channel[2];
+        acc[i][3] += w;
+        acc[i][4] += w * channel[4];
+        T[i] = next_T;
+        last[i] = static_cast<int32_t>(e - begin);
+      });
     }
     for (int64_t py = oy; py < oy + th; ++py)
       for (int64_t px = ox; px < ox + tw; ++px) {
@@ -313,48 +327,32 @@ void backward_impl(const at::Tensor& means2d_t, const at::Tensor& conics_t, cons
       const Splat<scalar_t> s = load_splat(means2d, conics, depths, opacities, colors, boxes, c, N, entries[e]);
       const double channel[5] = {static_cast<double>(s.color[0]), static_cast<double>(s.color[1]),
                                  static_cast<double>(s.color[2]), 1.0, static_cast<double>(s.z)};
-      const int64_t x0 = std::max<int64_t>(s.x0, ox), x1 = std::min<int64_t>(s.x1, ox + tw);
-      const int64_t y0 = std::max<int64_t>(s.y0, oy), y1 = std::min<int64_t>(s.y1, oy + th);
       double g[ENTRY_GRADS] = {};
-      const RowSpans spans(s, k.alpha_min);
-      int64_t lo, hi, r0, r1;
-      spans.rows(y0, y1, r0, r1);
-      for (int64_t py = r0; py < r1; ++py) {
-        if (!spans.span(py, x0, x1, lo, hi)) continue;
-        const RowSigma<scalar_t> row(s, py);
-        const double ddy = row.dy;
-        for (int64_t px = lo; px < hi; ++px) {
-          const int64_t i = (py - oy) * TILE + (px - ox);
-          if (position > last[i]) continue;
-          scalar_t dx;
-          const scalar_t sigma = row(s, px, dx);
-          if (sigma < 0 || sigma > spans.reach) continue;
-          const scalar_t vis = std::exp(-sigma), raw = s.opacity * vis;
-          const scalar_t alpha = std::min(static_cast<scalar_t>(k.alpha_max), raw);
-          if (alpha < static_cast<scalar_t>(k.alpha_min)) continue;
-          const double a = alpha, ra = 1.0 / (1.0 - a);
-          T[i] *= ra;  // transmittance in front of this pair
-          const double w = a * T[i];
-          double v_a = 0.0;
-          for (int ch = 0; ch < 5; ++ch) {
-            v_a += v[i][ch] * (channel[ch] * T[i] - behind[i][ch] * ra);
-            behind[i][ch] += channel[ch] * w;
-          }
-          g[6] += w * v[i][0];
-          g[7] += w * v[i][1];
-          g[8] += w * v[i][2];
-          g[9] += w * v[i][4];
-          if (raw <= static_cast<scalar_t>(k.alpha_max)) {  // the clamp passes no gradient
-            const double v_sigma = -static_cast<double>(raw) * v_a, ddx = dx;
-            g[5] += static_cast<double>(vis) * v_a;
-            g[2] += 0.5 * ddx * ddx * v_sigma;
-            g[3] += ddx * ddy * v_sigma;
-            g[4] += 0.5 * ddy * ddy * v_sigma;
-            g[0] -= (s.A * ddx + s.B * ddy) * v_sigma;
-            g[1] -= (s.B * ddx + s.Cc * ddy) * v_sigma;
-          }
+      const auto skip = [&](int64_t i) { return position > last[i]; };
+      for_each_pair(s, ox, oy, tw, th, k, skip, [&](int64_t i, scalar_t dx, scalar_t dy, scalar_t vis, scalar_t raw,
+                                                    scalar_t alpha) {
+        const double a = alpha, ra = 1.0 / (1.0 - a);
+        T[i] *= ra;  // transmittance in front of this pair
+        const double w = a * T[i];
+        double v_a = 0.0;
+        for (int ch = 0; ch < 5; ++ch) {
+          v_a += v[i][ch] * (channel[ch] * T[i] - behind[i][ch] * ra);
+          behind[i][ch] += channel[ch] * w;
         }
-      }
+        g[6] += w * v[i][0];
+        g[7] += w * v[i][1];
+        g[8] += w * v[i][2];
+        g[9] += w * v[i][4];
+        if (raw <= static_cast<scalar_t>(k.alpha_max)) {  // the clamp passes no gradient
+          const double v_sigma = -static_cast<double>(raw) * v_a, ddx = dx, ddy = dy;
+          g[5] += static_cast<double>(vis) * v_a;
+          g[2] += 0.5 * ddx * ddx * v_sigma;
+          g[3] += ddx * ddy * v_sigma;
+          g[4] += 0.5 * ddy * ddy * v_sigma;
+          g[0] -= (s.A * ddx + s.B * ddy) * v_sigma;
+          g[1] -= (s.B * ddx + s.Cc * ddy) * v_sigma;
+        }
+      });
       std::copy(g, g + ENTRY_GRADS, entry_grads + e * ENTRY_GRADS);
     }
   });
