@@ -245,8 +245,8 @@ class WorldModel:
         return self._advance(means, quats, times[0], times[1], steps)
 
     def _advance_eager(self, means, quats, t0: torch.Tensor, t1: torch.Tensor, steps: int):
-        codes = self.field.codes(self.canonical_means)  # f_code depends on g_0 only: once per integration
-        return integrate(lambda t: codes @ self.field.weights(t), means, quats, t0, t1, steps)
+        codes = self.field.codes(self.canonical_means)  # once per integration, not per RK2 stage
+        return integrate(lambda t: self.field.from_codes(codes, t), means, quats, t0, t1, steps)
 
     def _stateful(self) -> list:
         """Everything an update changes that has a ``state_dict``: restored on rollback."""

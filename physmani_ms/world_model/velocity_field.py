@@ -117,6 +117,11 @@ class VelocityField(nn.Module):
         w = self.weight_mlp(positional_encoding(t, self.config.time_freqs)).reshape(self.config.num_codes, 6)
         return torch.cat([w, torch.zeros_like(w[:1])], dim=0) if self.config.static_slot else w
 
+    def from_codes(self, codes: torch.Tensor, t: float | torch.Tensor) -> torch.Tensor:
+        """V_t [N, 6] from slot weights ``codes`` [N, K (+ 1)] (see :meth:`codes`), which depend on
+        g_0 only: an integration over several times computes them once."""
+        return codes @ self.weights(t)
+
     def forward(self, g0: torch.Tensor, t: float | torch.Tensor) -> torch.Tensor:
         """Basic velocity components V_t [N, 6] of Gaussians with canonical positions ``g0``."""
-        return self.codes(g0) @ self.weights(t)
+        return self.from_codes(self.codes(g0), t)

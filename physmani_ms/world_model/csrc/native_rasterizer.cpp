@@ -574,8 +574,6 @@ void project_backward_impl(const at::Tensor& means_t, const at::Tensor& quats_t,
   });
 }
 
-Constants constants(double alpha_min, double alpha_max, double t_min) { return {alpha_min, alpha_max, t_min}; }
-
 void check_inputs(const std::vector<at::Tensor>& floats) {
   for (const auto& t : floats) {
     TORCH_CHECK(t.device().is_cpu() && t.is_contiguous(), "native rasteriser: inputs must be contiguous CPU tensors");
@@ -605,7 +603,7 @@ std::vector<at::Tensor> forward(const at::Tensor& means2d, const at::Tensor& con
   auto last = at::empty({C, height, width}, means2d.options().dtype(at::kInt));
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "native_rasterizer_forward", [&] {
     forward_impl<scalar_t>(means2d, conics, depths, opacities, colors, boxes, bins, width, height, with_depth,
-                           constants(alpha_min, alpha_max, t_min), out, alpha, t_final, last);
+                           Constants{alpha_min, alpha_max, t_min}, out, alpha, t_final, last);
   });
   return {out, alpha, t_final, last, bins.offsets, bins.entries};
 }
@@ -624,7 +622,7 @@ std::vector<at::Tensor> backward(const at::Tensor& means2d, const at::Tensor& co
   auto entry_grads = at::empty({E, ENTRY_GRADS}, means2d.options().dtype(at::kDouble));
   AT_DISPATCH_FLOATING_TYPES(means2d.scalar_type(), "native_rasterizer_backward", [&] {
     backward_impl<scalar_t>(means2d, conics, depths, opacities, colors, boxes, offsets, entries, out, alpha,
-                            t_final, last, v_out, v_alpha, width, height, constants(alpha_min, alpha_max, t_min),
+                            t_final, last, v_out, v_alpha, width, height, Constants{alpha_min, alpha_max, t_min},
                             entry_grads);
   });
   // Sum the per-entry gradients per Gaussian, camera by camera, in entry order.
