@@ -83,6 +83,9 @@ class DatasetInfo:
     """Validate a dataset root and print episodes per task and split, keyposes, frames, size."""
 
     root: tyro.conf.Positional[Path]
+    fix: bool = False
+    """First rewrite (atomically) each trajectory.json that records the collection's
+    render_backend, which ManiSkill's replay_trajectory cannot convert to rendered obs modes."""
 
 
 @dataclass
@@ -145,9 +148,13 @@ def _collect(args: Collect) -> None:
 
 
 def _dataset_info(args: DatasetInfo) -> None:
-    from physmani_ms.data.dataset import summary_table, task_dirs, validate_task
+    from physmani_ms.data.dataset import fix_task, summary_table, task_dirs, validate_task
 
-    print(summary_table([validate_task(d) for d in task_dirs(args.root)]))
+    dirs = task_dirs(args.root)
+    for task_dir in dirs if args.fix else ():
+        if fix_task(task_dir):
+            print(f"fixed: {task_dir / 'trajectory.json'} (env_kwargs without render_backend)")
+    print(summary_table([validate_task(d) for d in dirs]))
 
 
 def _build_native(args: BuildNative) -> None:

@@ -3,6 +3,8 @@ resumed collection writes the same files; replayed observations equal live ones;
 samples agree with the expert's keyposes; broken files get a one-line error naming them."""
 
 import json
+import re
+import shutil
 import subprocess
 import sys
 
@@ -74,12 +76,83 @@ def test_replaying_actions_reaches_the_recorded_states_and_success(dataset):
             env.close()
 
 
-def test_maniskill_replay_tool_reproduces_the_success(dataset):
-    path = dataset / ENV_ID / "trajectory.h5"
-    run = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path", str(path),
-                          "--use-env-states"], capture_output=True, text=True, timeout=300)
+def replay_tool(traj_path, *flags) -> int:
+    """Run ManiSkill's ``replay_trajectory`` on ``traj_path``; the number of demos it saved, read
+    from its ``K/N=P% demos saved`` summary (N checked against the dataset)."""
+    run = subprocess.run([sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
+                          str(traj_path), *flags], capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-2000:]
-    assert f"{NUM}/{NUM}=100.00% demos saved" in run.stdout + run.stderr
+    summary = re.search(r"Replayed (\d+) episodes, (\d+)/(\d+)=[\d.]+% demos saved", run.stdout + run.stderr)
+    assert summary and int(summary[1]) == int(summary[3]) == NUM, (run.stdout + run.stderr)[-2000:]
+    return int(summary[2])
+
+
+def test_maniskill_replay_tool_reproduces_the_success(dataset):
+    assert replay_tool(dataset / ENV_ID / "trajectory.h5", "--use-env-states") == NUM
+
+
+def test_maniskill_replay_tool_converts_to_rendered_obs_modes(dataset, tmp_path):
+    """``-o pointcloud`` (replaying the actions) and ``-o rgbd --use-env-states`` save every demo,
+    with the requested observations: the rgbd frames equal the ones ``observations.h5`` rendered,
+    and the target's points of the point cloud lie on the recorded target."""
+    task_dir = tmp_path / ENV_ID
+    shutil.copytree(dataset / ENV_ID, task_dir)
+    assert replay_tool(task_dir / "trajectory.h5", "-o", "pointcloud", "--save-traj") == NUM
+    assert replay_tool(task_dir / "trajectory.h5", "-o", "rgbd", "--use-env-states", "--save-traj") == NUM
+    with h5py.File(task_dir / "observations.h5", "r") as f:
+        rendered = f["traj_0"]
+        steps, target_id = rendered["step"][:], int(rendered.attrs["target_id"])
+        rgb, depth, target_pose = rendered["rgb"][:], rendered["depth"][:], rendered["target_pose"][:]
+        cameras = list(rendered.attrs["cameras"])
+    with h5py.File(task_dir / "trajectory.rgbd.pd_joint_pos.physx_cpu.h5", "r") as f:
+        sensors = f["traj_0/obs/sensor_data"]
+        for c, camera in enumerate(cameras):
+            frames = sensors[camera]["rgb"][:][steps]
+            assert np.abs(frames.astype(int) - rgb[:, c]).mean() < 1.0, camera
+            frames = sensors[camera]["depth"][:][steps, ..., 0]
+            assert np.median(np.abs(frames.astype(int) - depth[:, c])) <= 1, camera
+    with h5py.File(task_dir / "trajectory.pointcloud.pd_joint_pos.physx_cpu.h5", "r") as f:
+        cloud = f["traj_0/obs/pointcloud"]
+        xyzw, segmentation = cloud["xyzw"][:][steps], cloud["segmentation"][:][steps, :, 0]
+        assert cloud["rgb"].shape == cloud["xyzw"].shape[:2] + (3,)
+    for frame in range(len(steps)):
+        on_target = (segmentation[frame] == target_id) & (xyzw[frame, :, 3] > 0)
+        assert on_target.sum() > 20
+        # The visible surface of a ~4 cm target: its points lie within a few cm of its centre.
+        distance = np.linalg.norm(xyzw[frame, on_target, :3] - target_pose[frame, :3], axis=1)
+        assert distance.max() < 0.05, (frame, distance.max())
+
+
+def test_maniskill_replay_tool_converts_to_ee_delta_pose(dataset, tmp_path):
+    """A different controller does not replay exactly; ManiSkill keeps the demos that still
+    succeed. At least one of the three does, and its actions are pd_ee_delta_pose's (6 + gripper)."""
+    task_dir = tmp_path / ENV_ID
+    shutil.copytree(dataset / ENV_ID, task_dir)
+    saved = replay_tool(task_dir / "trajectory.h5", "-c", "pd_ee_delta_pose", "--use-first-env-state", "--save-traj")
+    assert saved >= 1
+    with h5py.File(task_dir / "trajectory.state.pd_ee_delta_pose.physx_cpu.h5", "r") as f:
+        assert len(f) == saved
+        for traj in f.values():
+            assert traj["actions"].shape[1] == 7 and bool(traj["success"][-1])
+
+
+def test_dataset_info_fixes_a_recorded_render_backend(dataset, tmp_path, capsys):
+    """Datasets collected before render_backend was left out: dataset-info names the file and the
+    fix in one line; --fix removes the key (atomically) and changes nothing else."""
+    shutil.copytree(dataset, tmp_path / "old")
+    meta_path = tmp_path / "old" / ENV_ID / "trajectory.json"
+    meta = json.loads(meta_path.read_text())
+    assert "render_backend" not in meta["env_info"]["env_kwargs"]
+    meta["env_info"]["env_kwargs"]["render_backend"] = "none"
+    meta_path.write_text(json.dumps(meta))
+    assert main(["dataset-info", str(tmp_path / "old")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and str(meta_path) in err and "render_backend='none'" in err and "--fix" in err
+    assert main(["dataset-info", str(tmp_path / "old"), "--fix"]) == 0
+    assert f"fixed: {meta_path}" in capsys.readouterr().out
+    assert json.loads(meta_path.read_text()) == json.loads((dataset / ENV_ID / "trajectory.json").read_text())
+    assert main(["dataset-info", str(tmp_path / "old"), "--fix"]) == 0
+    assert "fixed" not in capsys.readouterr().out
 
 
 def test_interrupted_collection_resumes_to_the_same_files(dataset, tmp_path, monkeypatch):
@@ -175,8 +248,6 @@ def test_dataset_info_counts_and_validates(dataset, capsys):
 
 @pytest.mark.parametrize("name", ["trajectory.h5", "trajectory.json", "observations.h5"])
 def test_a_truncated_file_is_named_in_one_line(dataset, tmp_path, capsys, name):
-    import shutil
-
     copy = tmp_path / "copy"
     shutil.copytree(dataset, copy)
     path = copy / ENV_ID / name

@@ -33,4 +33,4 @@ def test_recorded_episode_replays_with_env_states(tmp_path):
         capture_output=True, text=True, timeout=600, cwd=tmp_path,
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "1/1" in out.stdout + out.stderr  # the replay reached success too
+    assert "1/1=100.00% demos saved" in out.stdout + out.stderr  # the replay reached success too

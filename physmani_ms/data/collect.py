@@ -10,9 +10,10 @@ Layout of ``OUT/<env_id>/``
 - ``attempts.json``: every seed tried, with success, steps, wall time and failure (atomic).
 - ``trajectory.{h5,json}``: the shards merged in seed order (``traj_0`` ... ``traj_{N-1}``),
   rebuilt atomically from the shards at the end of every run, so that an interrupted and resumed
-  collection writes the same file as an uninterrupted one.
+  collection writes the same file as an uninterrupted one. Its ``env_kwargs`` leave out the
+  collection's ``render_backend="none"`` (:func:`~physmani_ms.data.dataset.convertible_meta`), so
   ``python -m mani_skill.trajectory.replay_trajectory --traj-path .../trajectory.h5
-  --use-env-states`` replays it.
+  --use-env-states`` replays it and ``-o pointcloud`` / ``-c pd_ee_delta_pose`` convert it.
 - ``split.json``: train/val/test seeds, 100/20/40 of 160 (the same proportions for other N), a
   deterministic function of the successful seeds (:func:`split_seeds`).
 """
@@ -30,6 +31,7 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
+from physmani_ms.data.dataset import convertible_meta
 from physmani_ms.data.instructions import instruction_for
 from physmani_ms.data.observations import FRAME_CHOICES, observations_done, replay_observations
 from physmani_ms.experts import Keypose, expert_for
@@ -125,7 +127,7 @@ def merge_shards(task_dir: Path, seeds: list[int]) -> None:
                 shard_meta = json.loads(path.with_suffix(".json").read_text())
                 meta = meta or shard_meta
                 episodes.append(dict(shard_meta["episodes"][0], episode_id=episode_id))
-    meta = dict(meta, episodes=episodes)
+    meta = dict(convertible_meta(meta), episodes=episodes)
     meta.pop("commit_info", None)  # a property of the checkout, not of the data
     write_text_atomic(task_dir / f"{TRAJECTORY}.json", json.dumps(meta, indent=2))
     split = split_seeds(seeds)

@@ -23,8 +23,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from physmani_ms.atomic_io import write_text_atomic
+
 SPLITS = ("train", "val", "test")
 OBS_KEYS = ("rgb", "depth", "segmentation", "intrinsic_cv", "extrinsic_cv")
+COLLECTION_ONLY_KWARGS = ("render_backend",)
+"""Env kwargs that collection uses for speed (``render_backend="none"`` in ``state`` mode) and
+that ``trajectory.json`` must not record: ManiSkill's ``replay_trajectory`` rebuilds its env from
+the recorded ``env_kwargs`` plus the requested obs mode, and no renderer means no rgb, depth or
+point-cloud observations."""
 
 
 def task_dirs(root: Path) -> list[Path]:
@@ -60,6 +67,39 @@ def _open_h5(path: Path) -> h5py.File:
         raise _corrupt(path, f"not a readable HDF5 file ({str(err).splitlines()[0]})") from None
 
 
+def convertible_meta(meta: dict) -> dict:
+    """``trajectory.json``'s contents with :data:`COLLECTION_ONLY_KWARGS` left out of
+    ``env_info.env_kwargs``: the env kwargs a user needs to rebuild the env in any obs mode."""
+    env_info = meta["env_info"]
+    kwargs = {k: v for k, v in env_info["env_kwargs"].items() if k not in COLLECTION_ONLY_KWARGS}
+    return dict(meta, env_info=dict(env_info, env_kwargs=kwargs))
+
+
+def fix_task(task_dir: Path) -> bool:
+    """Rewrite ``trajectory.json`` of ``task_dir`` (atomically) as :func:`convertible_meta`, if it
+    is not already; returns whether it was rewritten. (Datasets collected before the collection
+    left ``render_backend`` out.)"""
+    path = Path(task_dir) / "trajectory.json"
+    meta = _read_json(path)
+    _check_meta(path, meta)
+    fixed = convertible_meta(meta)
+    if fixed == meta:
+        return False
+    write_text_atomic(path, json.dumps(fixed, indent=2))
+    return True
+
+
+def _check_meta(meta_path: Path, meta: dict) -> None:
+    """``trajectory.json`` has ``env_info.env_id``, an ``env_info.env_kwargs`` dict and episodes."""
+    try:
+        complete = isinstance(meta["env_info"]["env_kwargs"], dict) and bool(meta["env_info"]["env_id"])
+        complete = complete and isinstance(meta["episodes"], list)
+    except (KeyError, TypeError):
+        complete = False
+    if not complete:
+        raise _corrupt(meta_path, "no env_info.env_id, env_info.env_kwargs or episodes")
+
+
 @dataclass
 class TaskSummary:
     env_id: str
@@ -76,10 +116,13 @@ def validate_task(task_dir: Path) -> TaskSummary:
     task_dir = Path(task_dir)
     meta_path, h5_path = task_dir / "trajectory.json", task_dir / "trajectory.h5"
     meta = _read_json(meta_path)
-    try:
-        env_id, episodes = meta["env_info"]["env_id"], meta["episodes"]
-    except (KeyError, TypeError):
-        raise _corrupt(meta_path, "no env_info.env_id or episodes") from None
+    _check_meta(meta_path, meta)
+    env_id, episodes, env_kwargs = meta["env_info"]["env_id"], meta["episodes"], meta["env_info"]["env_kwargs"]
+    stale = [k for k in COLLECTION_ONLY_KWARGS if k in env_kwargs]
+    if stale:
+        raise ValueError(f"{str(meta_path)!r} records env_kwargs {stale[0]}={env_kwargs[stale[0]]!r}, with which "
+                         f"ManiSkill's replay_trajectory cannot render observations; "
+                         f"`physmani-ms dataset-info --fix {task_dir.parent}` removes it")
     keyposes = _check_trajectories(h5_path, episodes)
     split = _check_split(task_dir / "split.json", episodes)
     obs_path = task_dir / "observations.h5"
