@@ -64,6 +64,45 @@ class Expert:
 
 
 @dataclass
+class Eval:
+    """Closed-loop evaluation of a policy over tasks and seeds: per-episode JSON records (a killed
+    run resumes), a summary JSON and a Markdown success table."""
+
+    env_ids: tuple[str, ...] = ("PhysManiPickCube-v1",)
+    all_tasks: bool = False
+    """Evaluate every task (ignores --env-ids)."""
+    policy: str = "expert"
+    """expert (the scripted expert, per-step), expert-keyposes (its keyposes through the planner)
+    or random (random keyposes)."""
+    seeds: str = "0-9"
+    """Seeds: 'A-B' (inclusive), 'A,B,C' or a mix."""
+    latency: str = "0"
+    """Milliseconds charged per policy query in sim time (ceil(L / 50) steps), or 'measured'."""
+    query_every: int = 10
+    """Steps between policy queries (sooner when the keypose is reached)."""
+    speed_scale: float | None = None
+    """Override every task's fixture speed scale."""
+    workers: int = 1
+    """CPU worker processes, one env each."""
+    num_envs: int = 1
+    """Envs in one GPU-sim env (needs CUDA)."""
+    shard: str = "0/1"
+    """'i/n': evaluate every n-th (task, seed) from the i-th; join shards with eval-merge."""
+    video: bool = False
+    """Save an MP4 per episode (ManiSkill's RecordEpisode) beside the JSON."""
+    json: Path = Path("outputs/eval/eval.json")
+    """Summary JSON; the .md table, <stem>_episodes/ and <stem>_videos/ go beside it."""
+
+
+@dataclass
+class EvalMerge:
+    """Join the summary JSONs of eval shards into one summary JSON and Markdown table."""
+
+    inputs: tyro.conf.Positional[tuple[Path, ...]]
+    json: Path = Path("outputs/eval/merged.json")
+
+
+@dataclass
 class Collect:
     """Collect successful expert demos (state mode) as ManiSkill trajectory files with keyposes
     and a 100/20/40 split; then render observations by replaying env states. Resumable."""
@@ -135,6 +174,26 @@ def _expert(args: Expert) -> None:
     run_expert_job(args.env_id, args.seeds, args.json)
 
 
+def _eval(args: Eval) -> None:
+    from physmani_ms.eval.harness import EvalSettings, evaluate
+    from physmani_ms.eval.report import markdown_table
+    from physmani_ms.tasks import ALL_ENV_IDS
+
+    settings = EvalSettings(tuple(ALL_ENV_IDS) if args.all_tasks else tuple(args.env_ids), args.seeds, args.policy,
+                            args.latency, args.query_every, args.speed_scale, args.workers, args.num_envs,
+                            args.shard, args.video)
+    print(markdown_table(evaluate(settings, args.json)))
+    print(f"results: {args.json} (+ .md, {args.json.stem}_episodes/)")
+
+
+def _eval_merge(args: EvalMerge) -> None:
+    from physmani_ms.eval.report import markdown_table, merge_summaries, write_summary
+
+    summary = merge_summaries(list(args.inputs))
+    write_summary(summary, args.json)
+    print(markdown_table(summary))
+
+
 def _collect(args: Collect) -> None:
     from physmani_ms.data.collect import collect, collect_all
     from physmani_ms.data.dataset import summary_table, validate_task
@@ -164,7 +223,8 @@ def _build_native(args: BuildNative) -> None:
 
 
 COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
-            "expert": (Expert, _expert), "collect": (Collect, _collect),
+            "expert": (Expert, _expert), "eval": (Eval, _eval), "eval-merge": (EvalMerge, _eval_merge),
+            "collect": (Collect, _collect),
             "dataset-info": (DatasetInfo, _dataset_info), "build-native": (BuildNative, _build_native)}
 
 

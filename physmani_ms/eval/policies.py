@@ -1,0 +1,152 @@
+"""The policies the evaluation harness runs, behind two interfaces.
+
+- :class:`KeyposePolicy`: queried by the harness's closed loop (``closed_loop.py``) for the next
+  keypose of each env it names; the harness plans to it and executes it. ``query(task, obs,
+  env_ids)`` gets the batched observation (``obs_mode`` of the policy, leading env dimension)
+  and returns one :class:`KeyposeCommand` per env id, in order. Policies here: ``random``
+  (the lower bound) and ``expert-keyposes`` (the expert's own keyposes of the same seed, the
+  keypose path's upper bound).
+- :class:`StepPolicy`: acts at every step itself, with its own tracking. The only one is
+  ``expert``, the privileged scripted expert (the upper bound), which needs one env
+  (``num_envs == 1``) and reads the true state.
+
+Conventions: poses are world-frame TCP poses ``[7]`` (p xyz in m, q wxyz); ``gripper_open`` is
+the gripper command once the pose is reached, True open.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from physmani_ms.experts import Keypose, expert_for
+from physmani_ms.experts.base import down_pose
+from physmani_ms.experts.runner import make_expert_env
+
+POLICY_NAMES = ("expert", "expert-keyposes", "random")
+
+RANDOM_WORKSPACE = ((-0.3, 0.25), (-0.3, 0.3), (0.02, 0.35))
+"""m, world x, y, z ranges of the random policy's keyposes: the table area the tasks use, in
+front of the robot (its base is at x = -0.615)."""
+
+REACHED_POSITION = 0.015  # m, TCP to keypose, for expert-keyposes to move on to the next one
+REACHED_ANGLE = 0.15  # rad
+
+
+@dataclass
+class KeyposeCommand:
+    """The next keypose of one env: TCP pose [7] (world p xyz + q wxyz), the gripper command
+    once there (True open); ``pose=None`` holds the arm where it is."""
+
+    pose: np.ndarray | None
+    gripper_open: bool
+
+
+class KeyposePolicy:
+    """Base of the keypose policies: :meth:`reset` at each episode start, then :meth:`query`."""
+
+    name = ""
+    obs_mode = "state"
+
+    def reset(self, seeds: list[int], env_id: str) -> None:
+        """A new episode in each env, with these seeds (one per env)."""
+
+    def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
+        raise NotImplementedError
+
+
+class StepPolicy:
+    """A policy that runs a whole episode itself, acting at every step (one env)."""
+
+    name = ""
+
+    def run(self, env) -> tuple[bool, int, str]:
+        """From the freshly reset ``env``: ``(success, steps, failure reason or "")``."""
+        raise NotImplementedError
+
+
+class ExpertPolicy(StepPolicy):
+    """The task's privileged scripted expert (``physmani_ms.experts``), acting as it does in
+    ``physmani-ms expert``."""
+
+    name = "expert"
+
+    def __init__(self, env_id: str):
+        self.expert_cls = expert_for(env_id)
+
+    def run(self, env) -> tuple[bool, int, str]:
+        outcome = self.expert_cls(env).run()
+        return outcome.success, outcome.steps, outcome.failure
+
+
+class RandomPolicy(KeyposePolicy):
+    """Keyposes drawn uniformly in :data:`RANDOM_WORKSPACE`, pointing down at a uniform yaw,
+    the gripper open or closed with probability 1/2; each env's draws depend only on its seed."""
+
+    name = "random"
+
+    def reset(self, seeds: list[int], env_id: str) -> None:
+        self.rngs = [np.random.default_rng(seed) for seed in seeds]
+
+    def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
+        commands = []
+        for i in env_ids:
+            rng = self.rngs[i]
+            p = [rng.uniform(*RANDOM_WORKSPACE[axis]) for axis in range(3)]
+            pose = down_pose(p, yaw=rng.uniform(-math.pi / 2, math.pi / 2))
+            commands.append(KeyposeCommand(np.concatenate([pose.p, pose.q]), bool(rng.random() < 0.5)))
+        return commands
+
+
+class ExpertKeyposePolicy(KeyposePolicy):
+    """The expert reduced to keyposes: the keyposes the expert recorded on the same seed (run
+    first in a fresh CPU env), given in order; it moves on to the next one once the observed
+    TCP is within :data:`REACHED_POSITION` and :data:`REACHED_ANGLE` of the current one. What
+    the keypose path loses against the expert's own tracking on moving targets."""
+
+    name = "expert-keyposes"
+
+    def reset(self, seeds: list[int], env_id: str) -> None:
+        self.keyposes: list[list[Keypose]] = []
+        for seed in seeds:
+            env = make_expert_env(env_id)
+            try:
+                env.reset(seed=seed)
+                self.keyposes.append(expert_for(env_id)(env).run().keyposes)
+            finally:
+                env.close()
+        self.index = [0] * len(seeds)
+
+    def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
+        tcp = task.agent.tcp_pose.raw_pose.cpu().numpy()
+        commands = []
+        for i in env_ids:
+            keyposes = self.keyposes[i]
+            if not keyposes:
+                commands.append(KeyposeCommand(None, True))
+                continue
+            current = keyposes[min(self.index[i], len(keyposes) - 1)]
+            if self.index[i] < len(keyposes) - 1 and _reached(tcp[i], current.tcp_pose):
+                self.index[i] += 1
+                current = keyposes[self.index[i]]
+            commands.append(KeyposeCommand(np.asarray(current.tcp_pose, dtype=np.float64), current.gripper_open))
+        return commands
+
+
+def _reached(tcp: np.ndarray, pose: np.ndarray) -> bool:
+    angle = 2 * math.acos(min(1.0, abs(float(np.dot(tcp[3:], pose[3:])))))
+    return float(np.linalg.norm(tcp[:3] - pose[:3])) < REACHED_POSITION and angle < REACHED_ANGLE
+
+
+def make_policy(name: str, env_id: str) -> KeyposePolicy | StepPolicy:
+    """The policy called ``name`` (one of :data:`POLICY_NAMES`) for ``env_id``."""
+    if name == "expert":
+        return ExpertPolicy(env_id)
+    if name == "random":
+        return RandomPolicy()
+    if name == "expert-keyposes":
+        return ExpertKeyposePolicy()
+    raise ValueError(f"unknown policy {name!r}; allowed: {', '.join(POLICY_NAMES)} "
+                     "(trained checkpoints come with the policy issue)")

@@ -1,0 +1,74 @@
+"""Evaluation results: the summary JSON built from per-episode records, its Markdown table (the
+paper's Table 1 layout: success per task and the mean), and the merge of shards.
+
+Summary JSON: ``{"settings": {...}, "episodes": [{"env_id", "seed", "success", "steps",
+"failure", "decision_steps", "charged_latency_steps", "measured_latency_ms", "planning_s",
+"planning_failures", "wall_s"}], "success_rate": {env_id: rate}, "mean_success_rate": rate}``;
+episodes sorted by env id, then seed. Rates are fractions in [0, 1].
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from physmani_ms.atomic_io import write_text_atomic
+
+
+def summarize(settings: dict, episodes: list[dict]) -> dict:
+    episodes = sorted(episodes, key=lambda e: (e["env_id"], e["seed"]))
+    env_ids = sorted({e["env_id"] for e in episodes})
+    rates = {env_id: float(np.mean([e["success"] for e in episodes if e["env_id"] == env_id])) for env_id in env_ids}
+    return dict(settings=settings, episodes=episodes, success_rate=rates,
+                mean_success_rate=float(np.mean(list(rates.values()))) if rates else 0.0)
+
+
+def markdown_table(summary: dict) -> str:
+    s = summary["settings"]
+    lines = [f"# Closed-loop success: policy `{s['policy']}`, latency {s['latency']} ms, query every "
+             f"{s['query_every']} steps", "",
+             "| env id | episodes | success | mean steps | decisions / episode | planning failures | failed seeds |",
+             "|---|---|---|---|---|---|---|"]
+    for env_id, rate in summary["success_rate"].items():
+        eps = [e for e in summary["episodes"] if e["env_id"] == env_id]
+        failed = ", ".join(str(e["seed"]) for e in eps if not e["success"]) or "-"
+        lines.append(f"| {env_id} | {len(eps)} | {100 * rate:.1f}% | {np.mean([e['steps'] for e in eps]):.1f} "
+                     f"| {np.mean([len(e['decision_steps']) for e in eps]):.1f} "
+                     f"| {sum(e['planning_failures'] for e in eps)} | {failed} |")
+    lines.append(f"| **mean** | {len(summary['episodes'])} | **{100 * summary['mean_success_rate']:.1f}%** "
+                 "| | | | |")
+    return "\n".join(lines)
+
+
+def write_summary(summary: dict, json_path: Path) -> None:
+    """``json_path`` and the Markdown table beside it (``.md``), atomically."""
+    json_path = Path(json_path)
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(json_path, json.dumps(summary, indent=2) + "\n")
+    write_text_atomic(json_path.with_suffix(".md"), markdown_table(summary) + "\n")
+
+
+def merge_summaries(paths: list[Path]) -> dict:
+    """One summary from the shards' summary JSONs: the same settings (their shard aside), each
+    (env id, seed) once; a one-line ValueError naming the file that does not fit."""
+    if not paths:
+        raise ValueError("no summary files to merge; give the shards' --json files")
+    settings, episodes = None, {}
+    for path in paths:
+        try:
+            summary = json.loads(Path(path).read_text())
+            shard_settings = {k: v for k, v in summary["settings"].items() if k != "shard"}
+            shard_episodes = summary["episodes"]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError) as err:
+            raise ValueError(f"{str(path)!r} is not an eval summary JSON ({type(err).__name__})") from None
+        if settings is not None and shard_settings != settings:
+            raise ValueError(f"{str(path)!r} was evaluated with other settings than {str(paths[0])!r}")
+        settings = shard_settings
+        for episode in shard_episodes:
+            key = (episode["env_id"], episode["seed"])
+            if key in episodes and episodes[key] != episode:
+                raise ValueError(f"{str(path)!r} has another result for {key[0]} seed {key[1]}")
+            episodes[key] = episode
+    return summarize(settings, list(episodes.values()))

@@ -1,0 +1,205 @@
+"""The closed-loop evaluation harness: the expert policy scores as ``physmani-ms expert`` does;
+keyposes are reached in the simulator, latency holds the arm for exactly ceil(L / 50 ms) steps,
+planning failures hold and are counted; 1 and 2 workers, shards + merge and a run killed with
+SIGKILL and resumed all give the same per-episode results as one uninterrupted run."""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from physmani_ms.cli import main
+from physmani_ms.eval.closed_loop import GRIP_STEPS, run_keypose_episodes
+from physmani_ms.eval.harness import EvalSettings, evaluate, jobs
+from physmani_ms.eval.latency import Latency
+from physmani_ms.eval.policies import KeyposeCommand, KeyposePolicy
+from physmani_ms.eval.report import merge_summaries
+from physmani_ms.experts.runner import evaluate_expert
+
+ENV_ID = "PhysManiPickCube-v1"
+TIMING = ("wall_s", "planning_s", "measured_latency_ms")
+
+
+def _results(summary: dict) -> list[dict]:
+    """The per-episode records without their timings (which differ from run to run)."""
+    return [{k: v for k, v in e.items() if k not in TIMING} for e in summary["episodes"]]
+
+
+class ActionLog(gym.Wrapper):
+    """Keeps every action stepped (the reference for what the loop commanded) and the arm's
+    joint positions at reset."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.actions = []
+
+    def reset(self, **kwargs):
+        out = super().reset(**kwargs)
+        self.reset_qpos = self.env.unwrapped.agent.robot.get_qpos()[0, :7].numpy().astype(np.float64)
+        return out
+
+    def step(self, action):
+        self.actions.append(np.asarray(action, dtype=np.float64).reshape(-1))
+        return super().step(action)
+
+
+class FixedKeyposes(KeyposePolicy):
+    """Returns the given keyposes in order, one per query, then holds."""
+
+    def __init__(self, commands):
+        self.commands = commands
+
+    def reset(self, seeds, env_id):
+        self.given, self.tcp_at_query = 0, []
+
+    def query(self, task, obs, env_ids):
+        self.tcp_at_query.append(task.agent.tcp_pose.raw_pose[0].cpu().numpy())
+        command = self.commands[min(self.given, len(self.commands) - 1)]
+        self.given += 1
+        return [command]
+
+
+def _pose(p):
+    """A TCP pose at ``p`` pointing straight down (wxyz (0, 1, 0, 0): the tasks' rest orientation)."""
+    return np.array([*p, 0.0, 1.0, 0.0, 0.0])
+
+
+def _env():
+    return ActionLog(gym.make(ENV_ID, obs_mode="state", control_mode="pd_joint_pos", render_backend="none"))
+
+
+def test_expert_policy_scores_as_physmani_ms_expert(tmp_path):
+    summary = evaluate(EvalSettings((ENV_ID,), "0-2", "expert"), tmp_path / "eval.json", progress=False)
+    reference = evaluate_expert(ENV_ID, [0, 1, 2], progress=False)
+    assert [(e["seed"], e["success"], e["steps"]) for e in summary["episodes"]] == \
+        [(e["seed"], e["success"], e["steps"]) for e in reference["episodes"]]
+    assert summary["success_rate"][ENV_ID] == reference["success_rate"]
+
+
+@pytest.mark.parametrize("latency_ms", [0, 250])
+def test_keyposes_are_reached_after_the_charged_latency(latency_ms):
+    """Two keyposes: the sim's TCP reaches each (within 1 cm, checked on the sim's own pose),
+    the arm's command does not change for ceil(L / 50 ms) steps after the first query, and the
+    closing keypose closes the fingers."""
+    a, b = _pose([0.0, 0.1, 0.2]), _pose([0.05, -0.05, 0.12])
+    policy = FixedKeyposes([KeyposeCommand(a, True), KeyposeCommand(b, False)])
+    env = _env()
+    try:
+        record = run_keypose_episodes(env, policy, ENV_ID, [0], 10, Latency.parse(str(latency_ms)))[0]
+        delay = math.ceil(latency_ms / 50)
+        assert record["charged_latency_steps"][0] == delay
+        actions = np.stack(env.actions)
+        np.testing.assert_allclose(actions[:delay, :7], np.tile(env.reset_qpos, (delay, 1)), atol=1e-6)
+        assert np.abs(actions[delay + 1, :7] - env.reset_qpos).max() > 1e-4  # moving once it arrives
+        # The second query comes once keypose a is reached (or 10 steps after the first).
+        second = record["decision_steps"][1]
+        assert 0 < second - record["decision_steps"][0] <= 10
+        if second - record["decision_steps"][0] < 10:
+            np.testing.assert_allclose(policy.tcp_at_query[1][:3], a[:3], atol=0.01)
+        # b is held to the end of the episode: the sim's TCP is there, the fingers closed.
+        tcp = env.unwrapped.agent.tcp_pose.raw_pose[0].numpy()
+        np.testing.assert_allclose(tcp[:3], b[:3], atol=0.01)
+        assert abs(abs(float(np.dot(tcp[3:], b[3:]))) - 1) < 1e-3
+        assert (actions[-GRIP_STEPS:, 7] == -1).all()
+        assert env.unwrapped.agent.robot.get_qpos()[0, 7:].sum() < 0.03  # fingers closed (on nothing)
+        assert record["planning_failures"] == 0 and record["steps"] == len(actions)
+    finally:
+        env.close()
+
+
+def test_a_planning_failure_holds_the_arm_and_is_counted():
+    far = _pose([1.5, 0.0, 0.2])  # 2 m from the robot's base: out of reach
+    env = _env()
+    try:
+        record = run_keypose_episodes(env, FixedKeyposes([KeyposeCommand(far, True)]), ENV_ID, [0], 10,
+                                      Latency.parse("0"))[0]
+        actions = np.stack(env.actions)
+        assert np.abs(actions[:, :7] - actions[0, :7]).max() == 0  # held still throughout
+        queries = len(record["decision_steps"])
+        assert record["planning_failures"] == queries == math.ceil(record["steps"] / 10)
+        assert not record["success"] and record["failure"] == f"task not solved ({queries} planning failures)"
+    finally:
+        env.close()
+
+
+def test_latency_in_steps():
+    dt = 0.05
+    assert [Latency.parse(str(ms)).steps(1.0, dt) for ms in (0, 50, 100, 250, 260, 300)] == [0, 1, 2, 5, 6, 6]
+    assert Latency.parse("measured").steps(0.051, dt) == 2 and Latency.parse("measured").steps(0.0, dt) == 0
+
+
+def test_one_and_two_workers_give_the_same_episodes(tmp_path):
+    one = evaluate(EvalSettings((ENV_ID,), "0-3", "expert-keyposes"), tmp_path / "one.json", progress=False)
+    two = evaluate(EvalSettings((ENV_ID,), "0-3", "expert-keyposes", workers=2), tmp_path / "two.json",
+                   progress=False)
+    assert _results(one) == _results(two)
+    assert {e["success"] for e in one["episodes"]} == {True, False}  # these seeds show both outcomes
+
+
+def test_shards_partition_the_jobs_and_merge_into_the_whole(tmp_path):
+    settings = EvalSettings((ENV_ID, "PhysManiPushButton-v1"), "0-4", "random")
+    every = jobs(settings)
+    shards = [jobs(EvalSettings(settings.env_ids, settings.seeds, "random", shard=f"{i}/3")) for i in range(3)]
+    assert sorted(j for shard in shards for j in shard) == sorted(every) and len(every) == 10
+    small = EvalSettings((ENV_ID,), "0-2", "random")
+    whole = evaluate(small, tmp_path / "whole.json", progress=False)
+    parts = [tmp_path / f"part{i}.json" for i in range(2)]
+    for i, path in enumerate(parts):
+        evaluate(EvalSettings(small.env_ids, small.seeds, "random", shard=f"{i}/2"), path, progress=False)
+    assert main(["eval-merge", *map(str, parts), "--json", str(tmp_path / "merged.json")]) == 0
+    merged = json.loads((tmp_path / "merged.json").read_text())
+    assert _results(merged) == _results(whole) and merged["success_rate"] == whole["success_rate"]
+    assert (tmp_path / "merged.md").read_text().count(ENV_ID) == 1
+
+
+def test_a_killed_run_resumes_without_losing_or_repeating_episodes(tmp_path):
+    out = tmp_path / "killed.json"
+    episodes = tmp_path / "killed_episodes" / ENV_ID
+    command = [str(Path(sys.executable).parent / "physmani-ms"), "eval", "--policy", "random", "--seeds", "0-5",
+               "--json", str(out)]
+    run = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 300
+        while len(list(episodes.glob("seed_*.json"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        os.killpg(run.pid, signal.SIGKILL)
+        run.wait()
+    before = {p.name: p.read_text() for p in episodes.glob("seed_*.json")}
+    assert 2 <= len(before) < 6 and not out.exists()
+    resumed = evaluate(EvalSettings((ENV_ID,), "0-5", "random"), out, progress=False)
+    assert sorted(p.name for p in episodes.glob("seed_*.json")) == [f"seed_{s:06d}.json" for s in range(6)]
+    assert all((episodes / name).read_text() == text for name, text in before.items())  # not rerun
+    whole = evaluate(EvalSettings((ENV_ID,), "0-5", "random"), tmp_path / "whole.json", progress=False)
+    assert _results(resumed) == _results(whole)
+
+
+def test_resuming_with_other_settings_is_refused(tmp_path):
+    evaluate(EvalSettings((ENV_ID,), "0", "random"), tmp_path / "a.json", progress=False)
+    with pytest.raises(ValueError, match="latency='0', not '250'") as err:
+        evaluate(EvalSettings((ENV_ID,), "0", "random", latency="250"), tmp_path / "a.json", progress=False)
+    assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--policy", "ckpt.pt"], "unknown policy 'ckpt.pt'; allowed: expert"),
+    (["--env-ids", "PhysManiPickBall-v1"], "unknown env id 'PhysManiPickBall-v1'"),
+    (["--shard", "2/2"], "invalid shard '2/2'"),
+    (["--latency", "soon"], "invalid latency 'soon'"),
+    (["--num-envs", "8", "--policy", "random"], "num_envs=8 needs the GPU sim"),
+])
+def test_bad_eval_input_is_one_line(argv, needle, tmp_path, capsys):
+    if "--num-envs" in argv and torch.cuda.is_available():
+        pytest.skip("CUDA is available here, so num_envs > 1 is allowed")
+    assert main(["eval", *argv, "--json", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and needle in err
