@@ -22,6 +22,7 @@ $(STAMP): pyproject.toml constraints.txt
 
 demo: setup
 	$(VENV)/bin/physmani-ms demo
+	$(VENV)/bin/physmani-ms eval --all-tasks --policy expert --seeds 0 --workers 2 --video --json outputs/demo/eval/expert.json
 
 test: setup
 	$(PY) -m pytest -q

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import tyro
+
+from physmani_ms.eval.settings import EvalSettings
 
 
 @dataclass
@@ -63,33 +66,13 @@ class Expert:
     """Output JSON {env_id, episodes: [{seed, success, steps, wall_s, failure}], success_rate}."""
 
 
-@dataclass
-class Eval:
+@dataclass(frozen=True)
+class Eval(EvalSettings):
     """Closed-loop evaluation of a policy over tasks and seeds: per-episode JSON records (a killed
     run resumes), a summary JSON and a Markdown success table."""
 
-    env_ids: tuple[str, ...] = ("PhysManiPickCube-v1",)
     all_tasks: bool = False
     """Evaluate every task (ignores --env-ids)."""
-    policy: str = "expert"
-    """expert (the scripted expert, per-step), expert-keyposes (its keyposes through the planner)
-    or random (random keyposes)."""
-    seeds: str = "0-9"
-    """Seeds: 'A-B' (inclusive), 'A,B,C' or a mix."""
-    latency: str = "0"
-    """Milliseconds charged per policy query in sim time (ceil(L / 50) steps), or 'measured'."""
-    query_every: int = 10
-    """Steps between policy queries (sooner when the keypose is reached)."""
-    speed_scale: float | None = None
-    """Override every task's fixture speed scale."""
-    workers: int = 1
-    """CPU worker processes, one env each."""
-    num_envs: int = 1
-    """Envs in one GPU-sim env (needs CUDA)."""
-    shard: str = "0/1"
-    """'i/n': evaluate every n-th (task, seed) from the i-th; join shards with eval-merge."""
-    video: bool = False
-    """Save an MP4 per episode (ManiSkill's RecordEpisode) beside the JSON."""
     json: Path = Path("outputs/eval/eval.json")
     """Summary JSON; the .md table, <stem>_episodes/ and <stem>_videos/ go beside it."""
 
@@ -175,13 +158,12 @@ def _expert(args: Expert) -> None:
 
 
 def _eval(args: Eval) -> None:
-    from physmani_ms.eval.harness import EvalSettings, evaluate
+    from physmani_ms.eval.harness import evaluate
     from physmani_ms.eval.report import markdown_table
     from physmani_ms.tasks import ALL_ENV_IDS
 
-    settings = EvalSettings(tuple(ALL_ENV_IDS) if args.all_tasks else tuple(args.env_ids), args.seeds, args.policy,
-                            args.latency, args.query_every, args.speed_scale, args.workers, args.num_envs,
-                            args.shard, args.video)
+    fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(EvalSettings)}
+    settings = EvalSettings(**dict(fields, env_ids=tuple(ALL_ENV_IDS) if args.all_tasks else tuple(args.env_ids)))
     print(markdown_table(evaluate(settings, args.json)))
     print(f"results: {args.json} (+ .md, {args.json.stem}_episodes/)")
 

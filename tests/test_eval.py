@@ -19,7 +19,8 @@ import torch
 
 from physmani_ms.cli import main
 from physmani_ms.eval.closed_loop import GRIP_STEPS, run_keypose_episodes
-from physmani_ms.eval.harness import EvalSettings, evaluate, jobs
+from physmani_ms.eval.harness import evaluate, jobs
+from physmani_ms.eval.settings import EvalSettings
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import KeyposeCommand, KeyposePolicy
 from physmani_ms.eval.report import merge_summaries

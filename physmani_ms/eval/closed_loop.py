@@ -65,13 +65,15 @@ class _EnvLoop:
         if len(self.path):
             self.target, self.path = self.path[0], self.path[1:]
             if not len(self.path):
-                self._arrive()
+                self.arrive()
         elif self.hold_steps:
             self.hold_steps -= 1
             self.reached = self.hold_steps == 0
         return np.concatenate([self.target, [self.gripper]]).astype(np.float32)
 
-    def _arrive(self) -> None:
+    def arrive(self) -> None:
+        """The keypose's path is executed: apply its gripper command (then hold for
+        :data:`GRIP_STEPS`), or, with no change, count the keypose reached."""
         if self.arrival_gripper is not None and self.arrival_gripper != self.gripper:
             self.gripper, self.hold_steps = self.arrival_gripper, GRIP_STEPS
         else:
@@ -164,7 +166,7 @@ def _start_keypose(loop: _EnvLoop, planner: ArmPlanner, command: KeyposeCommand)
     arrival = OPEN if command.gripper_open else CLOSED
     if command.pose is None:
         loop.path, loop.arrival_gripper = np.zeros((0, 7)), arrival
-        loop._arrive()
+        loop.arrive()
         return
     start = time.perf_counter()
     rows = plan_to(planner, loop.target, np.asarray(command.pose, dtype=np.float64))
@@ -175,4 +177,4 @@ def _start_keypose(loop: _EnvLoop, planner: ArmPlanner, command: KeyposeCommand)
         return
     loop.path, loop.arrival_gripper = rows, arrival
     if not len(rows):
-        loop._arrive()
+        loop.arrive()

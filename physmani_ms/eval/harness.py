@@ -20,7 +20,7 @@ import json
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -32,48 +32,38 @@ from physmani_ms.eval.closed_loop import run_keypose_episodes
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import StepPolicy, make_policy
 from physmani_ms.eval.report import summarize, write_summary
+from physmani_ms.eval.settings import EvalSettings
 from physmani_ms.experts.runner import make_expert_env, parse_seeds
 from physmani_ms.tasks.base import check_env_ids
+from physmani_ms.tasks.drop_hoop import VARIANTS
 
-RESULT_SETTINGS = ("policy", "latency", "query_every", "speed_scale")
-"""The settings an episode's result depends on: a resumed run must have the same ones."""
+VIDEO_SIZE = 256  # px, side of the --video frames (the tasks' human camera)
 
 
-@dataclass(frozen=True)
-class EvalSettings:
-    env_ids: tuple[str, ...]
-    seeds: str = "0-9"
-    policy: str = "expert"
-    latency: str = "0"
-    query_every: int = 10
-    speed_scale: float | None = None
-    workers: int = 1
-    num_envs: int = 1
-    shard: str = "0/1"
-    video: bool = False
-
-    def check(self) -> None:
-        """One-line ValueErrors for bad values, before any env is built."""
-        check_env_ids(list(self.env_ids))
-        for env_id in self.env_ids:
-            make_policy(self.policy, env_id)
-        parse_seeds(self.seeds)
-        Latency.parse(self.latency)
-        parse_shard(self.shard)
-        if self.query_every < 1:
-            raise ValueError(f"invalid query_every {self.query_every}; allowed: an int >= 1")
-        if self.workers < 1:
-            raise ValueError(f"invalid workers {self.workers}; allowed: an int >= 1")
-        if self.num_envs < 1:
-            raise ValueError(f"invalid num_envs {self.num_envs}; allowed: an int >= 1")
-        if self.num_envs > 1 and not torch.cuda.is_available():
-            raise ValueError(f"num_envs={self.num_envs} needs the GPU sim, and CUDA is not available; "
-                             "use num_envs=1 with --workers W on CPU")
-        if self.num_envs > 1 and self.policy == "expert":
-            raise ValueError("policy 'expert' acts one env at a time; use num_envs=1 (with --workers W)")
-
-    def result_settings(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if k in RESULT_SETTINGS}
+def check_settings(settings: EvalSettings) -> None:
+    """One-line ValueErrors for bad values, before any env is built."""
+    check_env_ids(list(settings.env_ids))
+    for env_id in settings.env_ids:
+        make_policy(settings.policy, env_id)
+    parse_seeds(settings.seeds)
+    Latency.parse(settings.latency)
+    parse_shard(settings.shard)
+    for name in ("query_every", "workers", "num_envs"):
+        if getattr(settings, name) < 1:
+            raise ValueError(f"invalid {name} {getattr(settings, name)}; allowed: an int >= 1")
+    if settings.variant is not None:
+        if settings.variant not in VARIANTS:
+            raise ValueError(f"invalid variant {settings.variant!r}; allowed: {', '.join(VARIANTS)}")
+        other = next((e for e in settings.env_ids if not e.startswith("PhysManiDropHoop")), None)
+        if other is not None:
+            raise ValueError(f"variant {settings.variant!r} is Drop Hoop's; {other!r} has none "
+                             "(allowed: PhysManiDropHoop-v1, PhysManiDropHoopHigh-v1)")
+    if settings.num_envs > 1 and not torch.cuda.is_available():
+        raise ValueError(f"num_envs={settings.num_envs} needs the GPU sim, and CUDA is not available; "
+                         "use num_envs=1 with --workers W on CPU")
+    if settings.num_envs > 1 and settings.policy in ("expert", "expert-keyposes"):
+        raise ValueError(f"policy {settings.policy!r} runs the expert on the CPU sim, one env at a time; "
+                         "use num_envs=1 (with --workers W)")
 
 
 def parse_shard(spec: str) -> tuple[int, int]:
@@ -108,10 +98,13 @@ def make_eval_env(env_id: str, obs_mode: str, settings: EvalSettings, video_dir:
     kwargs = dict(obs_mode=obs_mode)
     if settings.speed_scale is not None:
         kwargs["speed_scale"] = settings.speed_scale
+    if settings.variant is not None:
+        kwargs["variant"] = settings.variant
     if settings.num_envs > 1:
         kwargs.update(num_envs=settings.num_envs, sim_backend="physx_cuda")
     if video_dir is not None:
-        kwargs.update(render_mode="rgb_array", render_backend="gpu" if torch.cuda.is_available() else "cpu")
+        kwargs.update(render_mode="rgb_array", render_backend="gpu" if torch.cuda.is_available() else "cpu",
+                      human_render_camera_configs=dict(width=VIDEO_SIZE, height=VIDEO_SIZE))
     env = make_expert_env(env_id, **kwargs)
     if video_dir is None:
         return env
@@ -170,7 +163,7 @@ def _check_resumable(settings: EvalSettings, json_path: Path) -> None:
 
 def evaluate(settings: EvalSettings, json_path: Path, progress: bool = True) -> dict:
     """Run (or resume) this shard's episodes and write the summary JSON + Markdown table."""
-    settings.check()
+    check_settings(settings)
     _check_resumable(settings, json_path)
     todo = [(env_id, seed) for env_id, seed in jobs(settings) if not episode_path(json_path, env_id, seed).exists()]
     bar = tqdm(total=len(jobs(settings)), initial=len(jobs(settings)) - len(todo), desc="eval",

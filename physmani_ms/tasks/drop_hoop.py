@@ -1,3 +1,4 @@
+import colorsys
 from typing import Any
 
 import sapien
@@ -11,6 +12,22 @@ from physmani_ms.tasks.shapes import add_box, add_ring, add_tube_wall, add_z_cyl
 HOOP_ORANGE = [1.0, 0.35, 0.0, 1.0]
 NET_WHITE = [0.92, 0.92, 0.92, 1.0]
 BOARD_WHITE = [0.97, 0.97, 0.97, 1.0]
+BALL_ORANGE = [0.85, 0.33, 0.1, 1.0]
+
+VARIANTS = ("color", "shape", "motion")
+"""The paper's generalisation sets (Appendix, "Generalization"), one attribute each."""
+UNSEEN_HUE_RANGE = (60.0, 330.0)  # degrees; the training ball is orange (hue 15)
+UNSEEN_SATURATION_RANGE = (0.6, 1.0)
+UNSEEN_VALUE_RANGE = (0.6, 1.0)
+UNSEEN_SPEED_RANGE = (0.12, 0.15)  # m/s (x speed_scale), above the training range
+UNSEEN_AMPLITUDE_RANGE = (0.12, 0.15)  # m, above the training range
+
+
+def unseen_colors(b: int) -> torch.Tensor:
+    """[b, 4] RGBA colours with hue, saturation and value uniform in the ``UNSEEN_*`` ranges."""
+    hsv = torch.stack([torch.empty(b).uniform_(*UNSEEN_HUE_RANGE) / 360, torch.empty(b).uniform_(*UNSEEN_SATURATION_RANGE),
+                       torch.empty(b).uniform_(*UNSEEN_VALUE_RANGE)], dim=1)
+    return torch.tensor([[*colorsys.hsv_to_rgb(*row), 1.0] for row in hsv.tolist()])
 
 
 @register_speed_variants("DropHoop", max_episode_steps=200)
@@ -29,6 +46,14 @@ class DropHoopEnv(PhysManiEnv):
       ``speed_scale`` (1 for normal, 2.5 for High: [0.15, 0.30] m/s)
     - the ball's xy position is uniform in x in [-0.26, -0.18] m, y in [-0.15, 0.15] m
 
+    Generalisation sets (``variant=``, the paper's Appendix): one attribute changed, drawn after
+    the rest, so that a seed gives the same scene otherwise:
+    - ``"color"``: the ball's colour is drawn from unseen ones: hue in [60, 330] deg, saturation
+      and value in [0.6, 1] (the training ball is orange);
+    - ``"shape"``: a cube of side 2 x ``ball_radius`` (0.05 m, yaw 0) replaces the ball;
+    - ``"motion"``: speed in [0.12, 0.15] m/s (times ``speed_scale``) and amplitude in
+      [0.12, 0.15] m, above the training ranges.
+
     **Success Conditions:**
     - the ball's centre is inside the basket (within the hoop's clear radius, between the basket
       floor and the hoop) and the robot is not grasping it
@@ -43,6 +68,14 @@ class DropHoopEnv(PhysManiEnv):
     fixture_center_range = ((0.12, 0.18), (-0.05, 0.05))
     ball_region = ((-0.26, -0.18), (-0.15, 0.15))
     max_dense_reward = 4.0
+
+    def __init__(self, *args, variant: str | None = None, **kwargs):
+        if variant is not None and variant not in VARIANTS:
+            raise ValueError(f"invalid variant {variant!r}; allowed: {', '.join(VARIANTS)} or None")
+        self.variant = variant
+        if variant == "motion":
+            self.speed_range, self.amplitude_range = UNSEEN_SPEED_RANGE, UNSEEN_AMPLITUDE_RANGE
+        super().__init__(*args, **kwargs)
 
     @property
     def hoop_clear_radius(self) -> float:
@@ -63,10 +96,19 @@ class DropHoopEnv(PhysManiEnv):
 
     def _load_scene(self, options: dict):
         super()._load_scene(options)
-        self.ball = actors.build_sphere(
-            self.scene, radius=self.ball_radius, color=[0.85, 0.33, 0.1, 1], name="ball",
-            initial_pose=sapien.Pose(p=[-0.2, 0, self.ball_radius]),
-        )
+        start = sapien.Pose(p=[-0.2, 0, self.ball_radius])
+        if self.variant == "shape":
+            self.ball = actors.build_cube(self.scene, half_size=self.ball_radius, color=BALL_ORANGE, name="ball",
+                                          initial_pose=start)
+        elif self.variant == "color":
+            self.ball = self.build_recolorable(
+                lambda i: actors.build_sphere(self.scene, radius=self.ball_radius, color=BALL_ORANGE,
+                                              name=f"ball_{i}", scene_idxs=[i], initial_pose=start),
+                name="ball",
+            )
+        else:
+            self.ball = actors.build_sphere(self.scene, radius=self.ball_radius, color=BALL_ORANGE, name="ball",
+                                            initial_pose=start)
         self.hoop = self.fixture_carrier
         self.moving_target = self.hoop
 
@@ -75,6 +117,8 @@ class DropHoopEnv(PhysManiEnv):
         with torch.device(self.device):
             b = len(env_idx)
             self.ball.set_pose(Pose.create_from_pq(uniform_xyz(b, self.ball_region, self.ball_radius)))
+            if self.variant == "color":
+                self.recolor(self.ball, env_idx, unseen_colors(b))
 
     def hoop_center(self) -> torch.Tensor:
         """[B, 3] world position of the hoop's centre (the ring's centre)."""
