@@ -86,6 +86,25 @@ class EvalMerge:
 
 
 @dataclass
+class Train:
+    """Train the keypose policy on demo datasets (multi-task); RUN/ gets last.pt, best.pt (lowest
+    validation loss), log.json and loss.png. --resume continues a killed run."""
+
+    data: Path = Path("outputs/demos")
+    """Dataset root (physmani-ms collect --out), with observations.h5 keyframes."""
+    env_ids: tuple[str, ...] = ()
+    """Tasks to train on; empty means every task in the dataset."""
+    preset: str = "small"
+    """small (CPU minutes) or paper (3DFA's numbers)."""
+    dynamics: str = "none"
+    """none (the 3DFA backbone alone); world_model and oracle come with the future-aware module."""
+    steps: int | None = None
+    """Override the preset's step count."""
+    out: Path = Path("outputs/train/run")
+    resume: bool = False
+
+
+@dataclass
 class Collect:
     """Collect successful expert demos (state mode) as ManiSkill trajectory files with keyposes
     and a 100/20/40 split; then render observations by replaying env states. Resumable."""
@@ -176,6 +195,16 @@ def _eval_merge(args: EvalMerge) -> None:
     print(markdown_table(summary))
 
 
+def _train(args: Train) -> None:
+    from physmani_ms.policy.config import preset
+    from physmani_ms.policy.train import train
+
+    overrides = dict(dynamics=args.dynamics) | ({} if args.steps is None else dict(steps=args.steps))
+    log = train(preset(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume)
+    val = log["val"][-1]["loss"] if log["val"] else float("nan")
+    print(f"trained {log['train'][-1]['step'] if log['train'] else 0} steps; last val loss {val:.4f}; run: {args.out}")
+
+
 def _collect(args: Collect) -> None:
     from physmani_ms.data.collect import collect, collect_all
     from physmani_ms.data.dataset import summary_table, validate_task
@@ -206,7 +235,7 @@ def _build_native(args: BuildNative) -> None:
 
 COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
             "expert": (Expert, _expert), "eval": (Eval, _eval), "eval-merge": (EvalMerge, _eval_merge),
-            "collect": (Collect, _collect),
+            "train": (Train, _train), "collect": (Collect, _collect),
             "dataset-info": (DatasetInfo, _dataset_info), "build-native": (BuildNative, _build_native)}
 
 

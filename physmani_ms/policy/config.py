@@ -1,0 +1,91 @@
+"""The policy's configuration (LeRobot-style: a dataclass the model is built from, saved in
+every checkpoint) and its named presets.
+
+``small`` (the default) trains a visibly learning policy on 2 CPU cores in minutes; ``paper``
+holds the 3DFA / PhysMani numbers (NOTES.md section 4): 120 channels, 8 heads, 3DFA's layer
+counts, 110k iterations of backbone training, batch 64.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+HEADS = ("flow",)
+DYNAMICS = ("none",)
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    # trunk
+    dim: int = 60
+    """D, channels of every token (3DFA: 120)."""
+    heads: int = 4
+    encoder_widths: tuple[int, ...] = (16, 32, 64)
+    """Channels of the 2D encoder's three stages (strides 2, 4, 8); an FPN maps them to D at stride 8."""
+    sample_fraction: float = 0.25
+    """Share of the valid scene tokens kept by density sampling (3DFA: 1/4)."""
+    density_neighbours: int = 8
+    scene_language_layers: int = 1
+    proprio_layers: int = 1
+    trajectory_language_layers: int = 1
+    trajectory_scene_layers: int = 1
+    self_attention_layers: int = 2
+    branch_layers: int = 1
+    max_instruction_words: int = 16
+    # action
+    head: str = "flow"
+    """flow: 3DFA's rectified flow (the only one implemented yet)."""
+    flow_steps: int = 10
+    """Euler steps at inference (PhysMani: 10)."""
+    time_logit_std: float = 1.5
+    """Training flow times t ~ sigmoid(N(0, std))."""
+    position_weight: float = 30.0
+    rotation_weight: float = 10.0
+    workspace: tuple[tuple[float, float], ...] = ((-0.45, 0.45), (-0.5, 0.5), (-0.05, 0.6))
+    """m, world x, y, z bounds that positions are normalised to [-1, 1] in (fixed, as PhysMani)."""
+    # dynamics
+    dynamics: str = "none"
+    """none: the 3DFA backbone alone (world_model and oracle come with the future-aware module)."""
+    # training
+    lr: float = 1e-4
+    batch_size: int = 8
+    steps: int = 600
+    val_every: int = 100
+    checkpoint_every: int = 100
+    grad_clip: float = 10.0
+
+    def check(self) -> None:
+        for name, allowed in (("head", HEADS), ("dynamics", DYNAMICS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"invalid {name} {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
+        if self.dim % self.heads or self.dim % 6:
+            raise ValueError(f"invalid dim {self.dim}; allowed: a multiple of heads ({self.heads}) and of 6 (3D RoPE)")
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> PolicyConfig:
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - names)
+        if unknown:
+            raise ValueError(f"checkpoint config has unknown fields {unknown}; it is from another version")
+        return cls(**{k: tuple(map(tuple, v)) if k == "workspace" else tuple(v) if isinstance(v, list) else v
+                      for k, v in values.items()})
+
+
+PRESETS = {
+    "small": PolicyConfig(),
+    "paper": PolicyConfig(dim=120, heads=8, encoder_widths=(64, 128, 256), scene_language_layers=2,
+                          proprio_layers=3, trajectory_language_layers=1, trajectory_scene_layers=2,
+                          self_attention_layers=4, branch_layers=2, max_instruction_words=53,
+                          batch_size=64, steps=110_000, val_every=4000, checkpoint_every=4000),
+}
+
+
+def preset(name: str, **overrides) -> PolicyConfig:
+    if name not in PRESETS:
+        raise ValueError(f"invalid preset {name!r}; allowed: {', '.join(PRESETS)}")
+    config = replace(PRESETS[name], **overrides)
+    config.check()
+    return config

@@ -1,0 +1,222 @@
+"""The keypose policy: a 3D FlowMatch Actor (3DFA) trunk with a rectified-flow head.
+
+Inputs: a :class:`~physmani_ms.policy.observation.PolicyObservation` and instructions (words of
+``data/instructions.py``'s vocabulary). Output: the next keypose ``[B, 8]``: TCP position
+(world m), quaternion (wxyz) and gripper openness (1 open, 0 closed).
+
+1. A 2D encoder (ResNet stages at strides 2..16, an FPN to D channels at stride 8) per camera;
+   each stride-8 token is lifted to 3D at the mean of its valid pixels' points.
+2. Scene tokens attend to the language tokens.
+3. Density sampling keeps the ``sample_fraction`` of valid tokens sparsest in feature space,
+   for the self-attention; cross-attention sees all valid tokens.
+4. The proprioception history (TCP xyz) attends to the scene (RoPE); flattened through an MLP
+   and added to the flow-time embedding, it is the AdaLN condition.
+5. The noisy keypose (normalised xyz, 6D rotation) is one trajectory token at its (noisy)
+   position; it attends to language, then to the scene (RoPE + AdaLN), then self-attention over
+   [trajectory; sampled scene] (RoPE + AdaLN); position and rotation branches read it out, and
+   the openness logit is read from the position branch.
+
+Rectified flow (3DFA): x_t = (1 - t) x_0 + t eps with t ~ sigmoid(N(0, s)); the model predicts
+the velocity eps - x_0 (loss: weighted L1 on position and rotation, BCE on openness); inference
+integrates from x_1 = eps to t = 0 in ``flow_steps`` Euler steps.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from physmani_ms.data.instructions import PARAPHRASES
+from physmani_ms.policy.config import PolicyConfig
+from physmani_ms.policy.layers import AttentionLayer, density_sample, time_embedding
+from physmani_ms.policy.observation import PolicyObservation
+from physmani_ms.policy.rotation import quat_to_6d, sixd_to_quat
+
+ACTION_DIM = 9  # normalised xyz + 6D rotation
+STRIDE = 8
+
+VOCABULARY = ("<pad>", "<unk>", *sorted({w for options in PARAPHRASES.values() for p in options for w in p.split()}))
+
+
+def tokenize(instructions: list[str], length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Word ids [B, length] (lower-cased, split on spaces; unknown words -> <unk>) and mask."""
+    index = {w: i for i, w in enumerate(VOCABULARY)}
+    ids = torch.zeros((len(instructions), length), dtype=torch.long)
+    for row, text in enumerate(instructions):
+        words = [index.get(w, 1) for w in text.lower().split()][:length]
+        ids[row, :len(words)] = torch.tensor(words, dtype=torch.long)
+    return ids, ids > 0
+
+
+class _Block(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.body = nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.GroupNorm(8, cout), nn.ReLU(),
+                                  nn.Conv2d(cout, cout, 3, 1, 1, bias=False), nn.GroupNorm(8, cout))
+        self.skip = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.GroupNorm(8, cout))
+
+    def forward(self, x):
+        return torch.relu(self.body(x) + self.skip(x))
+
+
+class ImageEncoder(nn.Module):
+    """A small ResNet trained from scratch: stages at strides 2, 4, 8, 16; an FPN returns D
+    channels at stride 8 (lateral stride 8 + upsampled lateral stride 16, then a 3x3 conv)."""
+
+    def __init__(self, widths: tuple[int, ...], dim: int):
+        super().__init__()
+        chans = (3, *widths, 2 * widths[-1])
+        self.stages = nn.ModuleList(_Block(chans[i], chans[i + 1], 2) for i in range(4))
+        self.lateral8, self.lateral16 = nn.Conv2d(chans[3], dim, 1), nn.Conv2d(chans[4], dim, 1)
+        self.smooth = nn.Conv2d(dim, dim, 3, 1, 1)
+
+    def forward(self, rgb: torch.Tensor) -> torch.Tensor:
+        """[N, 3, H, W] in [0, 1] -> [N, D, H/8, W/8]."""
+        x = (rgb - 0.5) / 0.5
+        outs = []
+        for stage in self.stages:
+            x = stage(x)
+            outs.append(x)
+        top = nn.functional.interpolate(self.lateral16(outs[3]), size=outs[2].shape[-2:], mode="nearest")
+        return self.smooth(self.lateral8(outs[2]) + top)
+
+
+def _mlp(cin: int, dim: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(cin, dim), nn.GELU(), nn.Linear(dim, cout))
+
+
+class KeyposePolicy(nn.Module):
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        config.check()
+        self.config = config
+        d, h = config.dim, config.heads
+        self.encoder = ImageEncoder(config.encoder_widths, d)
+        self.words = nn.Embedding(len(VOCABULARY), d)
+        self.word_positions = nn.Parameter(torch.zeros(config.max_instruction_words, d))
+        layers = lambda n, adaln=False: nn.ModuleList(AttentionLayer(d, h, adaln) for _ in range(n))  # noqa: E731
+        self.scene_language = layers(config.scene_language_layers)
+        self.proprio_slots = nn.Parameter(torch.randn(3, d) * 0.02)
+        self.proprio_scene = layers(config.proprio_layers)
+        self.proprio_out = _mlp(3 * d, d, d)
+        self.time_mlp = _mlp(d, d, d)
+        self.trajectory_in = nn.Linear(ACTION_DIM, d)
+        self.trajectory_language = layers(config.trajectory_language_layers)
+        self.trajectory_scene = layers(config.trajectory_scene_layers, adaln=True)
+        self.self_attention = layers(config.self_attention_layers, adaln=True)
+        self.position_branch = layers(config.branch_layers, adaln=True)
+        self.rotation_branch = layers(config.branch_layers, adaln=True)
+        self.position_out, self.rotation_out, self.open_out = _mlp(d, d, 3), _mlp(d, d, 6), _mlp(d, d, 1)
+        lo, hi = torch.tensor(config.workspace, dtype=torch.float32).unbind(-1)
+        self.register_buffer("workspace_lo", lo, persistent=False)
+        self.register_buffer("workspace_hi", hi, persistent=False)
+
+    # ---------------------------------------------------------------- normalisation
+    def normalize_position(self, p: torch.Tensor) -> torch.Tensor:
+        return 2 * (p - self.workspace_lo) / (self.workspace_hi - self.workspace_lo) - 1
+
+    def denormalize_position(self, p: torch.Tensor) -> torch.Tensor:
+        return (p + 1) / 2 * (self.workspace_hi - self.workspace_lo) + self.workspace_lo
+
+    def encode_action(self, keypose: torch.Tensor) -> torch.Tensor:
+        """[B, 8] keypose (xyz, wxyz, open) -> [B, 9] flow target (normalised xyz, 6D)."""
+        return torch.cat([self.normalize_position(keypose[:, :3]), quat_to_6d(keypose[:, 3:7])], dim=-1)
+
+    # ---------------------------------------------------------------- trunk
+    def encode_scene(self, obs: PolicyObservation, instructions: list[str]):
+        """Scene tokens [B, N, D] with positions [B, N, 3] and mask; language tokens and mask."""
+        b, c, hh, ww, _ = obs.rgb.shape
+        # contiguous: this CPU torch build aborts in the conv backward on a channels-last input
+        rgb = obs.rgb.reshape(b * c, hh, ww, 3).permute(0, 3, 1, 2).contiguous().float() / 255
+        feats = self.encoder(rgb)  # [B*C, D, h, w]
+        d, h, w = feats.shape[1:]
+        tokens = feats.reshape(b, c, d, h * w).permute(0, 1, 3, 2).reshape(b, c * h * w, d)
+        valid = obs.valid.reshape(b * c, 1, hh, ww).float()
+        xyz = obs.xyz.reshape(b * c, hh, ww, 3).permute(0, 3, 1, 2) * valid
+        count = nn.functional.avg_pool2d(valid, STRIDE)  # share of valid pixels per token
+        pos = nn.functional.avg_pool2d(xyz, STRIDE) / count.clamp_min(1e-6)
+        pos = pos.reshape(b, c, 3, h * w).permute(0, 1, 3, 2).reshape(b, c * h * w, 3)
+        mask = (count.reshape(b, c * h * w) > 0)
+        ids, lang_mask = tokenize(instructions, self.config.max_instruction_words)
+        ids, lang_mask = ids.to(tokens.device), lang_mask.to(tokens.device)
+        lang_mask[:, 0] = True  # an empty instruction still attends to its <pad> slot
+        language = self.words(ids) + self.word_positions
+        for layer in self.scene_language:
+            tokens = layer(tokens, language, context_mask=lang_mask)
+        return tokens, pos, mask, language, lang_mask
+
+    def context(self, obs: PolicyObservation, instructions: list[str]) -> dict:
+        """Everything the flow velocity needs that does not depend on the flow time: the scene
+        and language tokens, the density-sampled scene tokens and the proprioception embedding."""
+        tokens, pos, mask, language, lang_mask = self.encode_scene(obs, instructions)
+        b = tokens.shape[0]
+        proprio = obs.proprio
+        history = proprio[:, -3:, :3] if proprio.shape[1] >= 3 else proprio[:, :1, :3].expand(b, 3, 3)
+        slots = self.proprio_slots.expand(b, -1, -1)
+        for layer in self.proprio_scene:
+            slots = layer(slots, tokens, history, pos, mask)
+        count = max(1, round(self.config.sample_fraction * tokens.shape[1]))
+        keep = density_sample(tokens, mask, count, self.config.density_neighbours)
+        gather = lambda t_: torch.gather(t_, 1, keep[..., None].expand(-1, -1, t_.shape[-1]))  # noqa: E731
+        return dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
+                    proprio=self.proprio_out(slots.reshape(b, -1)), sampled=gather(tokens), sampled_pos=gather(pos),
+                    sampled_mask=torch.gather(mask, 1, keep))
+
+    def velocity(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
+        """Predicted flow velocity [B, 9] and openness logit [B] for noisy actions ``x_t`` [B, 9]
+        at flow times ``t`` [B], given :meth:`context`."""
+        tokens, pos, mask, language, lang_mask = (ctx[k] for k in ("tokens", "pos", "mask", "language", "lang_mask"))
+        sampled, sampled_pos, sampled_mask = ctx["sampled"], ctx["sampled_pos"], ctx["sampled_mask"]
+        cond = self.time_mlp(time_embedding(t, self.config.dim)) + ctx["proprio"]
+        traj = self.trajectory_in(x_t)[:, None]
+        traj_pos = self.denormalize_position(x_t[:, None, :3].clamp(-1.5, 1.5))
+        for layer in self.trajectory_language:
+            traj = layer(traj, language, context_mask=lang_mask)
+        for layer in self.trajectory_scene:
+            traj = layer(traj, tokens, traj_pos, pos, mask, cond)
+        joint = torch.cat([traj, sampled], dim=1)
+        joint_pos = torch.cat([traj_pos, sampled_pos], dim=1)
+        joint_mask = torch.cat([torch.ones_like(sampled_mask[:, :1]), sampled_mask], dim=1)
+        for layer in self.self_attention:
+            joint = layer(joint, joint, joint_pos, joint_pos, joint_mask, cond)
+        position, rotation = joint, joint
+        for layer in self.position_branch:
+            position = layer(position, position, joint_pos, joint_pos, joint_mask, cond)
+        for layer in self.rotation_branch:
+            rotation = layer(rotation, rotation, joint_pos, joint_pos, joint_mask, cond)
+        velocity = torch.cat([self.position_out(position[:, 0]), self.rotation_out(rotation[:, 0])], dim=-1)
+        return velocity, self.open_out(position[:, 0])[:, 0]
+
+    # ---------------------------------------------------------------- training and inference
+    def loss(self, obs: PolicyObservation, instructions: list[str], keypose: torch.Tensor,
+             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+        """Rectified-flow loss for target keyposes [B, 8]; returns (loss, its parts)."""
+        x0 = self.encode_action(keypose)
+        b = x0.shape[0]
+        # noise drawn on the generator's device (CPU by default), then moved: reproducible anywhere
+        t = torch.sigmoid(torch.randn(b, generator=generator) * self.config.time_logit_std).to(x0.device)
+        eps = torch.randn(x0.shape, generator=generator).to(x0.device)
+        x_t = (1 - t[:, None]) * x0 + t[:, None] * eps
+        velocity, open_logit = self.velocity(self.context(obs, instructions), x_t, t)
+        target = eps - x0
+        parts = dict(position=(velocity[:, :3] - target[:, :3]).abs().mean(),
+                     rotation=(velocity[:, 3:] - target[:, 3:]).abs().mean(),
+                     openness=nn.functional.binary_cross_entropy_with_logits(open_logit, keypose[:, 7]))
+        total = (self.config.position_weight * parts["position"] + self.config.rotation_weight * parts["rotation"]
+                 + parts["openness"])
+        return total, {k: float(v.detach()) for k, v in parts.items()}
+
+    @torch.no_grad()
+    def select_action(self, obs: PolicyObservation, instructions: list[str],
+                      generator: torch.Generator | None = None) -> torch.Tensor:
+        """The next keypose [B, 8] (world xyz, wxyz, openness in {0, 1})."""
+        ctx = self.context(obs, instructions)
+        b = obs.rgb.shape[0]
+        x = torch.randn((b, ACTION_DIM), generator=generator).to(obs.xyz.device)
+        steps = self.config.flow_steps
+        for i in range(steps):
+            t = torch.full((b,), 1 - i / steps, device=x.device)
+            velocity, open_logit = self.velocity(ctx, x, t)
+            x = x - velocity / steps
+        return torch.cat([self.denormalize_position(x[:, :3]), sixd_to_quat(x[:, 3:]),
+                          (open_logit > 0).float()[:, None]], dim=-1)

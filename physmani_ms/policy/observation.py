@@ -1,0 +1,81 @@
+"""The policy's input, built from a ManiSkill point-cloud observation or from a demo keyframe.
+
+``PolicyObservation`` (batched, leading dim B; C cameras of H x W pixels, in the order of
+``sensor_param``, ``front, left, right, high`` for PhysMani tasks):
+- ``rgb`` [B, C, H, W, 3] uint8; ``xyz`` [B, C, H, W, 3] float32 world points (m);
+  ``valid`` [B, C, H, W] bool (a surface was hit); ``segmentation`` [B, C, H, W] int16;
+- ``proprio`` [B, P, 8]: TCP pose (p xyz m, q wxyz) and finger opening (m) at the current
+  keyframe and the P - 1 before it, oldest first.
+
+ManiSkill's ``obs_mode="pointcloud"`` gives ``pointcloud.xyzw/rgb/segmentation`` as the C
+cameras' H*W points, camera by camera, in pixel order, with ``w = 0`` where nothing was hit:
+:func:`from_pointcloud_obs` only reshapes them. A demo keyframe (``KeyposeDataset``) has
+depth in mm with OpenCV intrinsics/extrinsics: :func:`from_keyframe` unprojects each pixel's
+centre (u + 0.5, v + 0.5) at its depth, which matches the point cloud to the depth's 1 mm
+quantisation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class PolicyObservation:
+    rgb: torch.Tensor
+    xyz: torch.Tensor
+    valid: torch.Tensor
+    segmentation: torch.Tensor
+    proprio: torch.Tensor
+
+    def to(self, device) -> PolicyObservation:
+        return PolicyObservation(*(getattr(self, f).to(device) for f in ("rgb", "xyz", "valid", "segmentation", "proprio")))
+
+    @staticmethod
+    def stack(items: list[PolicyObservation]) -> PolicyObservation:
+        return PolicyObservation(*(torch.cat([getattr(o, f) for o in items]) for f in
+                                   ("rgb", "xyz", "valid", "segmentation", "proprio")))
+
+
+def from_pointcloud_obs(obs: dict, proprio_history: torch.Tensor | None = None) -> PolicyObservation:
+    """From ``gym.make(id, obs_mode="pointcloud")``'s observation dict. ``proprio_history``
+    [B, P, 8] (oldest first) defaults to the current TCP pose and finger opening alone."""
+    if "pointcloud" not in obs or "sensor_param" not in obs:
+        raise ValueError(f"the policy needs obs_mode='pointcloud' observations; got keys {sorted(obs)}")
+    cloud = obs["pointcloud"]
+    cameras = len(obs["sensor_param"])
+    b, n = cloud["xyzw"].shape[:2]
+    side = math.isqrt(n // cameras)
+    if cameras * side * side != n:
+        raise ValueError(f"{n} points are not {cameras} square camera images")
+    shape = (b, cameras, side, side)
+    xyzw = cloud["xyzw"].reshape(*shape, 4)
+    if proprio_history is None:
+        qpos = obs["agent"]["qpos"]
+        current = torch.cat([obs["extra"]["tcp_pose"], (qpos[:, 7] + qpos[:, 8])[:, None]], dim=1)
+        proprio_history = current[:, None]
+    return PolicyObservation(rgb=cloud["rgb"].reshape(*shape, 3), xyz=xyzw[..., :3].float(), valid=xyzw[..., 3] > 0,
+                             segmentation=cloud["segmentation"].reshape(shape), proprio=proprio_history.float())
+
+
+def from_keyframe(sample: dict) -> PolicyObservation:
+    """From one ``KeyposeDataset`` sample (unbatched arrays; see ``data/dataset.py``), B = 1."""
+    depth = torch.as_tensor(np.asarray(sample["depth"]), dtype=torch.float64) / 1000  # [C, H, W] m
+    c, h, w = depth.shape
+    k = torch.as_tensor(np.asarray(sample["intrinsic_cv"]), dtype=torch.float64)  # [C, 3, 3]
+    extrinsic = torch.as_tensor(np.asarray(sample["extrinsic_cv"]), dtype=torch.float64)  # [C, 3, 4]
+    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5,
+                          indexing="ij")
+    x = (u - k[:, None, None, 0, 2]) / k[:, None, None, 0, 0] * depth
+    y = (v - k[:, None, None, 1, 2]) / k[:, None, None, 1, 1] * depth
+    cam = torch.stack([x, y, depth], dim=-1)  # [C, H, W, 3], OpenCV camera frame
+    rot, trans = extrinsic[:, :3, :3], extrinsic[:, :3, 3]  # world -> camera: cam = R world + t
+    world = torch.einsum("cji,chwj->chwi", rot, cam - trans[:, None, None, :])
+    return PolicyObservation(
+        rgb=torch.as_tensor(np.asarray(sample["rgb"]))[None], xyz=world.float()[None], valid=(depth > 0)[None],
+        segmentation=torch.as_tensor(np.asarray(sample["segmentation"]))[None],
+        proprio=torch.as_tensor(np.asarray(sample["proprio_history"]), dtype=torch.float32)[None])

@@ -1,0 +1,184 @@
+"""``physmani-ms train``: multi-task training of the keypose policy on demo datasets.
+
+``RUN/`` holds
+- ``last.pt``: a ``torch.save`` dict ``{config, env_ids, step, model, optimizer, rng, order,
+  log, best_val}``, written atomically every ``checkpoint_every`` steps and at the end; ``--resume``
+  continues from it, and a resumed run ends with the same weights as an uninterrupted one (the
+  batch order and the flow noise come from one torch generator whose state is saved, with the
+  rest of the epoch's order);
+- ``best.pt``: the same, at the lowest validation loss so far (validation every ``val_every``
+  steps on the ``val`` split, with fixed noise, as the paper picks its checkpoint);
+- ``log.json`` (``{"train": [{step, loss, position, rotation, openness}], "val": [{step, loss}]}``)
+  and ``loss.png``.
+
+Samples are ``KeyposeDataset`` keyframes (observation, proprioception history of 3, the next
+keypose) turned into :class:`PolicyObservation` by :func:`from_keyframe`. On CUDA the step runs
+under bf16 autocast; gradients are clipped to ``grad_clip`` everywhere.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from physmani_ms.atomic_io import atomic_path, write_text_atomic
+from physmani_ms.data.dataset import KeyposeDataset
+from physmani_ms.policy.config import PolicyConfig
+from physmani_ms.policy.model import KeyposePolicy
+from physmani_ms.policy.observation import PolicyObservation, from_keyframe
+
+SEED = 0
+VAL_SEED = 1234
+
+
+@dataclass
+class Batch:
+    obs: PolicyObservation
+    instructions: list[str]
+    keyposes: torch.Tensor  # [B, 8]
+
+
+def make_batch(dataset: KeyposeDataset, indices: list[int], device: torch.device) -> Batch:
+    samples = [dataset[i] for i in indices]
+    obs = PolicyObservation.stack([from_keyframe(s) for s in samples]).to(device)
+    keyposes = torch.as_tensor(np.stack([s["next_keyposes"][0] for s in samples]), dtype=torch.float32, device=device)
+    return Batch(obs, [s["instruction"] for s in samples], keyposes)
+
+
+def _param_groups(model: torch.nn.Module, lr: float) -> list[dict]:
+    """AdamW groups as 3DFA: no weight decay on norms, biases and embeddings' position tables."""
+    decay, plain = [], []
+    for name, param in model.named_parameters():
+        (plain if param.ndim < 2 or "norm" in name else decay).append(param)
+    return [dict(params=decay, weight_decay=5e-4, lr=lr), dict(params=plain, weight_decay=0.0, lr=lr)]
+
+
+def _save(path: Path, state: dict) -> None:
+    with atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint dict; a one-line ValueError if the file is missing or not one."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        PolicyConfig.from_dict(state["config"])
+    except (KeyError, TypeError, RuntimeError, EOFError, OSError) as err:
+        raise ValueError(f"{str(path)!r} is not a physmani-ms policy checkpoint ({type(err).__name__})") from None
+    return state
+
+
+def load_policy(path: Path) -> KeyposePolicy:
+    state = load_checkpoint(path)
+    model = KeyposePolicy(PolicyConfig.from_dict(state["config"]))
+    model.load_state_dict(state["model"])
+    return model.eval()
+
+
+def validation_loss(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: int, device) -> float:
+    """Mean loss over the whole split, with noise from a fixed seed (comparable across steps)."""
+    generator = torch.Generator().manual_seed(VAL_SEED)
+    total, count = 0.0, 0
+    with torch.no_grad():
+        for first in range(0, len(dataset), batch_size):
+            indices = list(range(first, min(first + batch_size, len(dataset))))
+            batch = make_batch(dataset, indices, device)
+            loss, _ = model.loss(batch.obs, batch.instructions, batch.keyposes, generator)
+            total, count = total + float(loss) * len(indices), count + len(indices)
+    return total / count
+
+
+def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resume: bool = False,
+          progress: bool = True, stop_after: int | None = None) -> dict:
+    """Train (or resume) into ``run``; returns the log. ``stop_after`` ends the run after that
+    many steps of this call (a stand-in for a killed run, for tests)."""
+    config.check()
+    run = Path(run)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    train_set = KeyposeDataset(data, "train", env_ids or None, history=3)
+    val_set = KeyposeDataset(data, "val", env_ids or None, history=3)
+    if len(train_set) == 0:
+        raise ValueError(f"no training keyframes under {str(data)!r} for {env_ids or 'any task'}")
+    torch.manual_seed(SEED)
+    model = KeyposePolicy(config).to(device)
+    optimizer = torch.optim.AdamW(_param_groups(model, config.lr), betas=(0.9, 0.95))
+    generator = torch.Generator().manual_seed(SEED)
+    step, log, best_val, order = 0, dict(train=[], val=[]), float("inf"), []
+    last = run / "last.pt"
+    if resume and last.exists():
+        state = load_checkpoint(last)
+        if state["config"] != config.to_dict() or state["env_ids"] != list(env_ids):
+            changed = next((k for k, v in config.to_dict().items() if state["config"].get(k) != v), "env_ids")
+            raise ValueError(f"{str(last)!r} was trained with another {changed}; resume with the same settings "
+                             "or use another --out")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["rng"])
+        step, log, best_val, order = state["step"], state["log"], state["best_val"], state["order"]
+    elif not resume and last.exists():
+        raise ValueError(f"{str(run)!r} already holds a run; pass --resume to continue it or use another --out")
+
+    def checkpoint() -> dict:
+        return dict(config=config.to_dict(), env_ids=list(env_ids), step=step, model=model.state_dict(),
+                    optimizer=optimizer.state_dict(), rng=generator.get_state(), order=order, log=log,
+                    best_val=best_val)
+
+    bar = tqdm(total=config.steps, initial=step, desc="train", disable=not progress)
+    taken = 0
+    try:
+        while step < config.steps and (stop_after is None or taken < stop_after):
+            if len(order) < config.batch_size:
+                order += torch.randperm(len(train_set), generator=generator).tolist()
+            indices, order = order[:config.batch_size], order[config.batch_size:]
+            batch = make_batch(train_set, indices, device)
+            model.train()
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+                loss, parts = model.loss(batch.obs, batch.instructions, batch.keyposes, generator)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            step, taken = step + 1, taken + 1
+            log["train"].append(dict(step=step, loss=float(loss.detach()), **parts))
+            bar.update(1)
+            bar.set_postfix(loss=f"{log['train'][-1]['loss']:.3f}")
+            if step % config.val_every == 0 or step == config.steps:
+                model.eval()
+                val = validation_loss(model, val_set, config.batch_size, device) if len(val_set) else float("nan")
+                log["val"].append(dict(step=step, loss=val))
+                if val < best_val:
+                    best_val = val
+                    _save(run / "best.pt", checkpoint())
+            if step % config.checkpoint_every == 0 or step == config.steps:
+                _save(last, checkpoint())
+                write_log(run, log)
+    finally:
+        bar.close()
+    return log
+
+
+def write_log(run: Path, log: dict) -> None:
+    """``log.json`` and ``loss.png`` (train loss per step, validation loss), atomically."""
+    write_text_atomic(Path(run) / "log.json", json.dumps(log, indent=1) + "\n")
+    from physmani_ms.world_model.report import _pyplot  # matplotlib on Agg, imported on use
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot([e["step"] for e in log["train"]], [e["loss"] for e in log["train"]], lw=0.8, label="train")
+    if log["val"]:
+        ax.plot([e["step"] for e in log["val"]], [e["loss"] for e in log["val"]], "o-", label="val")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (30 L1 pos + 10 L1 rot + BCE open)")
+    ax.set_yscale("log")
+    ax.legend()
+    with atomic_path(Path(run) / "loss.png") as tmp:
+        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)

@@ -1,0 +1,197 @@
+"""The keypose policy: rotations against scipy, 3D RoPE against its closed form, density sampling
+against brute force, the demo keyframe against the live point-cloud observation at the same env
+state, the flow integration against an exact straight-line velocity, and training: a resumed run
+ends with the weights of an uninterrupted one, and the loss falls on a batch it fits."""
+
+import json
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+import torch
+from mani_skill.trajectory.utils import index_dict
+from scipy.spatial.transform import Rotation
+
+from physmani_ms.cli import main
+from physmani_ms.data.collect import collect
+from physmani_ms.data.dataset import KeyposeDataset
+from physmani_ms.policy.config import preset
+from physmani_ms.policy.layers import density_sample, rope_3d
+from physmani_ms.policy.model import KeyposePolicy
+from physmani_ms.policy.observation import from_keyframe, from_pointcloud_obs
+from physmani_ms.policy.rotation import matrix_to_quat, quat_to_6d, sixd_to_quat
+from physmani_ms.policy.train import load_checkpoint, make_batch, train
+
+ENV_ID = "PhysManiPickCube-v1"
+TINY = dict(dim=12, heads=2, encoder_widths=(8, 8, 8), batch_size=2, val_every=2, checkpoint_every=2)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("policy_demos")
+    collect(ENV_ID, 3, root, observations="keyposes", progress=False)
+    return root
+
+
+def _wxyz(rotation: Rotation) -> np.ndarray:
+    return np.roll(rotation.as_quat(), 1, axis=-1)  # scipy is xyzw
+
+
+def test_rotations_match_scipy():
+    rotations = Rotation.random(64, random_state=0)
+    q = torch.tensor(_wxyz(rotations))
+    matrices = rotations.as_matrix()
+    sixd = quat_to_6d(q).numpy()
+    np.testing.assert_allclose(sixd, np.concatenate([matrices[:, :, 0], matrices[:, :, 1]], axis=1), atol=1e-12)
+    back = sixd_to_quat(torch.tensor(sixd) * 3.0).numpy()  # any scale: Gram-Schmidt normalises
+    np.testing.assert_allclose(np.abs((back * _wxyz(rotations)).sum(1)), 1.0, atol=1e-9)
+    assert (matrix_to_quat(torch.tensor(matrices))[:, 0] >= 0).all()
+
+
+def test_rope_is_the_closed_form_rotation_and_relative():
+    torch.manual_seed(0)
+    d = 12
+    x, pos = torch.randn(1, 1, d, dtype=torch.float64), torch.randn(1, 1, 3, dtype=torch.float64)
+    out = rope_3d(x, pos)[0, 0]
+    for axis in range(3):
+        for i in range(d // 6):
+            angle = pos[0, 0, axis] * 10000 ** (-2 * i / (d // 3))
+            a, b = x[0, 0, axis * (d // 3) + 2 * i], x[0, 0, axis * (d // 3) + 2 * i + 1]
+            expected = torch.stack([a * torch.cos(angle) - b * torch.sin(angle), a * torch.sin(angle) + b * torch.cos(angle)])
+            torch.testing.assert_close(out[axis * (d // 3) + 2 * i: axis * (d // 3) + 2 * i + 2], expected)
+    q, k = torch.randn(1, 5, d, dtype=torch.float64), torch.randn(1, 7, d, dtype=torch.float64)
+    pq, pk, shift = torch.randn(1, 5, 3, dtype=torch.float64), torch.randn(1, 7, 3, dtype=torch.float64), torch.randn(3)
+    scores = rope_3d(q, pq) @ rope_3d(k, pk).transpose(1, 2)
+    shifted = rope_3d(q, pq + shift) @ rope_3d(k, pk + shift).transpose(1, 2)
+    torch.testing.assert_close(scores, shifted)
+
+
+def test_density_sampling_matches_brute_force():
+    rng = np.random.default_rng(0)
+    features = rng.normal(size=(2, 40, 5))
+    features[0, :10] *= 4.0  # a spread-out group: the sparsest
+    valid = rng.random((2, 40)) > 0.2
+    picked = density_sample(torch.tensor(features), torch.tensor(valid), 12, 4).numpy()
+    for b in range(2):
+        scores = {}
+        for i in np.flatnonzero(valid[b]):
+            others = [j for j in np.flatnonzero(valid[b]) if j != i]
+            dists = sorted(np.linalg.norm(features[b, i] - features[b, j]) for j in others)
+            scores[i] = np.mean(dists[:4])
+        expected = sorted(scores, key=lambda i: (-scores[i], i))[:12]
+        assert list(picked[b]) == expected
+
+
+def _batched(value):
+    return {k: _batched(v) for k, v in value.items()} if isinstance(value, dict) else np.asarray(value)[None]
+
+
+def test_a_keyframe_equals_the_live_point_cloud_observation(dataset):
+    """The dataset's keyframe, unprojected, against ``obs_mode="pointcloud"`` of a live env set
+    to the same recorded env state."""
+    sample = KeyposeDataset(dataset, "train", history=3)[1]
+    ours = from_keyframe(sample)
+    task_dir = dataset / ENV_ID
+    episodes = json.loads((task_dir / "trajectory.json").read_text())["episodes"]
+    name = next(f"traj_{ep['episode_id']}" for ep in episodes if ep["episode_seed"] == sample["seed"])
+    with h5py.File(task_dir / "trajectory.h5", "r") as f:
+        state = index_dict(f[name]["env_states"], sample["step"])
+    env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
+    try:
+        env.reset(seed=sample["seed"])
+        env.unwrapped.set_state_dict(_batched(state))
+        live = from_pointcloud_obs(env.unwrapped.get_obs())
+    finally:
+        env.close()
+    assert live.xyz.shape == ours.xyz.shape == (1, 4, 128, 128, 3)
+    both = live.valid & ours.valid
+    assert (live.valid == ours.valid).float().mean() > 0.995
+    assert (ours.xyz[both] - live.xyz[both]).abs().max() < 2e-3  # the depth's 1 mm quantisation
+    assert (ours.rgb.int() - live.rgb.int()).abs().float().mean() < 1.0
+    assert (ours.segmentation == live.segmentation).float().mean() > 0.995
+    np.testing.assert_allclose(live.proprio[0, -1].numpy(), ours.proprio[0, -1].numpy(), atol=1e-3)
+
+
+def test_a_state_observation_is_refused_in_one_line():
+    with pytest.raises(ValueError, match=r"^the policy needs obs_mode='pointcloud' observations; got keys"):
+        from_pointcloud_obs({"agent": {}, "extra": {}})
+
+
+def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch):
+    """With the velocity of the straight path from a known x_0 (v = (x_t - x_0) / t, which is
+    eps - x_0 along x_t = (1 - t) x_0 + t eps), ten Euler steps from noise end at x_0: the
+    keypose comes back at its world position and rotation."""
+    model = KeyposePolicy(preset("small", **TINY))
+    rotation = Rotation.from_euler("xyz", [0.3, -0.5, 2.0])
+    keypose = torch.tensor([[0.1, -0.2, 0.15, *_wxyz(rotation), 1.0]], dtype=torch.float32)
+    x0 = model.encode_action(keypose)
+
+    def exact(ctx, x_t, t):
+        return (x_t - x0) / t[:, None], torch.full((x_t.shape[0],), 5.0)
+
+    monkeypatch.setattr(model, "context", lambda obs, instructions: {})
+    monkeypatch.setattr(model, "velocity", exact)
+    obs = type("Obs", (), dict(rgb=torch.zeros(1), xyz=torch.zeros(1)))()
+    out = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))[0]
+    np.testing.assert_allclose(out[:3].numpy(), keypose[0, :3].numpy(), atol=1e-5)
+    assert abs(abs(float(np.dot(out[3:7].numpy(), keypose[0, 3:7].numpy()))) - 1) < 1e-6
+    assert out[7] == 1.0
+
+
+def _weights(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tmp_path):
+    config = preset("small", steps=4, **TINY)
+    train(config, dataset, [ENV_ID], tmp_path / "whole", progress=False)
+    train(config, dataset, [ENV_ID], tmp_path / "killed", progress=False, stop_after=3)  # last.pt at step 2
+    assert load_checkpoint(tmp_path / "killed" / "last.pt")["step"] == 2
+    train(config, dataset, [ENV_ID], tmp_path / "killed", resume=True, progress=False)
+    whole, resumed = _weights(tmp_path / "whole" / "last.pt"), _weights(tmp_path / "killed" / "last.pt")
+    assert whole.keys() == resumed.keys()
+    for name in whole:
+        assert torch.equal(whole[name], resumed[name]), name
+    log = json.loads((tmp_path / "killed" / "log.json").read_text())
+    assert [e["step"] for e in log["train"]] == [1, 2, 3, 4] and (tmp_path / "killed" / "loss.png").exists()
+    with pytest.raises(ValueError, match="trained with another dim"):
+        train(preset("small", steps=4, **dict(TINY, dim=18)), dataset, [ENV_ID], tmp_path / "killed", resume=True,
+              progress=False)
+
+
+def test_training_fits_a_batch(dataset):
+    """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps."""
+    torch.manual_seed(0)
+    model = KeyposePolicy(preset("small", **TINY))
+    batch = make_batch(KeyposeDataset(dataset, "train", history=3), [0, 1, 2, 3], torch.device("cpu"))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+
+    def loss():
+        return model.loss(batch.obs, batch.instructions, batch.keyposes, torch.Generator().manual_seed(0))[0]
+
+    with torch.no_grad():
+        before = float(loss())
+    for _ in range(60):
+        optimizer.zero_grad()
+        loss().backward()
+        optimizer.step()
+    with torch.no_grad():
+        assert float(loss()) < 0.5 * before
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--preset", "huge"], "invalid preset 'huge'; allowed: small, paper"),
+    (["--dynamics", "oracle"], "invalid dynamics 'oracle'; allowed: none"),
+    (["--data", "/nonexistent/demos"], "dataset folder '/nonexistent/demos' does not exist"),
+])
+def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):
+    assert main(["train", *argv, "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and needle in err
+
+
+def test_a_task_not_in_the_dataset_is_one_line(dataset, tmp_path, capsys):
+    assert main(["train", "--data", str(dataset), "--env-ids", "PhysManiInsertPeg-v1", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "no data for 'PhysManiInsertPeg-v1'" in err
