@@ -203,6 +203,10 @@ def _train(args: Train) -> None:
     log = train(preset(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume)
     val = log["val"][-1]["loss"] if log["val"] else float("nan")
     print(f"trained {log['train'][-1]['step'] if log['train'] else 0} steps; last val loss {val:.4f}; run: {args.out}")
+    if "val_keyposes" in log:
+        k = log["val_keyposes"]
+        print(f"best.pt on val: position {k['position_cm']:.2f} cm, rotation {k['rotation_deg']:.1f} deg, "
+              f"openness {100 * k['openness_accuracy']:.0f}%, {k['ms_per_keyframe']:.0f} ms per keyframe")
 
 
 def _collect(args: Collect) -> None:

@@ -192,7 +192,8 @@ def test_resuming_with_other_settings_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["--policy", "ckpt.pt"], "unknown policy 'ckpt.pt'; allowed: expert"),
+    (["--policy", "ckpt.zip"], "unknown policy 'ckpt.zip'; allowed: expert"),
+    (["--policy", "missing.pt"], "checkpoint 'missing.pt' does not exist"),
     (["--env-ids", "PhysManiPickBall-v1"], "unknown env id 'PhysManiPickBall-v1'"),
     (["--shard", "2/2"], "invalid shard '2/2'"),
     (["--latency", "soon"], "invalid latency 'soon'"),

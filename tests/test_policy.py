@@ -195,3 +195,48 @@ def test_a_task_not_in_the_dataset_is_one_line(dataset, tmp_path, capsys):
     assert main(["train", "--data", str(dataset), "--env-ids", "PhysManiInsertPeg-v1", "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "no data for 'PhysManiInsertPeg-v1'" in err
+
+
+def test_a_checkpoint_is_refused_for_a_task_it_was_not_trained_on(dataset, tmp_path, capsys):
+    train(preset("small", steps=2, **TINY), dataset, [], tmp_path / "run", progress=False)
+    assert load_checkpoint(tmp_path / "run" / "last.pt")["tasks"] == [ENV_ID]
+    checkpoint = str(tmp_path / "run" / "last.pt")
+    assert main(["eval", "--policy", checkpoint, "--env-ids", "PhysManiInsertPeg-v1",
+                 "--json", str(tmp_path / "e.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"was trained on {ENV_ID}, not 'PhysManiInsertPeg-v1'" in err
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    assert main(["eval", "--policy", str(tmp_path / "bad.pt"), "--json", str(tmp_path / "f.json")]) == 2
+    assert "is not a physmani-ms policy checkpoint" in capsys.readouterr().err
+
+
+def test_keypose_errors_are_the_closed_form_offsets(dataset, monkeypatch):
+    """A policy that answers each target moved by 3 cm along x, turned by 10 deg about z and
+    with the gripper flipped: 3 cm, 10 deg and 0% openness accuracy."""
+    from physmani_ms.policy import train as train_module
+
+    val = KeyposeDataset(dataset, "train", history=3)
+    targets = {}
+
+    def answer(obs, instructions, generator=None):
+        target = targets["batch"]
+        turn = torch.tensor(_wxyz(Rotation.from_euler("z", 10, degrees=True)), dtype=torch.float32)
+        w1, v1 = turn[0], turn[1:]
+        w2, v2 = target[:, 3], target[:, 4:7]
+        q = torch.cat([(w1 * w2 - (v1 * v2).sum(-1))[:, None], w1 * v2 + w2[:, None] * v1 + torch.cross(v1.expand_as(v2), v2, dim=-1)], 1)
+        return torch.cat([target[:, :3] + torch.tensor([0.03, 0, 0]), q, 1 - target[:, 7:]], dim=1)
+
+    real_batch = train_module.make_batch
+
+    def spy(dataset_, indices, device):
+        batch = real_batch(dataset_, indices, device)
+        targets["batch"] = batch.keyposes
+        return batch
+
+    monkeypatch.setattr(train_module, "make_batch", spy)
+    model = type("Stub", (), dict(select_action=staticmethod(answer)))()
+    errors = train_module.keypose_errors(model, val, 2, torch.device("cpu"))
+    assert errors["keyframes"] == len(val)
+    assert errors["position_cm"] == pytest.approx(3.0, abs=1e-4)
+    assert errors["rotation_deg"] == pytest.approx(10.0, abs=1e-2)
+    assert errors["openness_accuracy"] == 0.0

@@ -4,8 +4,9 @@
   keypose of each env it names; the harness plans to it and executes it. ``query(task, obs,
   env_ids)`` gets the batched observation (``obs_mode`` of the policy, leading env dimension)
   and returns one :class:`KeyposeCommand` per env id, in order. Policies here: ``random``
-  (the lower bound) and ``expert-keyposes`` (the expert's own keyposes of the same seed, the
-  keypose path's upper bound).
+  (the lower bound), ``expert-keyposes`` (the expert's own keyposes of the same seed, the
+  keypose path's upper bound) and a trained checkpoint (``physmani-ms train``'s ``.pt``, on
+  point-cloud observations).
 - :class:`StepPolicy`: acts at every step itself, with its own tracking. The only one is
   ``expert``, the privileged scripted expert (the upper bound), which needs one env
   (``num_envs == 1``) and reads the true state.
@@ -20,7 +21,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
+from physmani_ms.data.instructions import instruction_for
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.base import down_pose
 from physmani_ms.experts.runner import make_expert_env
@@ -140,13 +143,50 @@ def _reached(tcp: np.ndarray, pose: np.ndarray) -> bool:
     return float(np.linalg.norm(tcp[:3] - pose[:3])) < REACHED_POSITION and angle < REACHED_ANGLE
 
 
+class CheckpointPolicy(KeyposePolicy):
+    """A trained keypose policy (``physmani-ms train``'s checkpoint): point-cloud observations,
+    the episode's instruction (``data/instructions.py``, by seed) and the TCP at this and the two
+    previous queries (the first repeated) as its proprioception history, as in training."""
+
+    obs_mode = "pointcloud"
+    HISTORY = 3
+
+    def __init__(self, path: str, env_id: str):
+        from physmani_ms.policy.train import load_checkpoint, load_policy
+
+        trained_on = load_checkpoint(path)["tasks"]
+        if env_id not in trained_on:
+            raise ValueError(f"checkpoint {path!r} was trained on {', '.join(trained_on)}, not {env_id!r}")
+        self.name, self.model = path, load_policy(path)
+
+    def reset(self, seeds: list[int], env_id: str) -> None:
+        self.instructions = [instruction_for(env_id, seed) for seed in seeds]
+        self.history: list[list[torch.Tensor]] = [[] for _ in seeds]
+        self.generator = torch.Generator().manual_seed(seeds[0])  # the flow noise: one stream per episode batch
+
+    def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
+        from physmani_ms.policy.observation import from_pointcloud_obs
+
+        full = from_pointcloud_obs(obs)
+        current = full.proprio[:, -1].cpu()  # [N, 8]
+        for i in env_ids:
+            self.history[i] = (self.history[i] or [current[i]] * self.HISTORY)[1:] + [current[i]]
+        picked = full.select(env_ids)
+        picked.proprio = torch.stack([torch.stack(self.history[i]) for i in env_ids]).to(picked.xyz.device)
+        device = next(self.model.parameters()).device
+        keyposes = self.model.select_action(picked.to(device), [self.instructions[i] for i in env_ids],
+                                            self.generator).cpu().numpy()
+        return [KeyposeCommand(k[:7].astype(np.float64), bool(k[7] > 0.5)) for k in keyposes]
+
+
 def make_policy(name: str, env_id: str) -> KeyposePolicy | StepPolicy:
-    """The policy called ``name`` (one of :data:`POLICY_NAMES`) for ``env_id``."""
+    """The policy called ``name`` (one of :data:`POLICY_NAMES`, or a checkpoint file) for ``env_id``."""
     if name == "expert":
         return ExpertPolicy(env_id)
     if name == "random":
         return RandomPolicy()
     if name == "expert-keyposes":
         return ExpertKeyposePolicy()
-    raise ValueError(f"unknown policy {name!r}; allowed: {', '.join(POLICY_NAMES)} "
-                     "(trained checkpoints come with the policy issue)")
+    if name.endswith(".pt"):
+        return CheckpointPolicy(name, env_id)
+    raise ValueError(f"unknown policy {name!r}; allowed: {', '.join(POLICY_NAMES)} or a checkpoint file (.pt)")

@@ -32,13 +32,19 @@ class PolicyObservation:
     segmentation: torch.Tensor
     proprio: torch.Tensor
 
+    FIELDS = ("rgb", "xyz", "valid", "segmentation", "proprio")
+
     def to(self, device) -> PolicyObservation:
-        return PolicyObservation(*(getattr(self, f).to(device) for f in ("rgb", "xyz", "valid", "segmentation", "proprio")))
+        return PolicyObservation(*(getattr(self, f).to(device) for f in self.FIELDS))
+
+    def select(self, rows: list[int]) -> PolicyObservation:
+        """The batch rows ``rows``, in that order."""
+        index = torch.as_tensor(rows, dtype=torch.long, device=self.xyz.device)
+        return PolicyObservation(*(getattr(self, f)[index] for f in self.FIELDS))
 
     @staticmethod
     def stack(items: list[PolicyObservation]) -> PolicyObservation:
-        return PolicyObservation(*(torch.cat([getattr(o, f) for o in items]) for f in
-                                   ("rgb", "xyz", "valid", "segmentation", "proprio")))
+        return PolicyObservation(*(torch.cat([getattr(o, f) for o in items]) for f in PolicyObservation.FIELDS))
 
 
 def from_pointcloud_obs(obs: dict, proprio_history: torch.Tensor | None = None) -> PolicyObservation:

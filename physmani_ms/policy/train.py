@@ -1,15 +1,16 @@
 """``physmani-ms train``: multi-task training of the keypose policy on demo datasets.
 
 ``RUN/`` holds
-- ``last.pt``: a ``torch.save`` dict ``{config, env_ids, step, model, optimizer, rng, order,
-  log, best_val}``, written atomically every ``checkpoint_every`` steps and at the end; ``--resume``
+- ``last.pt``: a ``torch.save`` dict ``{config, env_ids (as asked), tasks (trained on), step,
+  model, optimizer, rng, order, log, best_val}``, written atomically every ``checkpoint_every`` steps and at the end; ``--resume``
   continues from it, and a resumed run ends with the same weights as an uninterrupted one (the
   batch order and the flow noise come from one torch generator whose state is saved, with the
   rest of the epoch's order);
 - ``best.pt``: the same, at the lowest validation loss so far (validation every ``val_every``
   steps on the ``val`` split, with fixed noise, as the paper picks its checkpoint);
-- ``log.json`` (``{"train": [{step, loss, position, rotation, openness}], "val": [{step, loss}]}``)
-  and ``loss.png``.
+- ``log.json`` (``{"train": [{step, loss, position, rotation, openness}], "val": [{step, loss}],
+  "val_keyposes": {position_cm, rotation_deg, openness_accuracy, ms_per_keyframe}}``, the last
+  for ``best.pt`` on the val split once training ends) and ``loss.png``.
 
 Samples are ``KeyposeDataset`` keyframes (observation, proprioception history of 3, the next
 keypose) turned into :class:`PolicyObservation` by :func:`from_keyframe`. On CUDA the step runs
@@ -19,6 +20,8 @@ under bf16 autocast; gradients are clipped to ``grad_clip`` everywhere.
 from __future__ import annotations
 
 import json
+import pickle
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -71,7 +74,8 @@ def load_checkpoint(path: Path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
         PolicyConfig.from_dict(state["config"])
-    except (KeyError, TypeError, RuntimeError, EOFError, OSError) as err:
+        state["model"], state["tasks"]  # noqa: B018  (present in every checkpoint)
+    except (KeyError, TypeError, RuntimeError, EOFError, OSError, pickle.UnpicklingError) as err:
         raise ValueError(f"{str(path)!r} is not a physmani-ms policy checkpoint ({type(err).__name__})") from None
     return state
 
@@ -96,6 +100,27 @@ def validation_loss(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: i
     return total / count
 
 
+def keypose_errors(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: int, device) -> dict:
+    """The predicted next keypose against the demo's over a split: mean position error (cm),
+    mean rotation error (deg) and openness accuracy, with flow noise from a fixed seed; and the
+    mean inference time per keyframe (ms, batched as ``batch_size``)."""
+    generator = torch.Generator().manual_seed(VAL_SEED)
+    position, rotation, correct, seconds = [], [], [], 0.0
+    for first in range(0, len(dataset), batch_size):
+        batch = make_batch(dataset, list(range(first, min(first + batch_size, len(dataset)))), device)
+        start = time.perf_counter()
+        predicted = model.select_action(batch.obs, batch.instructions, generator)
+        seconds += time.perf_counter() - start
+        target = batch.keyposes
+        position += (100 * (predicted[:, :3] - target[:, :3]).norm(dim=-1)).tolist()
+        dot = (predicted[:, 3:7] * target[:, 3:7]).sum(-1).abs().clamp(max=1.0)
+        rotation += torch.rad2deg(2 * torch.arccos(dot)).tolist()
+        correct += (predicted[:, 7] == target[:, 7]).float().tolist()
+    return dict(position_cm=float(np.mean(position)), rotation_deg=float(np.mean(rotation)),
+                openness_accuracy=float(np.mean(correct)), ms_per_keyframe=1000 * seconds / len(dataset),
+                keyframes=len(dataset))
+
+
 def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resume: bool = False,
           progress: bool = True, stop_after: int | None = None) -> dict:
     """Train (or resume) into ``run``; returns the log. ``stop_after`` ends the run after that
@@ -107,6 +132,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     val_set = KeyposeDataset(data, "val", env_ids or None, history=3)
     if len(train_set) == 0:
         raise ValueError(f"no training keyframes under {str(data)!r} for {env_ids or 'any task'}")
+    tasks = sorted({task_dir.name for task_dir, _, _ in train_set.samples})
     torch.manual_seed(SEED)
     model = KeyposePolicy(config).to(device)
     optimizer = torch.optim.AdamW(_param_groups(model, config.lr), betas=(0.9, 0.95))
@@ -127,7 +153,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
         raise ValueError(f"{str(run)!r} already holds a run; pass --resume to continue it or use another --out")
 
     def checkpoint() -> dict:
-        return dict(config=config.to_dict(), env_ids=list(env_ids), step=step, model=model.state_dict(),
+        return dict(config=config.to_dict(), env_ids=list(env_ids), tasks=tasks, step=step, model=model.state_dict(),
                     optimizer=optimizer.state_dict(), rng=generator.get_state(), order=order, log=log,
                     best_val=best_val)
 
@@ -162,6 +188,9 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
                 write_log(run, log)
     finally:
         bar.close()
+    if step == config.steps and len(val_set) and "val_keyposes" not in log:
+        log["val_keyposes"] = keypose_errors(load_policy(run / "best.pt").to(device), val_set, config.batch_size, device)
+        write_log(run, log)
     return log
 
 
