@@ -1,0 +1,76 @@
+"""The ``oracle`` dynamics source: the simulator's truth in the world model's representation.
+
+Per scene point p it gives the six basic velocity components ``V = [v_x, v_y, v_z, w_z, w_y,
+w_x]`` of ``world_model/velocity_field.py``, whose rotations run through the world origin: w is
+the angular velocity (rad/s) of the body the point belongs to, and the translation part is
+v(p) - w x p (m/s), the same for every point of a rigid body: v_com - w x com.
+
+Bodies are found by segmentation id (``task.segmentation_id_map``). The moving fixture's
+carrier and the links fixed to it follow the exact motion law (``task.fixture_offset_at``,
+``task.fixture_yaw_at``), since PhysX reports the driven links' velocities a few % low; every
+other body uses its PhysX velocity at its centre of mass. Unknown ids (the background) and static
+bodies are still.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import sapien
+import torch
+
+from physmani_ms.tasks.base import RotatingPhysManiEnv
+
+
+def _components(v: np.ndarray, w: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """[6] components of the rigid motion with velocity ``v`` at ``point`` and angular velocity ``w``."""
+    t = v - np.cross(w, point)
+    return np.array([t[0], t[1], t[2], w[2], w[1], w[0]])
+
+
+def _carried_links(task) -> set[str]:
+    """Names of the fixture's links that move rigidly with its carrier (it and its descendants)."""
+    carrier = task.fixture_carrier.name
+    carried = set()
+    for link in task.fixture.links:
+        node = link
+        while node is not None:
+            if node.name == carrier:
+                carried.add(link.name)
+                break
+            node = node.joint.parent_link if node.joint is not None else None
+    return carried
+
+
+def _law_components(task, env: int) -> np.ndarray:
+    """The fixture carrier's components in env ``env`` now, from the closed-form law."""
+    if isinstance(task, RotatingPhysManiEnv):
+        rate = float(task.fixture_yaw_at(task.sim_time)[1][env])
+        axis = task.fixture_center[env].cpu().numpy().astype(np.float64)
+        return _components(np.zeros(3), np.array([0.0, 0.0, rate]), axis)  # the axis point is still
+    velocity = task.fixture_offset_at(task.sim_time)[1][env].cpu().numpy().astype(np.float64)
+    return _components(velocity, np.zeros(3), np.zeros(3))
+
+
+def _body_components(obj, env: int) -> np.ndarray:
+    body = obj._bodies[env]
+    if not isinstance(body, (sapien.physx.PhysxRigidDynamicComponent, sapien.physx.PhysxArticulationLinkComponent)):
+        return np.zeros(6)
+    com = (body.entity.pose * body.cmass_local_pose).p
+    return _components(np.asarray(body.linear_velocity, dtype=np.float64), np.asarray(body.angular_velocity, dtype=np.float64),
+                       np.asarray(com, dtype=np.float64))
+
+
+def oracle_components(task, segmentation: torch.Tensor) -> torch.Tensor:
+    """[B, N] per-point segmentation ids (``PolicyObservation.segmentation`` flattened) of
+    ``task``'s current state -> [B, N, 6] components (float32)."""
+    carried = _carried_links(task)
+    seg = segmentation.cpu().numpy()
+    out = np.zeros(seg.shape + (6,), dtype=np.float32)
+    for env in range(seg.shape[0]):
+        for seg_id in np.unique(seg[env]):
+            obj = task.segmentation_id_map.get(int(seg_id))
+            if obj is None:
+                continue
+            comps = _law_components(task, env) if obj.name in carried else _body_components(obj, env)
+            out[env][seg[env] == seg_id] = comps
+    return torch.from_numpy(out)
