@@ -97,7 +97,10 @@ class Train:
     preset: str = "small"
     """small (CPU minutes) or paper (3DFA's numbers)."""
     dynamics: str = "none"
-    """none (the 3DFA backbone alone); world_model and oracle come with the future-aware module."""
+    """none (the 3DFA backbone alone) or oracle (the simulator's velocities through the
+    future-aware module; world_model is not wired in yet)."""
+    init: Path | None = None
+    """Stage 2: start from this stage-1 (dynamics none) checkpoint, inherited weights at 0.1x lr."""
     steps: int | None = None
     """Override the preset's step count."""
     out: Path = Path("outputs/train/run")
@@ -200,7 +203,8 @@ def _train(args: Train) -> None:
     from physmani_ms.policy.train import train
 
     overrides = dict(dynamics=args.dynamics) | ({} if args.steps is None else dict(steps=args.steps))
-    log = train(preset(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume)
+    log = train(preset(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume,
+                init=args.init)
     val = log["val"][-1]["loss"] if log["val"] else float("nan")
     print(f"trained {log['train'][-1]['step'] if log['train'] else 0} steps; last val loss {val:.4f}; run: {args.out}")
     if "val_keyposes" in log:

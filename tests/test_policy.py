@@ -9,6 +9,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 import pytest
+import sapien
 import torch
 from mani_skill.trajectory.utils import index_dict
 from scipy.spatial.transform import Rotation
@@ -156,7 +157,7 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tm
     log = json.loads((tmp_path / "killed" / "log.json").read_text())
     assert [e["step"] for e in log["train"]] == [1, 2, 3, 4] and (tmp_path / "killed" / "loss.png").exists()
     with pytest.raises(ValueError, match="trained with another dim"):
-        train(preset("small", steps=4, **dict(TINY, dim=18)), dataset, [ENV_ID], tmp_path / "killed", resume=True,
+        train(preset("small", steps=4, **dict(TINY, dim=24)), dataset, [ENV_ID], tmp_path / "killed", resume=True,
               progress=False)
 
 
@@ -182,7 +183,7 @@ def test_training_fits_a_batch(dataset):
 
 @pytest.mark.parametrize("argv, needle", [
     (["--preset", "huge"], "invalid preset 'huge'; allowed: small, paper"),
-    (["--dynamics", "oracle"], "invalid dynamics 'oracle'; allowed: none"),
+    (["--dynamics", "world_model"], "invalid dynamics 'world_model'; allowed: none, oracle"),
     (["--data", "/nonexistent/demos"], "dataset folder '/nonexistent/demos' does not exist"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):
@@ -228,15 +229,88 @@ def test_keypose_errors_are_the_closed_form_offsets(dataset, monkeypatch):
 
     real_batch = train_module.make_batch
 
-    def spy(dataset_, indices, device):
-        batch = real_batch(dataset_, indices, device)
+    def spy(dataset_, indices, device, dynamics="none"):
+        batch = real_batch(dataset_, indices, device, dynamics)
         targets["batch"] = batch.keyposes
         return batch
 
     monkeypatch.setattr(train_module, "make_batch", spy)
-    model = type("Stub", (), dict(select_action=staticmethod(answer)))()
+    model = type("Stub", (), dict(select_action=staticmethod(answer), config=preset("small", **TINY)))()
     errors = train_module.keypose_errors(model, val, 2, torch.device("cpu"))
     assert errors["keyframes"] == len(val)
     assert errors["position_cm"] == pytest.approx(3.0, abs=1e-4)
     assert errors["rotation_deg"] == pytest.approx(10.0, abs=1e-2)
     assert errors["openness_accuracy"] == 0.0
+
+
+def test_future_aware_tokens_see_only_their_neighbourhood():
+    """Tokens with no Gaussian within the radius get zero; the Gaussians' order does not matter;
+    without velocities (Table 4's ablation) the components do not matter, with them they do."""
+    from physmani_ms.policy.future_aware import FutureAwareModule
+
+    torch.manual_seed(0)
+    tokens = torch.tensor([[[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [1.0, 1.0, 1.0]]])
+    gaussians = torch.rand(1, 40, 3) * 0.1 - 0.05
+    comps = torch.randn(1, 40, 6)
+    module = FutureAwareModule(12, 2, neighbours=8, radius=0.1).eval()
+    out = module(tokens, gaussians, comps)
+    assert out[0, 2].abs().max() == 0 and out[0, :2].abs().max() > 0
+    order = torch.randperm(40)
+    torch.testing.assert_close(module(tokens, gaussians[:, order], comps[:, order]), out)
+    assert (module(tokens, gaussians, comps * 2) - out).abs().max() > 1e-4
+    offsets_only = FutureAwareModule(12, 2, neighbours=8, radius=0.1, use_velocity=False).eval()
+    torch.testing.assert_close(offsets_only(tokens, gaussians, comps), offsets_only(tokens, gaussians, comps * 2))
+
+
+def test_oracle_features_follow_the_sled(dataset):
+    """The cached components of the points on Pick Cube's sled, at a keyframe, give the sled's
+    velocity: the finite difference of those points' positions between the recorded env
+    states of that step and the next (over 50 ms)."""
+    from physmani_ms.policy.features import load_features, write_oracle_features
+
+    task_dir = dataset / ENV_ID
+    write_oracle_features(task_dir, 4096, progress=False)
+    env = gym.make(ENV_ID, obs_mode="state", render_backend="none")
+    try:
+        env.reset(seed=0)
+        carrier = env.unwrapped.fixture_carrier
+        sled_id = int(carrier.per_scene_id[0])
+        with h5py.File(task_dir / "observations.h5", "r") as obs, h5py.File(task_dir / "trajectory.h5", "r") as trajs:
+            step = int(obs["traj_0"]["step"][0])
+            frame = {k: obs["traj_0"][k][0] for k in ("rgb", "depth", "segmentation", "intrinsic_cv", "extrinsic_cv")}
+            states = [index_dict(trajs["traj_0"]["env_states"], s) for s in (step, step + 1)]
+        gaussians, comps = load_features(task_dir, "traj_0", step)
+        # which of the cached Gaussians lie on the sled: the pixel they came from
+        cloud = from_keyframe(dict(frame, proprio_history=np.zeros((1, 8))))
+        on_sled = cloud.segmentation.reshape(-1) == sled_id
+        sled_points = cloud.xyz.reshape(-1, 3)[on_sled]
+        picked = torch.cdist(gaussians, sled_points).min(dim=1).values < 1e-6
+        assert picked.sum() > 5
+        poses = []
+        for state in states:
+            env.unwrapped.set_state_dict(_batched(state))
+            poses.append(carrier.pose.sp)
+        local = [poses[0].inv() * sapien.Pose(p=p.numpy().astype(np.float64)) for p in gaussians[picked]]
+        measured = np.stack([((poses[1] * q).p - (poses[0] * q).p) / 0.05 for q in local])
+        w = comps[picked][:, [5, 4, 3]].numpy()
+        predicted = comps[picked][:, :3].numpy() + np.cross(w, gaussians[picked].numpy())
+        assert np.linalg.norm(measured, axis=1).mean() > 0.01
+        np.testing.assert_allclose(predicted, measured, atol=0.1 * np.linalg.norm(measured, axis=1).max() + 1e-3)
+    finally:
+        env.close()
+
+
+def test_stage_two_starts_from_the_backbone_with_the_inherited_at_a_tenth(dataset, tmp_path):
+    config = preset("small", steps=2, **TINY)
+    train(config, dataset, [ENV_ID], tmp_path / "stage1", progress=False)
+    stage2 = preset("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY)
+    train(stage2, dataset, [ENV_ID], tmp_path / "stage2", progress=False, init=tmp_path / "stage1" / "last.pt")
+    state = load_checkpoint(tmp_path / "stage2" / "last.pt")
+    groups = state["optimizer"]["param_groups"]
+    lrs = sorted({round(g["lr"], 10) for g in groups})
+    assert lrs == [1e-5, 1e-4]
+    backbone = load_checkpoint(tmp_path / "stage1" / "last.pt")["model"]
+    assert any(k.startswith("future.") for k in state["model"]) and not any(k.startswith("future.") for k in backbone)
+    with pytest.raises(ValueError, match="stage 2 starts a dynamics='oracle' policy from a dynamics='none' backbone"):
+        train(preset("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY), dataset, [ENV_ID],
+              tmp_path / "stage3", progress=False, init=tmp_path / "stage2" / "last.pt")

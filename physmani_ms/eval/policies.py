@@ -146,7 +146,8 @@ def _reached(tcp: np.ndarray, pose: np.ndarray) -> bool:
 class CheckpointPolicy(KeyposePolicy):
     """A trained keypose policy (``physmani-ms train``'s checkpoint): point-cloud observations,
     the episode's instruction (``data/instructions.py``, by seed) and the TCP at this and the two
-    previous queries (the first repeated) as its proprioception history, as in training."""
+    previous queries (the first repeated) as its proprioception history, as in training; with
+    the checkpoint's ``oracle`` dynamics, the live simulator's velocities."""
 
     obs_mode = "pointcloud"
     HISTORY = 3
@@ -160,14 +161,19 @@ class CheckpointPolicy(KeyposePolicy):
         self.name, self.model = path, load_policy(path)
 
     def reset(self, seeds: list[int], env_id: str) -> None:
+        self.seeds = seeds
         self.instructions = [instruction_for(env_id, seed) for seed in seeds]
         self.history: list[list[torch.Tensor]] = [[] for _ in seeds]
         self.generator = torch.Generator().manual_seed(seeds[0])  # the flow noise: one stream per episode batch
 
     def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
+        from physmani_ms.policy.features import oracle_dynamics
         from physmani_ms.policy.observation import from_pointcloud_obs
 
         full = from_pointcloud_obs(obs)
+        if self.model.config.dynamics == "oracle":
+            full = oracle_dynamics(task, full, self.model.config.dynamics_points, self.seeds,
+                                   int(task.elapsed_steps.max()))
         current = full.proprio[:, -1].cpu()  # [N, 8]
         for i in env_ids:
             self.history[i] = (self.history[i] or [current[i]] * self.HISTORY)[1:] + [current[i]]

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 
 HEADS = ("flow",)
-DYNAMICS = ("none",)
+DYNAMICS = ("none", "oracle")
 
 
 @dataclass(frozen=True)
@@ -43,9 +43,24 @@ class PolicyConfig:
     rotation_weight: float = 10.0
     workspace: tuple[tuple[float, float], ...] = ((-0.45, 0.45), (-0.5, 0.5), (-0.05, 0.6))
     """m, world x, y, z bounds that positions are normalised to [-1, 1] in (fixed, as PhysMani)."""
-    # dynamics
+    # dynamics (the future-aware module, future_aware.py)
     dynamics: str = "none"
-    """none: the 3DFA backbone alone (world_model and oracle come with the future-aware module)."""
+    """none: the 3DFA backbone alone; oracle: the simulator's velocities (policy/dynamics.py)
+    through the future-aware module (world_model is not wired in yet)."""
+    dynamics_points: int = 2048
+    """Gaussians per observation (PhysMani: 30000 from the world model)."""
+    future_neighbours: int = 16
+    future_radius: float = 0.1
+    """m; neighbours farther than this are masked (PhysMani: 0.2 in its normalised coordinates)."""
+    future_blocks: int = 3
+    future_velocity: bool = True
+    """Table 4 ablation: False keeps the offsets only."""
+    future_query: bool = True
+    """Table 4 ablation: False replaces the learnable query by self-attention in the neighbourhood."""
+    velocity_dropout: float = 0.15
+    """Share of training samples whose velocities are zeroed (PhysMani's whole-sample dropout)."""
+    inherited_lr_scale: float = 0.1
+    """Stage 2: the learning rate of the parameters inherited from the stage-1 backbone, x lr."""
     # training
     lr: float = 1e-4
     batch_size: int = 8
@@ -58,8 +73,8 @@ class PolicyConfig:
         for name, allowed in (("head", HEADS), ("dynamics", DYNAMICS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"invalid {name} {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
-        if self.dim % self.heads or self.dim % 6:
-            raise ValueError(f"invalid dim {self.dim}; allowed: a multiple of heads ({self.heads}) and of 6 (3D RoPE)")
+        if self.dim % self.heads or self.dim % 6 or (self.dim // 6) % 2:
+            raise ValueError(f"invalid dim {self.dim}; allowed: a multiple of heads ({self.heads}) and of 12 (3D RoPE)")
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}

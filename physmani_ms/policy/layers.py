@@ -39,12 +39,13 @@ class AttentionLayer(nn.Module):
         self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
         self.adaln = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim)) if adaln else None
 
-    def forward(self, x, context, x_pos=None, context_pos=None, context_mask=None, cond=None):
+    def forward(self, x, context, x_pos=None, context_pos=None, context_mask=None, cond=None, values=None):
+        """``x`` attends to ``context`` (keys; and values, unless ``values`` [B, M, D] is given)."""
         query = x
         if self.adaln is not None:
             scale, shift = self.adaln(cond)[:, None].chunk(2, dim=-1)
             query = x * (1 + scale) + shift
-        q, k, v = self.q(query), self.k(context), self.v(context)
+        q, k, v = self.q(query), self.k(context), self.v(context if values is None else values)
         if x_pos is not None:
             q, k = rope_3d(q, x_pos), rope_3d(k, context_pos)
         b, n, d = q.shape

@@ -6,7 +6,8 @@ Inputs: a :class:`~physmani_ms.policy.observation.PolicyObservation` and instruc
 
 1. A 2D encoder (ResNet stages at strides 2..16, an FPN to D channels at stride 8) per camera;
    each stride-8 token is lifted to 3D at the mean of its valid pixels' points.
-2. Scene tokens attend to the language tokens.
+2. Scene tokens attend to the language tokens; with ``dynamics`` other than ``none``, the
+   future-aware module's dynamics tokens are added to them (``future_aware.py``).
 3. Density sampling keeps the ``sample_fraction`` of valid tokens sparsest in feature space,
    for the self-attention; cross-attention sees all valid tokens.
 4. The proprioception history (TCP xyz) attends to the scene (RoPE); flattened through an MLP
@@ -28,6 +29,7 @@ from torch import nn
 
 from physmani_ms.data.instructions import PARAPHRASES
 from physmani_ms.policy.config import PolicyConfig
+from physmani_ms.policy.future_aware import FutureAwareModule
 from physmani_ms.policy.layers import AttentionLayer, density_sample, time_embedding
 from physmani_ms.policy.observation import PolicyObservation
 from physmani_ms.policy.rotation import quat_to_6d, sixd_to_quat
@@ -96,6 +98,9 @@ class KeyposePolicy(nn.Module):
         self.word_positions = nn.Parameter(torch.zeros(config.max_instruction_words, d))
         layers = lambda n, adaln=False: nn.ModuleList(AttentionLayer(d, h, adaln) for _ in range(n))  # noqa: E731
         self.scene_language = layers(config.scene_language_layers)
+        self.future = None if config.dynamics == "none" else FutureAwareModule(
+            d, h, config.future_neighbours, config.future_radius, config.future_blocks,
+            config.future_velocity, config.future_query)
         self.proprio_slots = nn.Parameter(torch.randn(3, d) * 0.02)
         self.proprio_scene = layers(config.proprio_layers)
         self.proprio_out = _mlp(3 * d, d, d)
@@ -143,6 +148,11 @@ class KeyposePolicy(nn.Module):
         language = self.words(ids) + self.word_positions
         for layer in self.scene_language:
             tokens = layer(tokens, language, context_mask=lang_mask)
+        if self.future is not None:
+            if obs.gaussians is None:
+                raise ValueError(f"this policy (dynamics={self.config.dynamics!r}) needs the observation's "
+                                 "gaussians and components; none were given")
+            tokens = tokens + self.future(pos, obs.gaussians, obs.components) * mask[..., None]
         return tokens, pos, mask, language, lang_mask
 
     def context(self, obs: PolicyObservation, instructions: list[str]) -> dict:
@@ -193,6 +203,9 @@ class KeyposePolicy(nn.Module):
         """Rectified-flow loss for target keyposes [B, 8]; returns (loss, its parts)."""
         x0 = self.encode_action(keypose)
         b = x0.shape[0]
+        if obs.components is not None and self.config.velocity_dropout > 0:
+            keep = (torch.rand(b, generator=generator) >= self.config.velocity_dropout).float().to(x0.device)
+            obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})
         # noise drawn on the generator's device (CPU by default), then moved: reproducible anywhere
         t = torch.sigmoid(torch.randn(b, generator=generator) * self.config.time_logit_std).to(x0.device)
         eps = torch.randn(x0.shape, generator=generator).to(x0.device)

@@ -5,7 +5,9 @@
 - ``rgb`` [B, C, H, W, 3] uint8; ``xyz`` [B, C, H, W, 3] float32 world points (m);
   ``valid`` [B, C, H, W] bool (a surface was hit); ``segmentation`` [B, C, H, W] int16;
 - ``proprio`` [B, P, 8]: TCP pose (p xyz m, q wxyz) and finger opening (m) at the current
-  keyframe and the P - 1 before it, oldest first.
+  keyframe and the P - 1 before it, oldest first;
+- for the future-aware module (``dynamics`` other than ``none``): ``gaussians`` [B, M, 3] world
+  centres and their ``components`` [B, M, 6] ([v_x, v_y, v_z, w_z, w_y, w_x]), else None.
 
 ManiSkill's ``obs_mode="pointcloud"`` gives ``pointcloud.xyzw/rgb/segmentation`` as the C
 cameras' H*W points, camera by camera, in pixel order, with ``w = 0`` where nothing was hit:
@@ -31,20 +33,26 @@ class PolicyObservation:
     valid: torch.Tensor
     segmentation: torch.Tensor
     proprio: torch.Tensor
+    gaussians: torch.Tensor | None = None
+    components: torch.Tensor | None = None
 
-    FIELDS = ("rgb", "xyz", "valid", "segmentation", "proprio")
+    FIELDS = ("rgb", "xyz", "valid", "segmentation", "proprio", "gaussians", "components")
+
+    def _map(self, fn) -> PolicyObservation:
+        return PolicyObservation(*(None if getattr(self, f) is None else fn(getattr(self, f)) for f in self.FIELDS))
 
     def to(self, device) -> PolicyObservation:
-        return PolicyObservation(*(getattr(self, f).to(device) for f in self.FIELDS))
+        return self._map(lambda t: t.to(device))
 
     def select(self, rows: list[int]) -> PolicyObservation:
         """The batch rows ``rows``, in that order."""
         index = torch.as_tensor(rows, dtype=torch.long, device=self.xyz.device)
-        return PolicyObservation(*(getattr(self, f)[index] for f in self.FIELDS))
+        return self._map(lambda t: t[index.to(t.device)])
 
     @staticmethod
     def stack(items: list[PolicyObservation]) -> PolicyObservation:
-        return PolicyObservation(*(torch.cat([getattr(o, f) for o in items]) for f in PolicyObservation.FIELDS))
+        fields = [[getattr(o, f) for o in items] for f in PolicyObservation.FIELDS]
+        return PolicyObservation(*(None if any(t is None for t in ts) else torch.cat(ts) for ts in fields))
 
 
 def from_pointcloud_obs(obs: dict, proprio_history: torch.Tensor | None = None) -> PolicyObservation:

@@ -32,6 +32,7 @@ from tqdm import tqdm
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.data.dataset import KeyposeDataset
 from physmani_ms.policy.config import PolicyConfig
+from physmani_ms.policy.features import load_features, write_oracle_features
 from physmani_ms.policy.model import KeyposePolicy
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
 
@@ -46,19 +47,28 @@ class Batch:
     keyposes: torch.Tensor  # [B, 8]
 
 
-def make_batch(dataset: KeyposeDataset, indices: list[int], device: torch.device) -> Batch:
+def make_batch(dataset: KeyposeDataset, indices: list[int], device: torch.device, dynamics: str = "none") -> Batch:
+    """The samples ``indices`` as one batch; with ``dynamics="oracle"`` their cached features."""
     samples = [dataset[i] for i in indices]
-    obs = PolicyObservation.stack([from_keyframe(s) for s in samples]).to(device)
+    obs = PolicyObservation.stack([from_keyframe(s) for s in samples])
+    if dynamics == "oracle":
+        feats = [load_features(*dataset.samples[i][:2], s["step"]) for i, s in zip(indices, samples)]
+        obs.gaussians = torch.stack([g for g, _ in feats]).float()
+        obs.components = torch.stack([c for _, c in feats]).float()
+    obs = obs.to(device)
     keyposes = torch.as_tensor(np.stack([s["next_keyposes"][0] for s in samples]), dtype=torch.float32, device=device)
     return Batch(obs, [s["instruction"] for s in samples], keyposes)
 
 
-def _param_groups(model: torch.nn.Module, lr: float) -> list[dict]:
-    """AdamW groups as 3DFA: no weight decay on norms, biases and embeddings' position tables."""
-    decay, plain = [], []
+def _param_groups(model: torch.nn.Module, lr: float, inherited: set[str] = frozenset(),
+                  inherited_scale: float = 1.0) -> list[dict]:
+    """AdamW groups as 3DFA: no weight decay on norms and biases; parameters named in
+    ``inherited`` (stage 2) at ``inherited_scale`` x lr."""
+    groups: dict[tuple[bool, bool], list] = {}
     for name, param in model.named_parameters():
-        (plain if param.ndim < 2 or "norm" in name else decay).append(param)
-    return [dict(params=decay, weight_decay=5e-4, lr=lr), dict(params=plain, weight_decay=0.0, lr=lr)]
+        groups.setdefault((param.ndim < 2 or "norm" in name, name in inherited), []).append(param)
+    return [dict(params=params, weight_decay=0.0 if plain else 5e-4, lr=lr * (inherited_scale if old else 1.0))
+            for (plain, old), params in sorted(groups.items())]
 
 
 def _save(path: Path, state: dict) -> None:
@@ -94,7 +104,7 @@ def validation_loss(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: i
     with torch.no_grad():
         for first in range(0, len(dataset), batch_size):
             indices = list(range(first, min(first + batch_size, len(dataset))))
-            batch = make_batch(dataset, indices, device)
+            batch = make_batch(dataset, indices, device, model.config.dynamics)
             loss, _ = model.loss(batch.obs, batch.instructions, batch.keyposes, generator)
             total, count = total + float(loss) * len(indices), count + len(indices)
     return total / count
@@ -107,7 +117,8 @@ def keypose_errors(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: in
     generator = torch.Generator().manual_seed(VAL_SEED)
     position, rotation, correct, seconds = [], [], [], 0.0
     for first in range(0, len(dataset), batch_size):
-        batch = make_batch(dataset, list(range(first, min(first + batch_size, len(dataset)))), device)
+        batch = make_batch(dataset, list(range(first, min(first + batch_size, len(dataset)))), device,
+                           model.config.dynamics)
         start = time.perf_counter()
         predicted = model.select_action(batch.obs, batch.instructions, generator)
         seconds += time.perf_counter() - start
@@ -122,9 +133,11 @@ def keypose_errors(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: in
 
 
 def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resume: bool = False,
-          progress: bool = True, stop_after: int | None = None) -> dict:
-    """Train (or resume) into ``run``; returns the log. ``stop_after`` ends the run after that
-    many steps of this call (a stand-in for a killed run, for tests)."""
+          progress: bool = True, stop_after: int | None = None, init: Path | None = None) -> dict:
+    """Train (or resume) into ``run``; returns the log. ``init``: stage 2, start from a stage-1
+    (``dynamics="none"``) checkpoint's weights, with the inherited parameters at
+    ``inherited_lr_scale`` x lr and the future-aware module's at lr. ``stop_after`` ends the run
+    after that many steps of this call (a stand-in for a killed run, for tests)."""
     config.check()
     run = Path(run)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -133,9 +146,23 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     if len(train_set) == 0:
         raise ValueError(f"no training keyframes under {str(data)!r} for {env_ids or 'any task'}")
     tasks = sorted({task_dir.name for task_dir, _, _ in train_set.samples})
+    if config.dynamics == "oracle":
+        for task_dir in sorted({d for d, _, _ in train_set.samples + val_set.samples}):
+            write_oracle_features(task_dir, config.dynamics_points, progress)
     torch.manual_seed(SEED)
     model = KeyposePolicy(config).to(device)
-    optimizer = torch.optim.AdamW(_param_groups(model, config.lr), betas=(0.9, 0.95))
+    inherited: set[str] = set()
+    if init is not None:
+        stage1 = load_checkpoint(init)
+        if stage1["config"]["dynamics"] != "none" or config.dynamics == "none":
+            raise ValueError(f"--init {str(init)!r}: stage 2 starts a dynamics={config.dynamics!r} policy from a "
+                             f"dynamics='none' backbone; got {stage1['config']['dynamics']!r} -> {config.dynamics!r}")
+        missing, unexpected = model.load_state_dict(stage1["model"], strict=False)
+        if unexpected or any(not k.startswith("future.") for k in missing):
+            raise ValueError(f"--init {str(init)!r} is a backbone of another shape (dim, layers); train it with this preset")
+        inherited = set(stage1["model"])
+    optimizer = torch.optim.AdamW(_param_groups(model, config.lr, inherited, config.inherited_lr_scale),
+                                  betas=(0.9, 0.95))
     generator = torch.Generator().manual_seed(SEED)
     step, log, best_val, order = 0, dict(train=[], val=[]), float("inf"), []
     last = run / "last.pt"
@@ -164,7 +191,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
             if len(order) < config.batch_size:
                 order += torch.randperm(len(train_set), generator=generator).tolist()
             indices, order = order[:config.batch_size], order[config.batch_size:]
-            batch = make_batch(train_set, indices, device)
+            batch = make_batch(train_set, indices, device, config.dynamics)
             model.train()
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
                 loss, parts = model.loss(batch.obs, batch.instructions, batch.keyposes, generator)
