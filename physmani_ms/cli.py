@@ -86,6 +86,18 @@ class EvalMerge:
 
 
 @dataclass
+class EvalCheckpoints:
+    """The paper's protocol over one policy's checkpoints: per task, mean +- std of the success
+    rate over the best 3 (by mean success) of the last 5, from their eval summary JSONs."""
+
+    inputs: tyro.conf.Positional[tuple[Path, ...]]
+    """Summary JSONs of physmani-ms eval, one per checkpoint, oldest first."""
+    best: int = 3
+    last: int = 5
+    json: Path = Path("outputs/eval/checkpoints.json")
+
+
+@dataclass
 class Train:
     """Train the keypose policy on demo datasets (multi-task); RUN/ gets last.pt, best.pt (lowest
     validation loss), log.json and loss.png. --resume continues a killed run."""
@@ -198,6 +210,19 @@ def _eval_merge(args: EvalMerge) -> None:
     print(markdown_table(summary))
 
 
+def _eval_checkpoints(args: EvalCheckpoints) -> None:
+    import json
+
+    from physmani_ms.atomic_io import write_text_atomic
+    from physmani_ms.eval.report import best_of_checkpoints, best_of_table
+
+    result = best_of_checkpoints(list(args.inputs), args.best, args.last)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.json, json.dumps(result, indent=2) + "\n")
+    write_text_atomic(args.json.with_suffix(".md"), best_of_table(result) + "\n")
+    print(best_of_table(result))
+
+
 def _train(args: Train) -> None:
     from physmani_ms.policy.config import preset
     from physmani_ms.policy.train import train
@@ -243,6 +268,7 @@ def _build_native(args: BuildNative) -> None:
 
 COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
             "expert": (Expert, _expert), "eval": (Eval, _eval), "eval-merge": (EvalMerge, _eval_merge),
+            "eval-checkpoints": (EvalCheckpoints, _eval_checkpoints),
             "train": (Train, _train), "collect": (Collect, _collect),
             "dataset-info": (DatasetInfo, _dataset_info), "build-native": (BuildNative, _build_native)}
 

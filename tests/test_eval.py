@@ -205,3 +205,24 @@ def test_bad_eval_input_is_one_line(argv, needle, tmp_path, capsys):
     assert main(["eval", *argv, "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and needle in err
+
+
+def test_best_three_of_the_last_five_checkpoints(tmp_path, capsys):
+    """Six checkpoints' summaries: the first is out (not among the last 5), and of the rest the
+    three best by mean success give mean and std per task, computed here by hand."""
+    rates = [(1.0, 1.0), (0.2, 0.4), (0.6, 0.8), (0.0, 0.2), (0.9, 0.5), (0.4, 0.4)]
+    paths = []
+    for i, (a, b) in enumerate(rates):
+        path = tmp_path / f"ckpt{i}.json"
+        path.write_text(json.dumps(dict(success_rate={"A-v1": a, "B-v1": b}, mean_success_rate=(a + b) / 2)))
+        paths.append(str(path))
+    assert main(["eval-checkpoints", *paths, "--json", str(tmp_path / "best.json")]) == 0
+    result = json.loads((tmp_path / "best.json").read_text())
+    chosen = [rates[2], rates[4], rates[5]]  # means 0.7, 0.7, 0.4 beat 0.3 and 0.1; ckpt0 is too old
+    assert result["chosen"] == [paths[2], paths[4], paths[5]]
+    for task, column in (("A-v1", 0), ("B-v1", 1)):
+        values = [r[column] for r in chosen]
+        mean = sum(values) / 3
+        std = math.sqrt(sum((v - mean) ** 2 for v in values) / 3)
+        assert result["success_rate"][task] == pytest.approx([mean, std])
+    assert "+-" in (tmp_path / "best.md").read_text()

@@ -88,6 +88,11 @@ def episodes_dir(json_path: Path) -> Path:
     return Path(json_path).with_name(Path(json_path).stem + "_episodes")
 
 
+def videos_dir(json_path: Path, settings: EvalSettings) -> Path | None:
+    """Where ``--video`` MP4s go (``<json stem>_videos/``), or None without ``--video``."""
+    return Path(json_path).with_name(Path(json_path).stem + "_videos") if settings.video else None
+
+
 def episode_path(json_path: Path, env_id: str, seed: int) -> Path:
     return episodes_dir(json_path) / env_id / f"seed_{seed:06d}.json"
 
@@ -141,8 +146,7 @@ def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_di
 
 def _run_job(settings: EvalSettings, json_path: Path, env_id: str, seed: int) -> dict:
     """One CPU episode, its record written at once (atomically); run in a worker process."""
-    video_dir = episodes_dir(json_path).with_name(Path(json_path).stem + "_videos") if settings.video else None
-    record = run_episodes(settings, env_id, [seed], video_dir)[0]
+    record = run_episodes(settings, env_id, [seed], videos_dir(json_path, settings))[0]
     write_text_atomic(episode_path(json_path, env_id, seed), json.dumps(record, indent=2) + "\n")
     return record
 
@@ -192,7 +196,7 @@ def evaluate(settings: EvalSettings, json_path: Path, progress: bool = True) -> 
 def _run_batched(settings: EvalSettings, json_path: Path, todo: list[tuple[str, int]], bar) -> None:
     """The GPU path: each task's seeds ``num_envs`` at a time (the last batch padded with its
     last seed, whose extra copies are dropped)."""
-    video_dir = episodes_dir(json_path).with_name(Path(json_path).stem + "_videos") if settings.video else None
+    video_dir = videos_dir(json_path, settings)
     n = settings.num_envs
     for env_id in settings.env_ids:
         seeds = [seed for task, seed in todo if task == env_id]

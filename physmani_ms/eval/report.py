@@ -1,6 +1,9 @@
 """Evaluation results: the summary JSON built from per-episode records, its Markdown table (the
 paper's Table 1 layout: success per task and the mean), and the merge of shards.
 
+:func:`best_of_checkpoints` is the paper's protocol over several checkpoints' summaries: per
+task, the mean and standard deviation over the ``best`` (3) by mean success of the ``last`` (5).
+
 Summary JSON: ``{"settings": {...}, "episodes": [{"env_id", "seed", "success", "steps",
 "failure", "decision_steps", "charged_latency_steps", "measured_latency_ms", "planning_s",
 "planning_failures", "wall_s"}], "success_rate": {env_id: rate}, "mean_success_rate": rate}``;
@@ -72,3 +75,33 @@ def merge_summaries(paths: list[Path]) -> dict:
                 raise ValueError(f"{str(path)!r} has another result for {key[0]} seed {key[1]}")
             episodes[key] = episode
     return summarize(settings, list(episodes.values()))
+
+
+def best_of_checkpoints(paths: list[Path], best: int = 3, last: int = 5) -> dict:
+    """The summaries of one policy's checkpoints, oldest first: of the ``last`` ones, the
+    ``best`` by mean success rate; per task and overall, the mean and (population) standard
+    deviation of their success rates. ``{"checkpoints": [...], "chosen": [...], "success_rate":
+    {env_id: [mean, std]}, "mean_success_rate": [mean, std]}``."""
+    if len(paths) < best:
+        raise ValueError(f"{len(paths)} checkpoint summaries; the best {best} of the last {last} needs at least {best}")
+    summaries = [json.loads(Path(p).read_text()) for p in paths][-last:]
+    kept = [str(p) for p in paths][-last:]
+    env_ids = [sorted(s["success_rate"]) for s in summaries]
+    if any(ids != env_ids[0] for ids in env_ids):
+        raise ValueError("the checkpoint summaries cover different tasks; evaluate each on the same --env-ids")
+    order = sorted(range(len(summaries)), key=lambda i: -summaries[i]["mean_success_rate"])[:best]
+    chosen = [summaries[i] for i in sorted(order)]
+    stats = lambda values: [float(np.mean(values)), float(np.std(values))]  # noqa: E731
+    return dict(checkpoints=kept, chosen=[kept[i] for i in sorted(order)],
+                success_rate={e: stats([s["success_rate"][e] for s in chosen]) for e in env_ids[0]},
+                mean_success_rate=stats([s["mean_success_rate"] for s in chosen]))
+
+
+def best_of_table(result: dict) -> str:
+    lines = [f"# Success, mean +- std over the best {len(result['chosen'])} of the last "
+             f"{len(result['checkpoints'])} checkpoints", "", "| env id | success |", "|---|---|"]
+    for env_id, (mean, std) in result["success_rate"].items():
+        lines.append(f"| {env_id} | {100 * mean:.1f} +- {100 * std:.1f}% |")
+    mean, std = result["mean_success_rate"]
+    lines.append(f"| **mean** | **{100 * mean:.1f} +- {100 * std:.1f}%** |")
+    return "\n".join(lines)

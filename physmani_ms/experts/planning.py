@@ -15,6 +15,7 @@ Conventions
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import mplib
@@ -34,6 +35,8 @@ JOINT_VELOCITY_LIMITS = VELOCITY_FRACTION * PANDA_MAX_JOINT_VELOCITY
 JOINT_ACCELERATION_LIMITS = ACCELERATION_FRACTION * PANDA_MAX_JOINT_ACCELERATION
 
 TCP_LINK = "panda_hand_tcp"
+TOPP_FAILURE = "Fail to parameterize path"  # mplib 0.1.1's RuntimeError when TOPP-RA finds no parameterisation
+logging.getLogger("toppra").setLevel(logging.ERROR)  # a failed parameterisation is handled: it is a None path
 _REST = np.array([0.0, -0.45, 0.0, -2.4, 0.0, 1.95, np.pi / 4])  # the tasks' start pose
 IK_SEEDS = tuple(_REST + np.array(d) for d in (
     [0, 0, 0, 0, 0, 0, 0], [0, 0.6, 0, 0.6, 0, 0, 0], [0.8, 0, 0, 0, 0, 0, 0], [-0.8, 0, 0, 0, 0, 0, 0],
@@ -144,20 +147,26 @@ class ArmPlanner:
         goal = next((g for g in (self.ik(pose, seed) for seed in [qpos, *IK_SEEDS]) if g is not None), None)
         if goal is None:
             return None
-        result = self.planner.plan_qpos_to_qpos(
+        return self._path(lambda: self.planner.plan_qpos_to_qpos(
             [self._full(goal)], self._full(qpos), time_step=self.dt,
             planning_time=self.planning_time, rrt_range=0.0, use_point_cloud=True,
-        )
-        return self._path(result)
+        ))
 
     def plan_screw(self, pose: sapien.Pose, qpos: np.ndarray) -> JointPath | None:
         """Straight-line-and-rotation (screw) path of the TCP to ``pose``, retimed by TOPP-RA;
         ``None`` if it leaves the reachable set or collides."""
-        result = self.planner.plan_screw(self._goal(pose), self._full(qpos), time_step=self.dt,
-                                         wrt_world=False)
-        return self._path(result)
+        return self._path(lambda: self.planner.plan_screw(self._goal(pose), self._full(qpos), time_step=self.dt,
+                                                          wrt_world=False))
 
-    def _path(self, result: dict) -> JointPath | None:
+    def _path(self, plan) -> JointPath | None:
+        """The path of mplib's ``plan()`` result, or ``None`` where it failed: a failed status,
+        or TOPP-RA finding no time-parameterisation (mplib raises ``RuntimeError`` then)."""
+        try:
+            result = plan()
+        except RuntimeError as err:
+            if str(err) != TOPP_FAILURE:
+                raise
+            return None
         if result["status"] != "Success" or len(result["position"]) == 0:
             return None
         return JointPath(np.asarray(result["position"])[:, :ARM_DOF])

@@ -6,6 +6,8 @@
   continues from it, and a resumed run ends with the same weights as an uninterrupted one (the
   batch order and the flow noise come from one torch generator whose state is saved, with the
   rest of the epoch's order);
+- ``checkpoints/step_XXXXXXX.pt``: the same, kept at every checkpoint (for the paper's best 3
+  of the last 5, ``physmani-ms eval-checkpoints``);
 - ``best.pt``: the same, at the lowest validation loss so far (validation every ``val_every``
   steps on the ``val`` split, with fixed noise, as the paper picks its checkpoint);
 - ``log.json`` (``{"train": [{step, loss, position, rotation, openness}], "val": [{step, loss}],
@@ -168,8 +170,9 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     last = run / "last.pt"
     if resume and last.exists():
         state = load_checkpoint(last)
-        if state["config"] != config.to_dict() or state["env_ids"] != list(env_ids):
-            changed = next((k for k, v in config.to_dict().items() if state["config"].get(k) != v), "env_ids")
+        same = lambda c: {k: v for k, v in c.items() if k != "steps"}  # noqa: E731  (a run may be extended)
+        if same(state["config"]) != same(config.to_dict()) or state["env_ids"] != list(env_ids):
+            changed = next((k for k, v in same(config.to_dict()).items() if state["config"].get(k) != v), "env_ids")
             raise ValueError(f"{str(last)!r} was trained with another {changed}; resume with the same settings "
                              "or use another --out")
         model.load_state_dict(state["model"])
@@ -211,12 +214,15 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
                     best_val = val
                     _save(run / "best.pt", checkpoint())
             if step % config.checkpoint_every == 0 or step == config.steps:
-                _save(last, checkpoint())
+                state = checkpoint()
+                _save(last, state)
+                _save(run / "checkpoints" / f"step_{step:07d}.pt", state)
                 write_log(run, log)
     finally:
         bar.close()
-    if step == config.steps and len(val_set) and "val_keyposes" not in log:
-        log["val_keyposes"] = keypose_errors(load_policy(run / "best.pt").to(device), val_set, config.batch_size, device)
+    if step == config.steps and len(val_set) and log.get("val_keyposes", {}).get("step") != step:
+        errors = keypose_errors(load_policy(run / "best.pt").to(device), val_set, config.batch_size, device)
+        log["val_keyposes"] = dict(errors, step=step)
         write_log(run, log)
     return log
 
