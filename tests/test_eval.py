@@ -226,3 +226,42 @@ def test_best_three_of_the_last_five_checkpoints(tmp_path, capsys):
         std = math.sqrt(sum((v - mean) ** 2 for v in values) / 3)
         assert result["success_rate"][task] == pytest.approx([mean, std])
     assert "+-" in (tmp_path / "best.md").read_text()
+
+
+class PointCloudProbe(FixedKeyposes):
+    """A point-cloud policy that records, at each query, what it saw against the stepping env."""
+
+    obs_mode = "pointcloud"
+
+    def query(self, task, obs, env_ids):
+        cloud = obs["pointcloud"]
+        target = int(task.moving_target.per_scene_id[0])
+        on_target = (cloud["segmentation"][0, :, 0] == target) & (cloud["xyzw"][0, :, 3] > 0)
+        self.seen.append(dict(obs_tcp=obs["extra"]["tcp_pose"][0].numpy(), tcp=task.agent.tcp_pose.raw_pose[0].numpy(),
+                              target_points=cloud["xyzw"][0, on_target, :3].numpy(),
+                              target=task.moving_target.pose.p[0].numpy()))
+        return super().query(task, obs, env_ids)
+
+    def reset(self, seeds, env_id):
+        super().reset(seeds, env_id)
+        self.seen = []
+
+
+def test_a_point_cloud_policy_sees_the_stepping_env_at_each_query():
+    """The loop steps in state mode and renders only at queries, through an observer env set
+    to the stepping env's state: what the policy sees is where the arm and target are."""
+    policy = PointCloudProbe([KeyposeCommand(_pose([0.0, 0.1, 0.2]), True), KeyposeCommand(_pose([0.05, 0.0, 0.15]), True)])
+    env = _env()
+    observer = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
+    try:
+        record = run_keypose_episodes(env, policy, ENV_ID, [0], 10, Latency.parse("0"), observer)[0]
+    finally:
+        env.close()
+        observer.close()
+    assert len(policy.seen) == len(record["decision_steps"]) >= 10
+    moved = max(np.linalg.norm(seen["target"] - policy.seen[0]["target"]) for seen in policy.seen)
+    assert moved > 0.02  # the target moved between queries
+    for seen in policy.seen:
+        np.testing.assert_allclose(seen["obs_tcp"], seen["tcp"], atol=1e-5)
+        assert len(seen["target_points"]) > 20
+        assert np.linalg.norm(seen["target_points"].mean(0) - seen["target"]) < 0.03

@@ -117,14 +117,21 @@ def _distance(a: sapien.Pose, b: sapien.Pose) -> float:
 
 
 def run_keypose_episodes(env, policy: KeyposePolicy, env_id: str, seeds: list[int], query_every: int,
-                         latency: Latency) -> list[dict]:
+                         latency: Latency, observer=None) -> list[dict]:
     """Reset the N envs of ``env`` with ``seeds`` (one each) and run ``policy`` in the closed
-    loop until every env has succeeded or truncated; one record per env (see ``_EnvLoop.record``)."""
+    loop until every env has succeeded or truncated; one record per env (see ``_EnvLoop.record``).
+
+    ``observer``: an env of the same id and kwargs in the policy's (rendered) obs mode. ``env``
+    then steps in ``state`` mode and is rendered only when the policy is queried: the observer is
+    reset with the same seeds (the scene's colours are drawn at reset), set to ``env``'s state
+    and observed. Without it, the policy gets ``env``'s own observation."""
     task = env.unwrapped
     n = task.num_envs
     if len(seeds) != n:
         raise ValueError(f"{len(seeds)} seeds for {n} envs; give one seed per env")
     obs, _ = env.reset(seed=seeds if n > 1 else seeds[0])
+    if observer is not None:
+        observer.reset(seed=seeds if n > 1 else seeds[0])
     policy.reset(seeds, env_id)
     planner = ArmPlanner(task)
     qpos = task.agent.robot.get_qpos()[:, :7].cpu().numpy().astype(np.float64)
@@ -134,6 +141,9 @@ def run_keypose_episodes(env, policy: KeyposePolicy, env_id: str, seeds: list[in
         asking = [i for i, loop in enumerate(loops) if loop.wants_query(query_every)]
         if asking:
             start = time.perf_counter()
+            if observer is not None:
+                observer.unwrapped.set_state_dict(task.get_state_dict())
+                obs = observer.unwrapped.get_obs()
             commands = policy.query(task, obs, asking)
             wall = time.perf_counter() - start
             delay = latency.steps(wall, task.control_timestep)

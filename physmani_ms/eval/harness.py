@@ -98,8 +98,10 @@ def episode_path(json_path: Path, env_id: str, seed: int) -> Path:
 
 
 def make_eval_env(env_id: str, obs_mode: str, settings: EvalSettings, video_dir: Path | None):
-    """The env a policy acts in (``pd_joint_pos``), with ``num_envs`` envs on the GPU sim when
-    more than one, wrapped in ``RecordEpisode`` (video only) when ``video_dir`` is given."""
+    """The env a policy acts in (``pd_joint_pos``, ``state`` mode; a policy that needs rendered
+    observations gets them from a second env in its ``obs_mode``, set to the first's state at
+    each query: see ``closed_loop.py``), with ``num_envs`` envs on the GPU sim when more than
+    one, wrapped in ``RecordEpisode`` (video only) when ``video_dir`` is given."""
     kwargs = dict(obs_mode=obs_mode)
     if settings.speed_scale is not None:
         kwargs["speed_scale"] = settings.speed_scale
@@ -123,7 +125,9 @@ def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_di
     """Evaluate ``seeds`` of ``env_id`` in one env (one seed per sub-env); their records."""
     policy = make_policy(settings.policy, env_id)
     start = time.perf_counter()
-    env = make_eval_env(env_id, "state" if isinstance(policy, StepPolicy) else policy.obs_mode, settings, video_dir)
+    env = make_eval_env(env_id, "state", settings, video_dir)
+    rendered = not isinstance(policy, StepPolicy) and policy.obs_mode != "state"
+    observer = make_eval_env(env_id, policy.obs_mode, settings, None) if rendered else None
     try:
         if isinstance(policy, StepPolicy):
             env.reset(seed=seeds[0])
@@ -133,11 +137,13 @@ def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_di
                             planning_s=None, planning_failures=0)]
         else:
             records = run_keypose_episodes(env, policy, env_id, seeds, settings.query_every,
-                                           Latency.parse(settings.latency))
+                                           Latency.parse(settings.latency), observer)
         if video_dir is not None:
             env.flush_video(name=f"{env_id}_seed{seeds[0]:06d}" + (f"-{seeds[-1]:06d}" if len(seeds) > 1 else ""))
     finally:
         env.close()
+        if observer is not None:
+            observer.close()
     wall = time.perf_counter() - start
     for record in records:
         record["wall_s"] = round(wall / len(records), 3)
