@@ -156,6 +156,7 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tm
         assert torch.equal(whole[name], resumed[name]), name
     log = json.loads((tmp_path / "killed" / "log.json").read_text())
     assert [e["step"] for e in log["train"]] == [1, 2, 3, 4] and (tmp_path / "killed" / "loss.png").exists()
+    assert sorted(p.name for p in (tmp_path / "killed" / "checkpoints").glob("*.pt")) == ["step_0000002.pt", "step_0000004.pt"]
     with pytest.raises(ValueError, match="trained with another dim"):
         train(preset("small", steps=4, **dict(TINY, dim=24)), dataset, [ENV_ID], tmp_path / "killed", resume=True,
               progress=False)

@@ -49,7 +49,8 @@ class PolicyConfig:
     through the future-aware module (world_model is not wired in yet)."""
     dynamics_points: int = 2048
     """Gaussians per observation (PhysMani: 30000 from the world model)."""
-    future_neighbours: int = 16
+    future_neighbours: int = 8
+    """K nearest Gaussians per scene token (PhysMani: 16; the small preset halves the module's cost)."""
     future_radius: float = 0.1
     """m; neighbours farther than this are masked (PhysMani: 0.2 in its normalised coordinates)."""
     future_blocks: int = 3
@@ -64,9 +65,9 @@ class PolicyConfig:
     # training
     lr: float = 1e-4
     batch_size: int = 8
-    steps: int = 600
-    val_every: int = 100
-    checkpoint_every: int = 100
+    steps: int = 2400
+    val_every: int = 200
+    checkpoint_every: int = 200
     grad_clip: float = 10.0
 
     def check(self) -> None:
@@ -94,6 +95,7 @@ PRESETS = {
     "paper": PolicyConfig(dim=120, heads=8, encoder_widths=(64, 128, 256), scene_language_layers=2,
                           proprio_layers=3, trajectory_language_layers=1, trajectory_scene_layers=2,
                           self_attention_layers=4, branch_layers=2, max_instruction_words=53,
+                          dynamics_points=30_000, future_neighbours=16,
                           batch_size=64, steps=110_000, val_every=4000, checkpoint_every=4000),
 }
 

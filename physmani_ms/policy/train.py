@@ -6,7 +6,7 @@
   continues from it, and a resumed run ends with the same weights as an uninterrupted one (the
   batch order and the flow noise come from one torch generator whose state is saved, with the
   rest of the epoch's order);
-- ``checkpoints/step_XXXXXXX.pt``: the same, kept at every checkpoint (for the paper's best 3
+- ``checkpoints/step_XXXXXXX.pt``: the same, the last 5 checkpoints (for the paper's best 3
   of the last 5, ``physmani-ms eval-checkpoints``);
 - ``best.pt``: the same, at the lowest validation loss so far (validation every ``val_every``
   steps on the ``val`` split, with fixed noise, as the paper picks its checkpoint);
@@ -40,6 +40,7 @@ from physmani_ms.policy.observation import PolicyObservation, from_keyframe
 
 SEED = 0
 VAL_SEED = 1234
+KEEP_CHECKPOINTS = 5  # the paper's protocol reads the last 5
 
 
 @dataclass
@@ -217,6 +218,8 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
                 state = checkpoint()
                 _save(last, state)
                 _save(run / "checkpoints" / f"step_{step:07d}.pt", state)
+                for old in sorted((run / "checkpoints").glob("step_*.pt"))[:-KEEP_CHECKPOINTS]:
+                    old.unlink()
                 write_log(run, log)
     finally:
         bar.close()
