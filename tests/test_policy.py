@@ -315,3 +315,17 @@ def test_stage_two_starts_from_the_backbone_with_the_inherited_at_a_tenth(datase
     with pytest.raises(ValueError, match="stage 2 starts a dynamics='oracle' policy from a dynamics='none' backbone"):
         train(preset("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY), dataset, [ENV_ID],
               tmp_path / "stage3", progress=False, init=tmp_path / "stage2" / "last.pt")
+
+
+def test_a_corrupt_feature_cache_is_one_line(dataset, tmp_path):
+    from physmani_ms.policy.features import CACHE, load_features, write_oracle_features
+
+    import shutil
+
+    task_dir = tmp_path / ENV_ID
+    shutil.copytree(dataset / ENV_ID, task_dir)
+    path = write_oracle_features(task_dir, 256, progress=False)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
+    with pytest.raises(ValueError) as err:
+        load_features(task_dir, "traj_0", 0)
+    assert "\n" not in str(err.value) and f"corrupt feature cache {str(task_dir / CACHE)!r}" in str(err.value)
