@@ -42,7 +42,7 @@ def make_render_env(env_id: str) -> gym.Env:
 def observe(env: gym.Env, state: dict) -> dict[str, np.ndarray]:
     """Set one recorded env state (a dict of [D] arrays) and take the frame's observation."""
     task = env.unwrapped
-    task.set_state_dict({k: _batched(v) for k, v in state.items()})
+    task.set_state_dict(batched_state(state))
     obs = task.get_obs()
     return frame_from_obs(task, obs)
 
@@ -66,9 +66,11 @@ def frame_from_obs(task, obs: dict) -> dict[str, np.ndarray]:
     )
 
 
-def _batched(value):
+def batched_state(value):
+    """One recorded env state (nested dicts of [D] arrays) as a batch of one ([1, D] arrays),
+    as ``set_state_dict`` takes it."""
     if isinstance(value, dict):
-        return {k: _batched(v) for k, v in value.items()}
+        return {k: batched_state(v) for k, v in value.items()}
     return np.asarray(value)[None]
 
 

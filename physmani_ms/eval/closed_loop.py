@@ -28,7 +28,7 @@ import sapien
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import KeyposeCommand, KeyposePolicy
 from physmani_ms.experts.base import CLOSED, OPEN
-from physmani_ms.experts.planning import ArmPlanner
+from physmani_ms.experts.planning import ArmPlanner, angle_between
 
 GRIP_STEPS = 6
 """Control steps the arm holds after a gripper change before the keypose counts as reached (the
@@ -113,7 +113,7 @@ def plan_to(planner: ArmPlanner, start: np.ndarray, pose: np.ndarray) -> np.ndar
 
 def _distance(a: sapien.Pose, b: sapien.Pose) -> float:
     """Position distance (m) plus rotation angle (rad) between two poses."""
-    return float(np.linalg.norm(a.p - b.p)) + 2 * float(np.arccos(min(1.0, abs(float(np.dot(a.q, b.q))))))
+    return float(np.linalg.norm(a.p - b.p)) + angle_between(a.q, b.q)
 
 
 def run_keypose_episodes(env, policy: KeyposePolicy, env_id: str, seeds: list[int], query_every: int,

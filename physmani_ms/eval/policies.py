@@ -26,6 +26,7 @@ import torch
 from physmani_ms.data.instructions import instruction_for
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.base import down_pose
+from physmani_ms.experts.planning import angle_between
 from physmani_ms.experts.runner import make_expert_env
 
 POLICY_NAMES = ("expert", "expert-keyposes", "random")
@@ -139,8 +140,8 @@ class ExpertKeyposePolicy(KeyposePolicy):
 
 
 def _reached(tcp: np.ndarray, pose: np.ndarray) -> bool:
-    angle = 2 * math.acos(min(1.0, abs(float(np.dot(tcp[3:], pose[3:])))))
-    return float(np.linalg.norm(tcp[:3] - pose[:3])) < REACHED_POSITION and angle < REACHED_ANGLE
+    return (float(np.linalg.norm(tcp[:3] - pose[:3])) < REACHED_POSITION
+            and angle_between(tcp[3:].astype(np.float64), pose[3:].astype(np.float64)) < REACHED_ANGLE)
 
 
 class CheckpointPolicy(KeyposePolicy):

@@ -120,7 +120,7 @@ class ArmPlanner:
         if np.any(qpos < limits[:, 0]) or np.any(qpos > limits[:, 1]):
             return None
         reached = self.tcp_pose(qpos)
-        error = np.linalg.norm(reached.p - pose.p) + _angle_between(reached.q, pose.q)
+        error = np.linalg.norm(reached.p - pose.p) + angle_between(reached.q, pose.q)
         return qpos if error < tolerance else None
 
     def clear_of(self, positions: np.ndarray, points_at, radius: float) -> bool:
@@ -172,6 +172,6 @@ class ArmPlanner:
         return JointPath(np.asarray(result["position"])[:, :ARM_DOF])
 
 
-def _angle_between(q1: np.ndarray, q2: np.ndarray) -> float:
+def angle_between(q1: np.ndarray, q2: np.ndarray) -> float:
     """Rotation angle (rad) between two wxyz unit quaternions."""
     return 2 * np.arccos(min(1.0, abs(float(np.dot(q1, q2)))))

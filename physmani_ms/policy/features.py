@@ -23,6 +23,7 @@ from mani_skill.trajectory.utils import index_dict
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path
+from physmani_ms.data.observations import batched_state
 from physmani_ms.experts.runner import make_expert_env
 from physmani_ms.policy.dynamics import oracle_components
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
@@ -69,7 +70,7 @@ def write_oracle_features(task_dir: Path, count: int, progress: bool = True) -> 
                 steps = frames["step"][:]
                 centres, comps = [], []
                 for f_index, step in enumerate(steps):
-                    env.unwrapped.set_state_dict(_batched(index_dict(trajs[name]["env_states"], int(step))))
+                    env.unwrapped.set_state_dict(batched_state(index_dict(trajs[name]["env_states"], int(step))))
                     sample = {k: frames[k][f_index] for k in ("rgb", "depth", "segmentation", "intrinsic_cv", "extrinsic_cv")}
                     sample["proprio_history"] = np.zeros((1, 8), dtype=np.float32)
                     feats = oracle_dynamics(env.unwrapped, from_keyframe(sample), count, [episode["episode_seed"]], int(step))
@@ -99,6 +100,3 @@ def load_features(task_dir: Path, episode: str, step: int) -> tuple[torch.Tensor
     except (OSError, KeyError) as err:
         raise ValueError(f"corrupt feature cache {str(path)!r}: no {episode} ({err}); delete it to rebuild") from None
 
-
-def _batched(value):
-    return {k: _batched(v) for k, v in value.items()} if isinstance(value, dict) else np.asarray(value)[None]

@@ -15,21 +15,16 @@ Ablations (Table 4): ``use_velocity=False`` keeps the offsets only (keys and val
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
-from physmani_ms.policy.layers import AttentionLayer
+from physmani_ms.policy.layers import AttentionLayer, sinusoids
 
 
 def velocity_sinusoids(components: torch.Tensor, dim: int) -> torch.Tensor:
-    """[..., 6] -> [..., dim]: tanh(v) * 1000, then dim / 6 sinusoid channels per component."""
-    per = dim // 6
-    half = per // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=components.device, dtype=torch.float32) / half)
-    angles = (torch.tanh(components.float()) * 1000)[..., None] * freqs  # [..., 6, half]
-    return torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(-2)
+    """[..., 6] -> [..., 6 * (dim // 6)]: tanh(v) * 1000 through dim / 6 sinusoid channels per
+    component (PhysMani's code)."""
+    return sinusoids(torch.tanh(components.float()), dim // 6).flatten(-2)
 
 
 class FutureAwareModule(nn.Module):

@@ -72,9 +72,10 @@ def density_sample(features: torch.Tensor, valid: torch.Tensor, count: int, neig
     return order[:, :count]
 
 
-def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
-    """[B] flow times in [0, 1] -> [B, dim] sinusoids (frequencies 1 .. 1000 over t * 1000)."""
+def sinusoids(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """[...] values in about [-1, 1] -> [..., dim]: sin and cos of 1000 x times frequencies
+    10000^(-i / (dim / 2)). Embeds the flow time (x = t) and the velocity components."""
     half = dim // 2
-    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
-    angles = 1000 * t[:, None].float() * freqs
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=x.device, dtype=torch.float32) / half)
+    angles = 1000 * x[..., None].float() * freqs
     return torch.cat([angles.sin(), angles.cos()], dim=-1)

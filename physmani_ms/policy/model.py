@@ -30,7 +30,7 @@ from torch import nn
 from physmani_ms.data.instructions import PARAPHRASES
 from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.future_aware import FutureAwareModule
-from physmani_ms.policy.layers import AttentionLayer, density_sample, time_embedding
+from physmani_ms.policy.layers import AttentionLayer, density_sample, sinusoids
 from physmani_ms.policy.observation import PolicyObservation
 from physmani_ms.policy.rotation import quat_to_6d, sixd_to_quat
 
@@ -177,7 +177,7 @@ class KeyposePolicy(nn.Module):
         at flow times ``t`` [B], given :meth:`context`."""
         tokens, pos, mask, language, lang_mask = (ctx[k] for k in ("tokens", "pos", "mask", "language", "lang_mask"))
         sampled, sampled_pos, sampled_mask = ctx["sampled"], ctx["sampled_pos"], ctx["sampled_mask"]
-        cond = self.time_mlp(time_embedding(t, self.config.dim)) + ctx["proprio"]
+        cond = self.time_mlp(sinusoids(t, self.config.dim)) + ctx["proprio"]
         traj = self.trajectory_in(x_t)[:, None]
         traj_pos = self.denormalize_position(x_t[:, None, :3].clamp(-1.5, 1.5))
         for layer in self.trajectory_language:

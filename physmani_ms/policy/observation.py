@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from physmani_ms.world_model.gaussians import unproject
+
 
 @dataclass
 class PolicyObservation:
@@ -79,16 +81,8 @@ def from_pointcloud_obs(obs: dict, proprio_history: torch.Tensor | None = None) 
 def from_keyframe(sample: dict) -> PolicyObservation:
     """From one ``KeyposeDataset`` sample (unbatched arrays; see ``data/dataset.py``), B = 1."""
     depth = torch.as_tensor(np.asarray(sample["depth"]), dtype=torch.float64) / 1000  # [C, H, W] m
-    c, h, w = depth.shape
-    k = torch.as_tensor(np.asarray(sample["intrinsic_cv"]), dtype=torch.float64)  # [C, 3, 3]
-    extrinsic = torch.as_tensor(np.asarray(sample["extrinsic_cv"]), dtype=torch.float64)  # [C, 3, 4]
-    v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64) + 0.5, torch.arange(w, dtype=torch.float64) + 0.5,
-                          indexing="ij")
-    x = (u - k[:, None, None, 0, 2]) / k[:, None, None, 0, 0] * depth
-    y = (v - k[:, None, None, 1, 2]) / k[:, None, None, 1, 1] * depth
-    cam = torch.stack([x, y, depth], dim=-1)  # [C, H, W, 3], OpenCV camera frame
-    rot, trans = extrinsic[:, :3, :3], extrinsic[:, :3, 3]  # world -> camera: cam = R world + t
-    world = torch.einsum("cji,chwj->chwi", rot, cam - trans[:, None, None, :])
+    world = unproject(depth, torch.as_tensor(np.asarray(sample["intrinsic_cv"])),
+                      torch.as_tensor(np.asarray(sample["extrinsic_cv"])))
     return PolicyObservation(
         rgb=torch.as_tensor(np.asarray(sample["rgb"]))[None], xyz=world.float()[None], valid=(depth > 0)[None],
         segmentation=torch.as_tensor(np.asarray(sample["segmentation"]))[None],

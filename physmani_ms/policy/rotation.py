@@ -6,15 +6,7 @@ from __future__ import annotations
 
 import torch
 
-
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """[..., 4] wxyz -> [..., 3, 3]."""
-    w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(*q.shape[:-1], 3, 3)
+from physmani_ms.world_model.rasterizer import quat_to_rotmat as quat_to_matrix  # [..., 4] wxyz -> [..., 3, 3]
 
 
 def matrix_to_quat(m: torch.Tensor) -> torch.Tensor:

@@ -31,6 +31,19 @@ INIT_SCALE = 0.04
 INIT_OPACITY = 0.99
 
 
+def unproject(depth: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor) -> torch.Tensor:
+    """World points [C, H, W, 3] of every pixel centre (u + 0.5, v + 0.5) at its depth [C, H, W]
+    (m, OpenCV z), with intrinsics ``Ks`` [C, 3, 3] and world -> OpenCV camera ``viewmats``
+    [C, 3 or 4, 4]. Pixels without a return (depth 0) come out at the camera centre."""
+    C, H, W = depth.shape
+    v, u = torch.meshgrid(torch.arange(H, dtype=depth.dtype) + 0.5, torch.arange(W, dtype=depth.dtype) + 0.5,
+                          indexing="ij")
+    K = Ks.to(depth.dtype)[:, None, None]
+    cam = torch.stack([(u - K[..., 0, 2]) * depth / K[..., 0, 0], (v - K[..., 1, 2]) * depth / K[..., 1, 1], depth], -1)
+    R, t = viewmats[:, :3, :3].to(depth.dtype), viewmats[:, :3, 3].to(depth.dtype)
+    return (cam - t[:, None, None]) @ R[:, None]  # R^T (x_cam - t), row vectors
+
+
 @dataclass
 class RGBDFrame:
     rgb: torch.Tensor
@@ -85,22 +98,12 @@ class RGBDFrame:
         """World points [M, 3], their colours [M, 3] and segmentation ids [M] (-1 without
         segmentation) of every pixel with a depth return, within ``mask`` [C, H, W] if given
         (pixel centres at integer + 0.5)."""
-        C, H, W = self.depth.shape
-        v, u = torch.meshgrid(torch.arange(H) + 0.5, torch.arange(W) + 0.5, indexing="ij")
-        pts, cols, labels = [], [], []
-        for c in range(C):
-            valid = self.depth[c] > 0
-            if mask is not None:
-                valid &= mask[c]
-            z = self.depth[c][valid]
-            K = self.Ks[c]
-            cam = torch.stack([(u[valid] - K[0, 2]) * z / K[0, 0], (v[valid] - K[1, 2]) * z / K[1, 1], z], -1)
-            R, t = self.viewmats[c, :3, :3], self.viewmats[c, :3, 3]
-            pts.append((cam - t) @ R)  # R^T (x_cam - t)
-            cols.append(self.rgb[c][valid])
-            labels.append(self.segmentation[c][valid] if self.segmentation is not None
-                          else torch.full((len(z),), -1, dtype=torch.long))
-        return torch.cat(pts), torch.cat(cols), torch.cat(labels)
+        valid = self.depth > 0
+        if mask is not None:
+            valid &= mask
+        labels = (self.segmentation[valid] if self.segmentation is not None
+                  else torch.full((int(valid.sum()),), -1, dtype=torch.long))
+        return unproject(self.depth, self.Ks, self.viewmats)[valid], self.rgb[valid], labels
 
 
 class Gaussians(nn.Module):
