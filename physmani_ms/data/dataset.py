@@ -91,12 +91,9 @@ def fix_task(task_dir: Path) -> bool:
 
 def _check_meta(meta_path: Path, meta: dict) -> None:
     """``trajectory.json`` has ``env_info.env_id``, an ``env_info.env_kwargs`` dict and episodes."""
-    try:
-        complete = isinstance(meta["env_info"]["env_kwargs"], dict) and bool(meta["env_info"]["env_id"])
-        complete = complete and isinstance(meta["episodes"], list)
-    except (KeyError, TypeError):
-        complete = False
-    if not complete:
+    env_info = meta.get("env_info") if isinstance(meta, dict) else None
+    if not (isinstance(env_info, dict) and env_info.get("env_id") and isinstance(env_info.get("env_kwargs"), dict)
+            and isinstance(meta.get("episodes"), list)):
         raise _corrupt(meta_path, "no env_info.env_id, env_info.env_kwargs or episodes")
 
 

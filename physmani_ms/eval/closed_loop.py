@@ -152,7 +152,7 @@ def run_keypose_episodes(env, policy: KeyposePolicy, env_id: str, seeds: list[in
                 loop.pending, loop.since_query, loop.reached = (step + delay, command), 0, False
                 loop.decision_steps.append(step)
                 loop.charged_latency_steps.append(delay)
-                loop.measured_latency_ms.append(1000 * wall / len(asking))
+                loop.measured_latency_ms.append(1000 * wall)  # the batched query's wall time, as charged
         for loop in loops:
             if loop.pending is not None and step >= loop.pending[0]:
                 _start_keypose(loop, planner, loop.pending[1])

@@ -156,10 +156,10 @@ class CheckpointPolicy(KeyposePolicy):
     def __init__(self, path: str, env_id: str):
         from physmani_ms.policy.train import load_checkpoint, load_policy
 
-        trained_on = load_checkpoint(path)["tasks"]
-        if env_id not in trained_on:
-            raise ValueError(f"checkpoint {path!r} was trained on {', '.join(trained_on)}, not {env_id!r}")
-        self.name, self.model = path, load_policy(path)
+        state = load_checkpoint(path)
+        if env_id not in state["tasks"]:
+            raise ValueError(f"checkpoint {path!r} was trained on {', '.join(state['tasks'])}, not {env_id!r}")
+        self.name, self.model = path, load_policy(state)
 
     def reset(self, seeds: list[int], env_id: str) -> None:
         self.seeds = seeds

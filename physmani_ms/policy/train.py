@@ -87,14 +87,17 @@ def load_checkpoint(path: Path) -> dict:
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
         PolicyConfig.from_dict(state["config"])
-        state["model"], state["tasks"]  # noqa: B018  (present in every checkpoint)
+        missing = sorted({"model", "tasks"} - set(state))
     except (KeyError, TypeError, RuntimeError, EOFError, OSError, pickle.UnpicklingError) as err:
         raise ValueError(f"{str(path)!r} is not a physmani-ms policy checkpoint ({type(err).__name__})") from None
+    if missing:
+        raise ValueError(f"{str(path)!r} is not a physmani-ms policy checkpoint (no {', '.join(missing)})")
     return state
 
 
-def load_policy(path: Path) -> KeyposePolicy:
-    state = load_checkpoint(path)
+def load_policy(path: Path | dict) -> KeyposePolicy:
+    """The model of a checkpoint file, or of a checkpoint dict already loaded, in eval mode."""
+    state = load_checkpoint(path) if not isinstance(path, dict) else path
     model = KeyposePolicy(PolicyConfig.from_dict(state["config"]))
     model.load_state_dict(state["model"])
     return model.eval()
