@@ -111,6 +111,8 @@ class Train:
     dynamics: str = "none"
     """none (the 3DFA backbone alone) or oracle (the simulator's velocities through the
     future-aware module; world_model is not wired in yet)."""
+    head: str = "flow"
+    """flow (3DFA's rectified flow) or ddpm (3D Diffuser Actor's denoising diffusion)."""
     init: Path | None = None
     """Stage 2: start from this stage-1 (dynamics none) checkpoint, inherited weights at 0.1x lr."""
     steps: int | None = None
@@ -227,7 +229,7 @@ def _train(args: Train) -> None:
     from physmani_ms.policy.config import preset
     from physmani_ms.policy.train import train
 
-    overrides = dict(dynamics=args.dynamics) | ({} if args.steps is None else dict(steps=args.steps))
+    overrides = dict(dynamics=args.dynamics, head=args.head) | ({} if args.steps is None else dict(steps=args.steps))
     log = train(preset(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume,
                 init=args.init)
     val = log["val"][-1]["loss"] if log["val"] else float("nan")

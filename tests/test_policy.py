@@ -132,7 +132,7 @@ def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch):
         return (x_t - x0) / t[:, None], torch.full((x_t.shape[0],), 5.0)
 
     monkeypatch.setattr(model, "context", lambda obs, instructions: {})
-    monkeypatch.setattr(model, "velocity", exact)
+    monkeypatch.setattr(model, "predict", exact)
     obs = type("Obs", (), dict(rgb=torch.zeros(1), xyz=torch.zeros(1)))()
     out = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))[0]
     np.testing.assert_allclose(out[:3].numpy(), keypose[0, :3].numpy(), atol=1e-5)
@@ -162,10 +162,12 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tm
               progress=False)
 
 
-def test_training_fits_a_batch(dataset):
-    """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps."""
+@pytest.mark.parametrize("head", ["flow", "ddpm"])
+def test_training_fits_a_batch(dataset, head):
+    """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
+    either head over the same trunk."""
     torch.manual_seed(0)
-    model = KeyposePolicy(preset("small", **TINY))
+    model = KeyposePolicy(preset("small", head=head, **TINY))
     batch = make_batch(KeyposeDataset(dataset, "train", history=3), [0, 1, 2, 3], torch.device("cpu"))
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 
-HEADS = ("flow",)
+HEADS = ("flow", "ddpm")
 DYNAMICS = ("none", "oracle")
 
 
@@ -34,9 +34,11 @@ class PolicyConfig:
     max_instruction_words: int = 16
     # action
     head: str = "flow"
-    """flow: 3DFA's rectified flow (the only one implemented yet)."""
+    """flow: 3DFA's rectified flow; ddpm: 3D Diffuser Actor's denoising diffusion (heads.py)."""
     flow_steps: int = 10
-    """Euler steps at inference (PhysMani: 10)."""
+    """flow: Euler steps at inference (PhysMani: 10)."""
+    diffusion_steps: int = 100
+    """ddpm: training steps, all run at inference (3DDA: 100)."""
     time_logit_std: float = 1.5
     """Training flow times t ~ sigmoid(N(0, std))."""
     position_weight: float = 30.0

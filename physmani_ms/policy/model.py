@@ -17,9 +17,10 @@ Inputs: a :class:`~physmani_ms.policy.observation.PolicyObservation` and instruc
    [trajectory; sampled scene] (RoPE + AdaLN); position and rotation branches read it out, and
    the openness logit is read from the position branch.
 
-Rectified flow (3DFA): x_t = (1 - t) x_0 + t eps with t ~ sigmoid(N(0, s)); the model predicts
-the velocity eps - x_0 (loss: weighted L1 on position and rotation, BCE on openness); inference
-integrates from x_1 = eps to t = 0 in ``flow_steps`` Euler steps.
+The head (``heads.py``) makes the noisy keypose and its target: 3DFA's rectified flow
+(``head="flow"``, the trunk predicts a velocity) or 3DDA's DDPM (``head="ddpm"``, it predicts the
+noise). Loss, as both: 30 L1 on position + 10 L1 on rotation of the prediction against the
+target, + BCE on openness.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from torch import nn
 from physmani_ms.data.instructions import PARAPHRASES
 from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.future_aware import FutureAwareModule
+from physmani_ms.policy.heads import make_head
 from physmani_ms.policy.layers import AttentionLayer, density_sample, sinusoids
 from physmani_ms.policy.observation import PolicyObservation
 from physmani_ms.policy.rotation import quat_to_6d, sixd_to_quat
@@ -112,6 +114,7 @@ class KeyposePolicy(nn.Module):
         self.position_branch = layers(config.branch_layers, adaln=True)
         self.rotation_branch = layers(config.branch_layers, adaln=True)
         self.position_out, self.rotation_out, self.open_out = _mlp(d, d, 3), _mlp(d, d, 6), _mlp(d, d, 1)
+        self.head = make_head(config)
         lo, hi = torch.tensor(config.workspace, dtype=torch.float32).unbind(-1)
         self.register_buffer("workspace_lo", lo, persistent=False)
         self.register_buffer("workspace_hi", hi, persistent=False)
@@ -156,7 +159,7 @@ class KeyposePolicy(nn.Module):
         return tokens, pos, mask, language, lang_mask
 
     def context(self, obs: PolicyObservation, instructions: list[str]) -> dict:
-        """Everything the flow velocity needs that does not depend on the flow time: the scene
+        """Everything the head's prediction needs that does not depend on its time: the scene
         and language tokens, the density-sampled scene tokens and the proprioception embedding."""
         tokens, pos, mask, language, lang_mask = self.encode_scene(obs, instructions)
         b = tokens.shape[0]
@@ -172,9 +175,9 @@ class KeyposePolicy(nn.Module):
                     proprio=self.proprio_out(slots.reshape(b, -1)), sampled=gather(tokens), sampled_pos=gather(pos),
                     sampled_mask=torch.gather(mask, 1, keep))
 
-    def velocity(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
-        """Predicted flow velocity [B, 9] and openness logit [B] for noisy actions ``x_t`` [B, 9]
-        at flow times ``t`` [B], given :meth:`context`."""
+    def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
+        """The head's prediction [B, 9] (flow: velocity; ddpm: noise) and the openness logit [B]
+        for noisy actions ``x_t`` [B, 9] at head times ``t`` [B], given :meth:`context`."""
         tokens, pos, mask, language, lang_mask = (ctx[k] for k in ("tokens", "pos", "mask", "language", "lang_mask"))
         sampled, sampled_pos, sampled_mask = ctx["sampled"], ctx["sampled_pos"], ctx["sampled_mask"]
         cond = self.time_mlp(sinusoids(t, self.config.dim)) + ctx["proprio"]
@@ -194,26 +197,22 @@ class KeyposePolicy(nn.Module):
             position = layer(position, position, joint_pos, joint_pos, joint_mask, cond)
         for layer in self.rotation_branch:
             rotation = layer(rotation, rotation, joint_pos, joint_pos, joint_mask, cond)
-        velocity = torch.cat([self.position_out(position[:, 0]), self.rotation_out(rotation[:, 0])], dim=-1)
-        return velocity, self.open_out(position[:, 0])[:, 0]
+        prediction = torch.cat([self.position_out(position[:, 0]), self.rotation_out(rotation[:, 0])], dim=-1)
+        return prediction, self.open_out(position[:, 0])[:, 0]
 
     # ---------------------------------------------------------------- training and inference
     def loss(self, obs: PolicyObservation, instructions: list[str], keypose: torch.Tensor,
              generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-        """Rectified-flow loss for target keyposes [B, 8]; returns (loss, its parts)."""
+        """The head's loss for target keyposes [B, 8]; returns (loss, its parts)."""
         x0 = self.encode_action(keypose)
         b = x0.shape[0]
         if obs.components is not None and self.config.velocity_dropout > 0:
             keep = (torch.rand(b, generator=generator) >= self.config.velocity_dropout).float().to(x0.device)
             obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})
-        # noise drawn on the generator's device (CPU by default), then moved: reproducible anywhere
-        t = torch.sigmoid(torch.randn(b, generator=generator) * self.config.time_logit_std).to(x0.device)
-        eps = torch.randn(x0.shape, generator=generator).to(x0.device)
-        x_t = (1 - t[:, None]) * x0 + t[:, None] * eps
-        velocity, open_logit = self.velocity(self.context(obs, instructions), x_t, t)
-        target = eps - x0
-        parts = dict(position=(velocity[:, :3] - target[:, :3]).abs().mean(),
-                     rotation=(velocity[:, 3:] - target[:, 3:]).abs().mean(),
+        x_t, t, target = self.head.noisy(x0, generator)
+        prediction, open_logit = self.predict(self.context(obs, instructions), x_t, t)
+        parts = dict(position=(prediction[:, :3] - target[:, :3]).abs().mean(),
+                     rotation=(prediction[:, 3:] - target[:, 3:]).abs().mean(),
                      openness=nn.functional.binary_cross_entropy_with_logits(open_logit, keypose[:, 7]))
         total = (self.config.position_weight * parts["position"] + self.config.rotation_weight * parts["rotation"]
                  + parts["openness"])
@@ -224,12 +223,13 @@ class KeyposePolicy(nn.Module):
                       generator: torch.Generator | None = None) -> torch.Tensor:
         """The next keypose [B, 8] (world xyz, wxyz, openness in {0, 1})."""
         ctx = self.context(obs, instructions)
-        b = obs.rgb.shape[0]
-        x = torch.randn((b, ACTION_DIM), generator=generator).to(obs.xyz.device)
-        steps = self.config.flow_steps
-        for i in range(steps):
-            t = torch.full((b,), 1 - i / steps, device=x.device)
-            velocity, open_logit = self.velocity(ctx, x, t)
-            x = x - velocity / steps
+        logits = []
+
+        def predict(x_t, t):
+            prediction, open_logit = self.predict(ctx, x_t, t)
+            logits.append(open_logit)
+            return prediction
+
+        x = self.head.sample(predict, (obs.rgb.shape[0], ACTION_DIM), obs.xyz.device, generator)
         return torch.cat([self.denormalize_position(x[:, :3]), sixd_to_quat(x[:, 3:]),
-                          (open_logit > 0).float()[:, None]], dim=-1)
+                          (logits[-1] > 0).float()[:, None]], dim=-1)
