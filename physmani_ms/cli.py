@@ -109,8 +109,15 @@ class Train:
     preset: str = "small"
     """small (CPU minutes) or paper (3DFA's numbers)."""
     dynamics: str = "none"
-    """none (the 3DFA backbone alone) or oracle (the simulator's velocities through the
-    future-aware module; world_model is not wired in yet)."""
+    """none (the 3DFA backbone alone), or through the future-aware module: world_model (the
+    online world model's Gaussians; features cached as wm-features does, computed if missing) or
+    oracle (the simulator's velocities)."""
+    world_model_preset: str = "small"
+    """world_model: the world model's preset."""
+    train_episodes: int | None = None
+    """Train on the first N train-split episodes per task (default: all)."""
+    val_episodes: int | None = None
+    """Validate on the first N val-split episodes per task (default: all)."""
     head: str = "flow"
     """flow (3DFA's rectified flow) or ddpm (3D Diffuser Actor's denoising diffusion)."""
     init: Path | None = None
@@ -119,6 +126,21 @@ class Train:
     """Override the preset's step count."""
     out: Path = Path("outputs/train/run")
     resume: bool = False
+
+
+@dataclass
+class WmFeatures:
+    """Run the online world model over each demo episode's frames (rendered by replaying env
+    states) and cache its Gaussians and velocity components at the training keyframes, for
+    train --dynamics world_model. One file per episode, written atomically: resumable."""
+
+    data: Path = Path("outputs/demos")
+    env_ids: tuple[str, ...] = ()
+    """Tasks; empty means every task in the dataset."""
+    world_model_preset: str = "small"
+    splits: tuple[str, ...] = ("train", "val")
+    episodes: int | None = None
+    """The first N episodes per task of each split (default: all)."""
 
 
 @dataclass
@@ -229,15 +251,30 @@ def _train(args: Train) -> None:
     from physmani_ms.policy.config import preset
     from physmani_ms.policy.train import train
 
-    overrides = dict(dynamics=args.dynamics, head=args.head) | ({} if args.steps is None else dict(steps=args.steps))
+    overrides = dict(dynamics=args.dynamics, head=args.head, world_model_preset=args.world_model_preset)
+    overrides |= {} if args.steps is None else dict(steps=args.steps)
     log = train(preset(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume,
-                init=args.init)
+                init=args.init, episodes=(args.train_episodes, args.val_episodes))
     val = log["val"][-1]["loss"] if log["val"] else float("nan")
     print(f"trained {log['train'][-1]['step'] if log['train'] else 0} steps; last val loss {val:.4f}; run: {args.out}")
     if "val_keyposes" in log:
         k = log["val_keyposes"]
         print(f"best.pt on val: position {k['position_cm']:.2f} cm, rotation {k['rotation_deg']:.1f} deg, "
               f"openness {100 * k['openness_accuracy']:.0f}%, {k['ms_per_keyframe']:.0f} ms per keyframe")
+
+
+def _wm_features(args: WmFeatures) -> None:
+    from physmani_ms.data.dataset import KeyposeDataset
+    from physmani_ms.policy.config import preset
+    from physmani_ms.policy.features import cost_table
+    from physmani_ms.policy.train import write_features
+
+    config = preset("small", dynamics="world_model", world_model_preset=args.world_model_preset)
+    samples = [s for split in args.splits
+               for s in KeyposeDataset(args.data, split, list(args.env_ids) or None, episodes=args.episodes).samples]
+    costs = write_features(config, samples)
+    print(f"computed {len(costs)} episodes ({len({s[:2] for s in samples}) - len(costs)} were cached)")
+    print(cost_table(sorted({task_dir for task_dir, _, _ in samples}), args.world_model_preset))
 
 
 def _collect(args: Collect) -> None:
@@ -271,7 +308,7 @@ def _build_native(args: BuildNative) -> None:
 COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
             "expert": (Expert, _expert), "eval": (Eval, _eval), "eval-merge": (EvalMerge, _eval_merge),
             "eval-checkpoints": (EvalCheckpoints, _eval_checkpoints),
-            "train": (Train, _train), "collect": (Collect, _collect),
+            "train": (Train, _train), "wm-features": (WmFeatures, _wm_features), "collect": (Collect, _collect),
             "dataset-info": (DatasetInfo, _dataset_info), "build-native": (BuildNative, _build_native)}
 
 

@@ -109,13 +109,13 @@ def test_a_keyframe_equals_the_live_point_cloud_observation(dataset):
     both = live.valid & ours.valid
     assert (live.valid == ours.valid).float().mean() > 0.995
     assert (ours.xyz[both] - live.xyz[both]).abs().max() < 2e-3  # the depth's 1 mm quantisation
-    assert (ours.rgb.int() - live.rgb.int()).abs().float().mean() < 1.0
+    assert torch.equal(ours.rgb, live.rgb)  # the scene's colours too, drawn at the seed's reset
     assert (ours.segmentation == live.segmentation).float().mean() > 0.995
     np.testing.assert_allclose(live.proprio[0, -1].numpy(), ours.proprio[0, -1].numpy(), atol=1e-3)
 
 
 def test_a_state_observation_is_refused_in_one_line():
-    with pytest.raises(ValueError, match=r"^the policy needs obs_mode='pointcloud' observations; got keys"):
+    with pytest.raises(ValueError, match=r"^expected obs_mode='pointcloud' observations; got keys"):
         from_pointcloud_obs({"agent": {}, "extra": {}})
 
 
@@ -172,7 +172,7 @@ def test_training_fits_a_batch(dataset, head):
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
 
     def loss():
-        return model.loss(batch.obs, batch.instructions, batch.keyposes, torch.Generator().manual_seed(0))[0]
+        return model(batch.obs, batch.instructions, batch.keyposes, model.draw_noise(4, torch.Generator().manual_seed(0)))[0]
 
     with torch.no_grad():
         before = float(loss())
@@ -314,7 +314,7 @@ def test_stage_two_starts_from_the_backbone_with_the_inherited_at_a_tenth(datase
     assert lrs == [1e-5, 1e-4]
     backbone = load_checkpoint(tmp_path / "stage1" / "last.pt")["model"]
     assert any(k.startswith("future.") for k in state["model"]) and not any(k.startswith("future.") for k in backbone)
-    with pytest.raises(ValueError, match="stage 2 starts a dynamics='oracle' policy from a dynamics='none' backbone"):
+    with pytest.raises(ValueError, match="stage 2 starts from a dynamics='none' backbone; it is dynamics='oracle'"):
         train(preset("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY), dataset, [ENV_ID],
               tmp_path / "stage3", progress=False, init=tmp_path / "stage2" / "last.pt")
 

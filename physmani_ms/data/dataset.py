@@ -199,10 +199,11 @@ def summary_table(rows: list[TaskSummary]) -> str:
 
 class KeyposeDataset:
     """Policy training samples (see the module docstring) of one split, over the task folders
-    of ``root`` (or those of ``env_ids``). Needs ``observations.h5`` with keypose frames."""
+    of ``root`` (or those of ``env_ids``), and of the split's first ``episodes`` episodes per task
+    if given. Needs ``observations.h5`` with keypose frames."""
 
     def __init__(self, root: Path, split: str = "train", env_ids: list[str] | None = None,
-                 history: int = 3, horizon: int = 1):
+                 history: int = 3, horizon: int = 1, episodes: int | None = None):
         if split not in SPLITS:
             raise ValueError(f"invalid split {split!r}; allowed: {', '.join(SPLITS)}")
         self.history, self.horizon = history, horizon
@@ -215,7 +216,7 @@ class KeyposeDataset:
                 raise ValueError(f"no data for {missing[0]!r} under {str(root)!r}; present: {', '.join(sorted(known))}")
             dirs = [d for d in dirs if d.name in env_ids]
         for task_dir in dirs:
-            split_ids = _read_json(task_dir / "split.json")[split]["episode_ids"]
+            split_ids = _read_json(task_dir / "split.json")[split]["episode_ids"][:episodes]
             obs_path = task_dir / "observations.h5"
             if not obs_path.exists():
                 raise ValueError(f"no observations.h5 in {str(task_dir)!r}; collect with --observations keyposes")

@@ -107,6 +107,7 @@ def replay_observations(task_dir: Path, frames: str = "keyposes", progress: bool
             for episode in tqdm(meta["episodes"], desc=f"{env_id} observations", disable=not progress):
                 name = f"traj_{episode['episode_id']}"
                 traj = src[name]
+                env.reset(seed=episode["episode_seed"])  # the scene's colours are drawn at reset, not in the state
                 steps = frame_steps(traj, frames)
                 rows = [observe(env, index_dict(traj["env_states"], int(s))) for s in steps]
                 group = out.create_group(name)

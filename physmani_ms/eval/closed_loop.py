@@ -137,13 +137,22 @@ def run_keypose_episodes(env, policy: KeyposePolicy, env_id: str, seeds: list[in
     qpos = task.agent.robot.get_qpos()[:, :7].cpu().numpy().astype(np.float64)
     loops = [_EnvLoop(target=qpos[i].copy()) for i in range(n)]
     step = 0
+
+    def observation(obs):
+        if observer is None:
+            return obs
+        observer.unwrapped.set_state_dict(task.get_state_dict())
+        return observer.unwrapped.get_obs()
+
     while not all(loop.done for loop in loops):
         asking = [i for i, loop in enumerate(loops) if loop.wants_query(query_every)]
+        if policy.observes_every_step:  # rendered every step; the world model's time is not charged
+            obs = observation(obs)
+            policy.observe(task, obs, step)
         if asking:
             start = time.perf_counter()
-            if observer is not None:
-                observer.unwrapped.set_state_dict(task.get_state_dict())
-                obs = observer.unwrapped.get_obs()
+            if not policy.observes_every_step:
+                obs = observation(obs)
             commands = policy.query(task, obs, asking)
             wall = time.perf_counter() - start
             delay = latency.steps(wall, task.control_timestep)

@@ -6,7 +6,9 @@
   and returns one :class:`KeyposeCommand` per env id, in order. Policies here: ``random``
   (the lower bound), ``expert-keyposes`` (the expert's own keyposes of the same seed, the
   keypose path's upper bound) and a trained checkpoint (``physmani-ms train``'s ``.pt``, on
-  point-cloud observations).
+  point-cloud observations). A policy with ``observes_every_step`` also gets
+  ``observe(task, obs, step)`` at reset (step 0) and after every step, before any query there:
+  the ``world_model`` dynamics source runs the world model on every frame.
 - :class:`StepPolicy`: acts at every step itself, with its own tracking. The only one is
   ``expert``, the privileged scripted expert (the upper bound), which needs one env
   (``num_envs == 1``) and reads the true state.
@@ -28,6 +30,8 @@ from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.base import down_pose
 from physmani_ms.experts.planning import angle_between
 from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.policy.dynamics import WorldModelDynamics
+from physmani_ms.world_model.gaussians import RGBDFrame
 
 POLICY_NAMES = ("expert", "expert-keyposes", "random")
 
@@ -53,9 +57,13 @@ class KeyposePolicy:
 
     name = ""
     obs_mode = "state"
+    observes_every_step = False
 
     def reset(self, seeds: list[int], env_id: str) -> None:
         """A new episode in each env, with these seeds (one per env)."""
+
+    def observe(self, task, obs: dict, step: int) -> None:
+        """The observation after ``step`` env steps (0: the reset), if ``observes_every_step``."""
 
     def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
         raise NotImplementedError
@@ -148,7 +156,9 @@ class CheckpointPolicy(KeyposePolicy):
     """A trained keypose policy (``physmani-ms train``'s checkpoint): point-cloud observations,
     the episode's instruction (``data/instructions.py``, by seed) and the TCP at this and the two
     previous queries (the first repeated) as its proprioception history, as in training; with
-    the checkpoint's ``oracle`` dynamics, the live simulator's velocities."""
+    the checkpoint's ``oracle`` dynamics, the live simulator's velocities; with ``world_model``,
+    one online world model per env, fitted on the reset frame and updated on every step's frame
+    (its update time is not charged as latency: it runs between queries, as PhysMani's does)."""
 
     obs_mode = "pointcloud"
     HISTORY = 3
@@ -160,12 +170,18 @@ class CheckpointPolicy(KeyposePolicy):
         if env_id not in state["tasks"]:
             raise ValueError(f"checkpoint {path!r} was trained on {', '.join(state['tasks'])}, not {env_id!r}")
         self.name, self.model = path, load_policy(state)
+        self.observes_every_step = self.model.config.dynamics == "world_model"
 
     def reset(self, seeds: list[int], env_id: str) -> None:
         self.seeds = seeds
         self.instructions = [instruction_for(env_id, seed) for seed in seeds]
         self.history: list[list[torch.Tensor]] = [[] for _ in seeds]
         self.generator = torch.Generator().manual_seed(seeds[0])  # the flow noise: one stream per episode batch
+        self.world_models = [WorldModelDynamics(self.model.config.world_model_preset) for _ in seeds]
+
+    def observe(self, task, obs: dict, step: int) -> None:
+        for i, dynamics in enumerate(self.world_models):
+            dynamics.observe(RGBDFrame.from_maniskill_pointcloud(obs, i), step)
 
     def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
         from physmani_ms.policy.features import oracle_dynamics
@@ -175,6 +191,10 @@ class CheckpointPolicy(KeyposePolicy):
         if self.model.config.dynamics == "oracle":
             full = oracle_dynamics(task, full, self.model.config.dynamics_points, self.seeds,
                                    int(task.elapsed_steps.max()))
+        elif self.model.config.dynamics == "world_model":
+            features = [dynamics.features() for dynamics in self.world_models]
+            full.gaussians = torch.stack([g for g, _ in features]).to(full.xyz.device)
+            full.components = torch.stack([c for _, c in features]).to(full.xyz.device)
         current = full.proprio[:, -1].cpu()  # [N, 8]
         for i in env_ids:
             self.history[i] = (self.history[i] or [current[i]] * self.HISTORY)[1:] + [current[i]]

@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 
 HEADS = ("flow", "ddpm")
-DYNAMICS = ("none", "oracle")
+DYNAMICS = ("none", "oracle", "world_model")
 
 
 @dataclass(frozen=True)
@@ -47,10 +47,13 @@ class PolicyConfig:
     """m, world x, y, z bounds that positions are normalised to [-1, 1] in (fixed, as PhysMani)."""
     # dynamics (the future-aware module, future_aware.py)
     dynamics: str = "none"
-    """none: the 3DFA backbone alone; oracle: the simulator's velocities (policy/dynamics.py)
-    through the future-aware module (world_model is not wired in yet)."""
+    """none: the 3DFA backbone alone; through the future-aware module, world_model: PhysMani's
+    online world model's Gaussians; oracle: the simulator's velocities (policy/dynamics.py)."""
     dynamics_points: int = 2048
-    """Gaussians per observation (PhysMani: 30000 from the world model)."""
+    """oracle: points per observation (world_model: the world-model preset's Gaussian count;
+    PhysMani: 30000)."""
+    world_model_preset: str = "small"
+    """world_model: the world model's preset (world_model/online.py)."""
     future_neighbours: int = 8
     """K nearest Gaussians per scene token (PhysMani: 16; the small preset halves the module's cost)."""
     future_radius: float = 0.1
@@ -76,6 +79,11 @@ class PolicyConfig:
         for name, allowed in (("head", HEADS), ("dynamics", DYNAMICS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"invalid {name} {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
+        from physmani_ms.world_model.online import PRESETS as WORLD_MODEL_PRESETS
+
+        if self.world_model_preset not in WORLD_MODEL_PRESETS:
+            raise ValueError(f"invalid world_model_preset {self.world_model_preset!r}; allowed: "
+                             f"{', '.join(WORLD_MODEL_PRESETS)}")
         if self.dim % self.heads or self.dim % 6 or (self.dim // 6) % 2:
             raise ValueError(f"invalid dim {self.dim}; allowed: a multiple of heads ({self.heads}) and of 12 (3D RoPE)")
 

@@ -1,4 +1,11 @@
-"""The ``oracle`` dynamics source: the simulator's truth in the world model's representation.
+"""The live dynamics sources of the future-aware module, per scene point or Gaussian: the six
+basic velocity components of ``world_model/velocity_field.py``.
+
+``world_model`` (:class:`WorldModelDynamics`): PhysMani's online world model over an episode's
+stream, fitted on the reset frame and updated on every control step's frame, as in the closed
+loop; its Gaussians' current centres and components are the features.
+
+``oracle`` (:func:`oracle_components`): the simulator's truth in the world model's representation.
 
 Per scene point p it gives the six basic velocity components ``V = [v_x, v_y, v_z, w_z, w_y,
 w_x]`` of ``world_model/velocity_field.py``, whose rotations run through the world origin: w is
@@ -19,6 +26,8 @@ import sapien
 import torch
 
 from physmani_ms.tasks.base import RotatingPhysManiEnv
+from physmani_ms.world_model.gaussians import RGBDFrame
+from physmani_ms.world_model.online import UpdateReport, WorldModel, preset
 
 
 def _components(v: np.ndarray, w: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -74,3 +83,28 @@ def oracle_components(task, segmentation: torch.Tensor) -> torch.Tensor:
             comps = _law_components(task, env) if obj.name in carried else _body_components(obj, env)
             out[env][seg[env] == seg_id] = comps
     return torch.from_numpy(out)
+
+
+class WorldModelDynamics:
+    """The ``world_model`` source over one episode: :meth:`observe` the frame of every control
+    step from reset (step 0 fits the canonical Gaussians, each later step is one update at
+    ``step * frame_dt`` s), then :meth:`features` at any step."""
+
+    def __init__(self, preset_name: str, device: str | torch.device | None = None):
+        self.config = preset(preset_name)
+        self.device = device
+        self.model: WorldModel | None = None
+
+    def observe(self, frame: RGBDFrame, step: int) -> UpdateReport | None:
+        if step == 0:
+            self.model = WorldModel(self.config, self.device)
+            self.model.fit_canonical(frame)
+            return None
+        if self.model is None:
+            raise ValueError(f"the world model's stream starts at step 0 (reset), not at step {step}")
+        return self.model.update(frame, step * self.config.frame_dt)
+
+    def features(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Gaussians' centres [N, 3] (world m) and components [N, 6], float32 on the CPU."""
+        means, components = self.model.velocity_components()
+        return means.float().cpu(), components.float().cpu()

@@ -1,21 +1,34 @@
 """Dynamics features for the future-aware module: Gaussians (centres) and their six velocity
 components, for training keyframes (cached on disk) and for live observations (evaluation).
 
-The ``oracle`` source's Gaussians are ``count`` of the observation's valid points, drawn without
-replacement by a generator seeded with the episode seed and the step (so a keyframe always gets
-the same ones), with :func:`~physmani_ms.policy.dynamics.oracle_components` at that env state.
-
-Cache: ``<task dir>/dynamics_oracle.h5``, one group ``traj_i`` per episode with ``step`` [F],
-``gaussians`` [F, M, 3] and ``components`` [F, M, 6] for the F frames of ``observations.h5``;
-attribute ``count``. Written atomically, computed by replaying the recorded env states in a
-``state``-mode env (no rendering), and rebuilt only when missing or made with another count.
+Two sources (``PolicyConfig.dynamics``):
+- ``oracle``: ``count`` of the observation's valid points, drawn without replacement by a
+  generator seeded with the episode seed and the step (so a keyframe always gets the same ones),
+  with :func:`~physmani_ms.policy.dynamics.oracle_components` at that env state. Cache:
+  ``<task dir>/dynamics_oracle.h5``, one group ``traj_i`` per episode with ``step`` [F],
+  ``gaussians`` [F, M, 3] and ``components`` [F, M, 6] for the F frames of ``observations.h5``;
+  attribute ``count``. Computed by replaying the recorded env states in a ``state``-mode env (no
+  rendering), written atomically, rebuilt only when missing or made with another count.
+- ``world_model``: :class:`~physmani_ms.policy.dynamics.WorldModelDynamics` of a world-model
+  preset over every control step from reset up to the episode's last training keyframe, each
+  frame rendered by replaying the recorded env state in ``pointcloud`` mode
+  (``RGBDFrame.from_maniskill_pointcloud``), exactly as the closed loop runs it; at each keyframe, its N Gaussians' centres and components. Cache
+  (``physmani-ms wm-features``): ``<task dir>/dynamics_world_model_<preset>/traj_i.h5``, one file
+  per episode, with ``step`` [F], ``gaussians`` [F, N, 3] and ``components`` [F, N, 6], and
+  attributes ``config`` (the preset's ``WorldModelConfig`` as JSON), ``seconds`` (wall time of
+  the episode), ``render_seconds``, ``update_ms`` (mean per update), ``updates`` and
+  ``rollbacks``. Each file is written atomically, so a killed run resumes at its episode; a file
+  made with another config is recomputed.
 """
 
 from __future__ import annotations
 
 import json
+import time
+from dataclasses import asdict
 from pathlib import Path
 
+import gymnasium as gym
 import h5py
 import numpy as np
 import torch
@@ -25,10 +38,16 @@ from tqdm import tqdm
 from physmani_ms.atomic_io import atomic_path
 from physmani_ms.data.observations import batched_state
 from physmani_ms.experts.runner import make_expert_env
-from physmani_ms.policy.dynamics import oracle_components
+from physmani_ms.policy.dynamics import WorldModelDynamics, oracle_components
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
+from physmani_ms.world_model.gaussians import RGBDFrame
 
 CACHE = "dynamics_oracle.h5"
+SOURCES = ("oracle", "world_model")
+
+
+def world_model_dir(task_dir: Path, preset_name: str) -> Path:
+    return Path(task_dir) / f"dynamics_world_model_{preset_name}"
 
 
 def oracle_dynamics(task, obs: PolicyObservation, count: int, seeds: list[int], step: int) -> PolicyObservation:
@@ -86,13 +105,92 @@ def write_oracle_features(task_dir: Path, count: int, progress: bool = True) -> 
     return path
 
 
-def load_features(task_dir: Path, episode: str, step: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cached ``(gaussians [M, 3], components [M, 6])`` of one keyframe; a one-line error if the
-    cache is corrupt or lacks it."""
-    path = Path(task_dir) / CACHE
+def _needed_steps(trajs: h5py.File, name: str) -> np.ndarray:
+    """The env steps of an episode's training frames: the reset and each keypose but the last
+    (``KeyposeDataset``: sample j is observed where keypose j - 1 was reached)."""
+    steps = trajs[name]["keyposes"]["step"][:]
+    return np.unique(np.concatenate([[0], steps[:-1]])).astype(np.int64)
+
+
+def _wm_file_matches(path: Path, config_json: str) -> bool:
     try:
         with h5py.File(path, "r") as f:
-            group = f[episode]
+            return f.attrs.get("config") == config_json
+    except OSError:
+        return False
+
+
+def write_world_model_features(task_dir: Path, preset_name: str, episode_ids: list[int] | None = None,
+                               progress: bool = True) -> list[dict]:
+    """World-model features of ``episode_ids`` (default: every episode of ``task_dir``), one
+    file each (see the module docstring), skipping those already there with this preset's
+    config; returns each computed episode's cost (``episode``, ``seconds``, ``render_seconds``,
+    ``update_ms``, ``updates``, ``rollbacks``)."""
+    task_dir = Path(task_dir)
+    meta = json.loads((task_dir / "trajectory.json").read_text())
+    wanted = [e for e in meta["episodes"] if episode_ids is None or e["episode_id"] in set(episode_ids)]
+    out_dir = world_model_dir(task_dir, preset_name)
+    config_json = json.dumps(asdict(WorldModelDynamics(preset_name).config), sort_keys=True)
+    todo = [e for e in wanted if not _wm_file_matches(out_dir / f"traj_{e['episode_id']}.h5", config_json)]
+    costs = []
+    if not todo:
+        return costs
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = gym.make(meta["env_info"]["env_id"], obs_mode="pointcloud", control_mode="pd_joint_pos")
+    try:
+        with h5py.File(task_dir / "trajectory.h5", "r") as trajs:
+            for episode in tqdm(todo, desc=f"{task_dir.name} world-model features", disable=not progress):
+                name = f"traj_{episode['episode_id']}"
+                needed = _needed_steps(trajs, name)
+                env.reset(seed=episode["episode_seed"])  # the scene's colours are drawn at reset, not in the state
+                dynamics = WorldModelDynamics(preset_name)
+                centres, comps, update_ms, rollbacks, render_s = [], [], [], 0, 0.0
+                start = time.perf_counter()
+                for step in range(int(needed[-1]) + 1):
+                    tick = time.perf_counter()
+                    env.unwrapped.set_state_dict(batched_state(index_dict(trajs[name]["env_states"], step)))
+                    frame = RGBDFrame.from_maniskill_pointcloud(env.unwrapped.get_obs())
+                    render_s += time.perf_counter() - tick
+                    report = dynamics.observe(frame, step)
+                    if report is not None:
+                        update_ms.append(report.ms)
+                        rollbacks += report.rolled_back
+                    if step in needed:
+                        g, c = dynamics.features()
+                        centres.append(g.numpy())
+                        comps.append(c.numpy())
+                cost = dict(episode=name, seconds=time.perf_counter() - start, render_seconds=render_s,
+                            update_ms=float(np.mean(update_ms)) if update_ms else 0.0, updates=len(update_ms),
+                            rollbacks=rollbacks)
+                with atomic_path(out_dir / f"{name}.h5") as tmp, h5py.File(tmp, "w") as out:
+                    out.create_dataset("step", data=needed)
+                    out.create_dataset("gaussians", data=np.stack(centres).astype(np.float32))
+                    out.create_dataset("components", data=np.stack(comps).astype(np.float32))
+                    out.attrs["config"] = config_json
+                    for key, value in cost.items():
+                        if key != "episode":
+                            out.attrs[key] = value
+                costs.append(cost)
+    finally:
+        env.close()
+    return costs
+
+
+def load_features(task_dir: Path, episode: str, step: int, source: str = "oracle",
+                  preset_name: str = "small") -> tuple[torch.Tensor, torch.Tensor]:
+    """Cached ``(gaussians [M, 3], components [M, 6])`` of one keyframe of ``source``; a
+    one-line error if the cache is corrupt or lacks it."""
+    if source not in SOURCES:
+        raise ValueError(f"invalid dynamics source {source!r}; allowed: {', '.join(SOURCES)}")
+    task_dir = Path(task_dir)
+    path, key = ((task_dir / CACHE, episode) if source == "oracle"
+                 else (world_model_dir(task_dir, preset_name) / f"{episode}.h5", None))
+    if source == "world_model" and not path.exists():
+        raise ValueError(f"no world-model features {str(path)!r}; run physmani-ms wm-features --data "
+                         f"{str(task_dir.parent)!r} --env-ids {task_dir.name} --world-model-preset {preset_name}")
+    try:
+        with h5py.File(path, "r") as f:
+            group = f[key] if key else f
             frame = int(np.searchsorted(group["step"][:], step))
             if frame >= len(group["step"]) or group["step"][frame] != step:
                 raise KeyError(f"step {step}")
@@ -100,3 +198,21 @@ def load_features(task_dir: Path, episode: str, step: int) -> tuple[torch.Tensor
     except (OSError, KeyError) as err:
         raise ValueError(f"corrupt feature cache {str(path)!r}: no {episode} ({err}); delete it to rebuild") from None
 
+
+def cost_table(task_dirs: list[Path], preset_name: str) -> str:
+    """Markdown: per task, the world-model feature cost over its cached episodes (from their
+    files' attributes): episodes, mean seconds per episode, of which rendering, mean updates per
+    episode, mean ms per update, rollbacks."""
+    lines = ["| task | episodes | s / episode | render s / episode | updates / episode | ms / update | rollbacks |",
+             "|---|---|---|---|---|---|---|"]
+    for task_dir in task_dirs:
+        attrs = []
+        for path in sorted(world_model_dir(task_dir, preset_name).glob("traj_*.h5")):
+            with h5py.File(path, "r") as f:
+                attrs.append(dict(f.attrs))
+        if not attrs:
+            continue
+        mean = lambda key: float(np.mean([a[key] for a in attrs]))  # noqa: E731
+        lines.append(f"| {Path(task_dir).name} | {len(attrs)} | {mean('seconds'):.1f} | {mean('render_seconds'):.1f} | "
+                     f"{mean('updates'):.0f} | {mean('update_ms'):.0f} | {sum(int(a['rollbacks']) for a in attrs)} |")
+    return "\n".join(lines)

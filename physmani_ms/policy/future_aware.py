@@ -33,9 +33,11 @@ class FutureAwareModule(nn.Module):
         super().__init__()
         self.dim, self.neighbours, self.radius = dim, neighbours, radius
         self.use_velocity, self.use_query = use_velocity, use_query
-        self.velocity_mlp = nn.Sequential(nn.Linear(6 * (dim // 6), dim), nn.GELU(), nn.Linear(dim, dim))
+        # an ablation builds only what it uses: DDP refuses parameters without gradients
+        self.velocity_mlp = nn.Sequential(nn.Linear(6 * (dim // 6), dim), nn.GELU(), nn.Linear(dim, dim)) \
+            if use_velocity else None
         self.offset_mlp = nn.Sequential(nn.Linear(3, dim), nn.GELU(), nn.Linear(dim, dim))
-        self.query = nn.Parameter(nn.init.trunc_normal_(torch.empty(1, 1, dim), std=0.02))
+        self.query = nn.Parameter(nn.init.trunc_normal_(torch.empty(1, 1, dim), std=0.02)) if use_query else None
         self.blocks = nn.ModuleList(AttentionLayer(dim, heads) for _ in range(blocks))
 
     def forward(self, token_pos: torch.Tensor, gaussians: torch.Tensor, components: torch.Tensor) -> torch.Tensor:

@@ -3,7 +3,9 @@ target, and how inference turns noise back into an action. They hold no paramete
 :meth:`~physmani_ms.policy.model.KeyposePolicy.predict` is the network both call.
 
 Actions x are [B, 9]: normalised xyz (workspace to [-1, 1]), then the 6D rotation. Each head
-gives the trunk a per-sample ``time`` [B]: the value :func:`~physmani_ms.policy.layers.sinusoids`
+draws its training noise on the CPU generator (``draw``, so that a run is reproducible on any
+device and a batch split over ranks gets the rows of one draw), and gives the trunk a per-sample
+``time`` [B]: the value :func:`~physmani_ms.policy.layers.sinusoids`
 embeds (which multiplies it by 1000).
 
 - :class:`RectifiedFlow` (``head="flow"``, 3D FlowMatch Actor): x_t = (1 - t) x_0 + t eps,
@@ -35,12 +37,14 @@ class RectifiedFlow:
     def __init__(self, steps: int, time_logit_std: float):
         self.steps, self.time_logit_std = steps, time_logit_std
 
-    def noisy(self, x0: torch.Tensor, generator: torch.Generator | None):
-        """(x_t, time, target) for clean actions ``x0`` [B, 9]; noise is drawn on the CPU
-        generator, then moved, so that a run is reproducible on any device."""
-        b = x0.shape[0]
-        t = torch.sigmoid(torch.randn(b, generator=generator) * self.time_logit_std).to(x0.device)
-        eps = torch.randn(x0.shape, generator=generator).to(x0.device)
+    def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        """The training noise of ``b`` samples (CPU tensors, leading dim b): flow times and eps."""
+        return dict(t=torch.sigmoid(torch.randn(b, generator=generator) * self.time_logit_std),
+                    eps=torch.randn((b, 9), generator=generator))
+
+    def noisy(self, x0: torch.Tensor, noise: dict[str, torch.Tensor]):
+        """(x_t, time, target) for clean actions ``x0`` [B, 9] and :meth:`draw`'s ``noise``."""
+        t, eps = noise["t"].to(x0.device), noise["eps"].to(x0.device)
         return (1 - t[:, None]) * x0 + t[:, None] * eps, t, eps - x0
 
     def sample(self, predict: Predict, shape: tuple[int, int], device, generator: torch.Generator | None):
@@ -74,11 +78,13 @@ class DDPM:
     def _time(self, k: torch.Tensor) -> torch.Tensor:
         return k.float() / 1000
 
-    def noisy(self, x0: torch.Tensor, generator: torch.Generator | None):
-        k = torch.randint(0, self.steps, (x0.shape[0],), generator=generator)
-        eps = torch.randn(x0.shape, generator=generator)
+    def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        return dict(k=torch.randint(0, self.steps, (b,), generator=generator),
+                    eps=torch.randn((b, 9), generator=generator))
+
+    def noisy(self, x0: torch.Tensor, noise: dict[str, torch.Tensor]):
+        k, eps = noise["k"], noise["eps"].to(x0.device)
         abar = self.alphas_cumprod[k].to(x0.device)
-        eps = eps.to(x0.device)
         return abar.sqrt() * x0 + (1 - abar).sqrt() * eps, self._time(k).to(x0.device), eps
 
     def sample(self, predict: Predict, shape: tuple[int, int], device, generator: torch.Generator | None):

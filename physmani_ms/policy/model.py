@@ -201,15 +201,21 @@ class KeyposePolicy(nn.Module):
         return prediction, self.open_out(position[:, 0])[:, 0]
 
     # ---------------------------------------------------------------- training and inference
-    def loss(self, obs: PolicyObservation, instructions: list[str], keypose: torch.Tensor,
-             generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-        """The head's loss for target keyposes [B, 8]; returns (loss, its parts)."""
+    def draw_noise(self, b: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """The training noise of ``b`` samples, drawn on the (CPU) ``generator``: which samples keep
+        their velocities (whole-sample dropout) and the head's noise; rows can be sliced."""
+        return dict(keep=torch.rand(b, generator=generator) >= self.config.velocity_dropout,
+                    **self.head.draw(b, generator))
+
+    def forward(self, obs: PolicyObservation, instructions: list[str], keypose: torch.Tensor,
+                noise: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
+        """The head's loss for target keyposes [B, 8] under :meth:`draw_noise`'s ``noise`` (B
+        rows); returns (loss, its parts). The forward pass, so that DDP syncs its gradients."""
         x0 = self.encode_action(keypose)
-        b = x0.shape[0]
-        if obs.components is not None and self.config.velocity_dropout > 0:
-            keep = (torch.rand(b, generator=generator) >= self.config.velocity_dropout).float().to(x0.device)
+        if obs.components is not None:
+            keep = noise["keep"].float().to(x0.device)
             obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})
-        x_t, t, target = self.head.noisy(x0, generator)
+        x_t, t, target = self.head.noisy(x0, noise)
         prediction, open_logit = self.predict(self.context(obs, instructions), x_t, t)
         parts = dict(position=(prediction[:, :3] - target[:, :3]).abs().mean(),
                      rotation=(prediction[:, 3:] - target[:, 3:]).abs().mean(),

@@ -19,13 +19,12 @@ quantisation.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from physmani_ms.world_model.gaussians import unproject
+from physmani_ms.world_model.gaussians import pointcloud_images, unproject
 
 
 @dataclass
@@ -60,22 +59,13 @@ class PolicyObservation:
 def from_pointcloud_obs(obs: dict, proprio_history: torch.Tensor | None = None) -> PolicyObservation:
     """From ``gym.make(id, obs_mode="pointcloud")``'s observation dict. ``proprio_history``
     [B, P, 8] (oldest first) defaults to the current TCP pose and finger opening alone."""
-    if "pointcloud" not in obs or "sensor_param" not in obs:
-        raise ValueError(f"the policy needs obs_mode='pointcloud' observations; got keys {sorted(obs)}")
-    cloud = obs["pointcloud"]
-    cameras = len(obs["sensor_param"])
-    b, n = cloud["xyzw"].shape[:2]
-    side = math.isqrt(n // cameras)
-    if cameras * side * side != n:
-        raise ValueError(f"{n} points are not {cameras} square camera images")
-    shape = (b, cameras, side, side)
-    xyzw = cloud["xyzw"].reshape(*shape, 4)
+    rgb, xyzw, segmentation = pointcloud_images(obs)
     if proprio_history is None:
         qpos = obs["agent"]["qpos"]
         current = torch.cat([obs["extra"]["tcp_pose"], (qpos[:, 7] + qpos[:, 8])[:, None]], dim=1)
         proprio_history = current[:, None]
-    return PolicyObservation(rgb=cloud["rgb"].reshape(*shape, 3), xyz=xyzw[..., :3].float(), valid=xyzw[..., 3] > 0,
-                             segmentation=cloud["segmentation"].reshape(shape), proprio=proprio_history.float())
+    return PolicyObservation(rgb=rgb, xyz=xyzw[..., :3].float(), valid=xyzw[..., 3] > 0, segmentation=segmentation,
+                             proprio=proprio_history.float())
 
 
 def from_keyframe(sample: dict) -> PolicyObservation:

@@ -1,8 +1,9 @@
 """``physmani-ms train``: multi-task training of the keypose policy on demo datasets.
 
 ``RUN/`` holds
-- ``last.pt``: a ``torch.save`` dict ``{config, env_ids (as asked), tasks (trained on), step,
-  model, optimizer, rng, order, log, best_val}``, written atomically every ``checkpoint_every`` steps and at the end; ``--resume``
+- ``last.pt``: a ``torch.save`` dict ``{config, env_ids (as asked), episodes (train, val per
+  task; None: all), tasks (trained on), step, model, optimizer, rng, order, log, best_val}``,
+  written atomically every ``checkpoint_every`` steps and at the end; ``--resume``
   continues from it, and a resumed run ends with the same weights as an uninterrupted one (the
   batch order and the flow noise come from one torch generator whose state is saved, with the
   rest of the epoch's order);
@@ -16,7 +17,8 @@
 
 Samples are ``KeyposeDataset`` keyframes (observation, proprioception history of 3, the next
 keypose) turned into :class:`PolicyObservation` by :func:`from_keyframe`. On CUDA the step runs
-under bf16 autocast; gradients are clipped to ``grad_clip`` everywhere.
+under bf16 autocast; gradients are clipped to ``grad_clip`` everywhere. Under ``torchrun`` it is
+data-parallel (``distributed.py``): ``batch_size`` is the global batch, and rank 0 writes the run.
 """
 
 from __future__ import annotations
@@ -33,8 +35,9 @@ from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.data.dataset import KeyposeDataset
+from physmani_ms.policy import distributed
 from physmani_ms.policy.config import PolicyConfig
-from physmani_ms.policy.features import load_features, write_oracle_features
+from physmani_ms.policy.features import load_features, write_oracle_features, write_world_model_features
 from physmani_ms.policy.model import KeyposePolicy
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
 
@@ -50,17 +53,34 @@ class Batch:
     keyposes: torch.Tensor  # [B, 8]
 
 
-def make_batch(dataset: KeyposeDataset, indices: list[int], device: torch.device, dynamics: str = "none") -> Batch:
-    """The samples ``indices`` as one batch; with ``dynamics="oracle"`` their cached features."""
+def make_batch(dataset: KeyposeDataset, indices: list[int], device: torch.device,
+               config: PolicyConfig | None = None) -> Batch:
+    """The samples ``indices`` as one batch; with ``config``'s dynamics their cached features."""
     samples = [dataset[i] for i in indices]
     obs = PolicyObservation.stack([from_keyframe(s) for s in samples])
-    if dynamics == "oracle":
-        feats = [load_features(*dataset.samples[i][:2], s["step"]) for i, s in zip(indices, samples)]
+    if config is not None and config.dynamics != "none":
+        feats = [load_features(*dataset.samples[i][:2], s["step"], config.dynamics, config.world_model_preset)
+                 for i, s in zip(indices, samples)]
         obs.gaussians = torch.stack([g for g, _ in feats]).float()
         obs.components = torch.stack([c for _, c in feats]).float()
     obs = obs.to(device)
     keyposes = torch.as_tensor(np.stack([s["next_keyposes"][0] for s in samples]), dtype=torch.float32, device=device)
     return Batch(obs, [s["instruction"] for s in samples], keyposes)
+
+
+def write_features(config: PolicyConfig, samples: list[tuple[Path, str, int]], progress: bool = True) -> list[dict]:
+    """The dynamics feature caches of the episodes of ``samples`` (``KeyposeDataset.samples``),
+    for ``config``'s source, where missing; returns the world-model cost per computed episode."""
+    episodes: dict[Path, set[int]] = {}
+    for task_dir, name, _ in samples:
+        episodes.setdefault(task_dir, set()).add(int(name.removeprefix("traj_")))
+    costs = []
+    for task_dir, ids in sorted(episodes.items()):
+        if config.dynamics == "oracle":
+            write_oracle_features(task_dir, config.dynamics_points, progress)
+        elif config.dynamics == "world_model":
+            costs += write_world_model_features(task_dir, config.world_model_preset, sorted(ids), progress)
+    return costs
 
 
 def _param_groups(model: torch.nn.Module, lr: float, inherited: set[str] = frozenset(),
@@ -110,8 +130,8 @@ def validation_loss(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: i
     with torch.no_grad():
         for first in range(0, len(dataset), batch_size):
             indices = list(range(first, min(first + batch_size, len(dataset))))
-            batch = make_batch(dataset, indices, device, model.config.dynamics)
-            loss, _ = model.loss(batch.obs, batch.instructions, batch.keyposes, generator)
+            batch = make_batch(dataset, indices, device, model.config)
+            loss, _ = model(batch.obs, batch.instructions, batch.keyposes, model.draw_noise(len(indices), generator))
             total, count = total + float(loss) * len(indices), count + len(indices)
     return total / count
 
@@ -123,8 +143,7 @@ def keypose_errors(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: in
     generator = torch.Generator().manual_seed(VAL_SEED)
     position, rotation, correct, seconds = [], [], [], 0.0
     for first in range(0, len(dataset), batch_size):
-        batch = make_batch(dataset, list(range(first, min(first + batch_size, len(dataset)))), device,
-                           model.config.dynamics)
+        batch = make_batch(dataset, list(range(first, min(first + batch_size, len(dataset)))), device, model.config)
         start = time.perf_counter()
         predicted = model.select_action(batch.obs, batch.instructions, generator)
         seconds += time.perf_counter() - start
@@ -139,34 +158,40 @@ def keypose_errors(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: in
 
 
 def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resume: bool = False,
-          progress: bool = True, stop_after: int | None = None, init: Path | None = None) -> dict:
+          progress: bool = True, stop_after: int | None = None, init: Path | None = None,
+          episodes: tuple[int | None, int | None] = (None, None)) -> dict:
     """Train (or resume) into ``run``; returns the log. ``init``: stage 2, start from a stage-1
     (``dynamics="none"``) checkpoint's weights, with the inherited parameters at
-    ``inherited_lr_scale`` x lr and the future-aware module's at lr. ``stop_after`` ends the run
-    after that many steps of this call (a stand-in for a killed run, for tests)."""
+    ``inherited_lr_scale`` x lr and the future-aware module's at lr (with ``dynamics="none"``:
+    the backbone fine-tuned alone, a control). ``episodes``: the first
+    (train, val) episodes per task of those splits (None: all). ``stop_after`` ends the run after
+    that many steps of this call (a stand-in for a killed run, for tests)."""
     config.check()
     run = Path(run)
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    train_set = KeyposeDataset(data, "train", env_ids or None, history=3)
-    val_set = KeyposeDataset(data, "val", env_ids or None, history=3)
+    ranks = distributed.start(config.batch_size)
+    device = ranks.device
+    train_set = KeyposeDataset(data, "train", env_ids or None, history=3, episodes=episodes[0])
+    val_set = KeyposeDataset(data, "val", env_ids or None, history=3, episodes=episodes[1])
+    episodes = list(episodes)
     if len(train_set) == 0:
         raise ValueError(f"no training keyframes under {str(data)!r} for {env_ids or 'any task'}")
     tasks = sorted({task_dir.name for task_dir, _, _ in train_set.samples})
-    if config.dynamics == "oracle":
-        for task_dir in sorted({d for d, _, _ in train_set.samples + val_set.samples}):
-            write_oracle_features(task_dir, config.dynamics_points, progress)
+    if ranks.main:
+        write_features(config, train_set.samples + val_set.samples, progress)
+    ranks.barrier()
     torch.manual_seed(SEED)
     model = KeyposePolicy(config).to(device)
     inherited: set[str] = set()
     if init is not None:
         stage1 = load_checkpoint(init)
-        if stage1["config"]["dynamics"] != "none" or config.dynamics == "none":
-            raise ValueError(f"--init {str(init)!r}: stage 2 starts a dynamics={config.dynamics!r} policy from a "
-                             f"dynamics='none' backbone; got {stage1['config']['dynamics']!r} -> {config.dynamics!r}")
+        if stage1["config"]["dynamics"] != "none":
+            raise ValueError(f"--init {str(init)!r}: stage 2 starts from a dynamics='none' backbone; "
+                             f"it is dynamics={stage1['config']['dynamics']!r}")
         missing, unexpected = model.load_state_dict(stage1["model"], strict=False)
         if unexpected or any(not k.startswith("future.") for k in missing):
             raise ValueError(f"--init {str(init)!r} is a backbone of another shape (dim, layers); train it with this preset")
         inherited = set(stage1["model"])
+    net = ranks.wrap(model)
     optimizer = torch.optim.AdamW(_param_groups(model, config.lr, inherited, config.inherited_lr_scale),
                                   betas=(0.9, 0.95))
     generator = torch.Generator().manual_seed(SEED)
@@ -175,8 +200,10 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     if resume and last.exists():
         state = load_checkpoint(last)
         same = lambda c: {k: v for k, v in c.items() if k != "steps"}  # noqa: E731  (a run may be extended)
-        if same(state["config"]) != same(config.to_dict()) or state["env_ids"] != list(env_ids):
-            changed = next((k for k, v in same(config.to_dict()).items() if state["config"].get(k) != v), "env_ids")
+        saved = {**same(state["config"]), "env_ids": state["env_ids"], "episodes": state.get("episodes", [None, None])}
+        asked = {**same(config.to_dict()), "env_ids": list(env_ids), "episodes": episodes}
+        if saved != asked:
+            changed = next(k for k in asked if saved.get(k) != asked[k])
             raise ValueError(f"{str(last)!r} was trained with another {changed}; resume with the same settings "
                              "or use another --out")
         model.load_state_dict(state["model"])
@@ -187,29 +214,34 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
         raise ValueError(f"{str(run)!r} already holds a run; pass --resume to continue it or use another --out")
 
     def checkpoint() -> dict:
-        return dict(config=config.to_dict(), env_ids=list(env_ids), tasks=tasks, step=step, model=model.state_dict(),
+        return dict(config=config.to_dict(), env_ids=list(env_ids), episodes=episodes, tasks=tasks, step=step, model=model.state_dict(),
                     optimizer=optimizer.state_dict(), rng=generator.get_state(), order=order, log=log,
                     best_val=best_val)
 
-    bar = tqdm(total=config.steps, initial=step, desc="train", disable=not progress)
+    bar = tqdm(total=config.steps, initial=step, desc="train", disable=not (progress and ranks.main))
     taken = 0
     try:
         while step < config.steps and (stop_after is None or taken < stop_after):
-            if len(order) < config.batch_size:
+            while len(order) < config.batch_size:  # a split smaller than a batch repeats within it
                 order += torch.randperm(len(train_set), generator=generator).tolist()
             indices, order = order[:config.batch_size], order[config.batch_size:]
-            batch = make_batch(train_set, indices, device, config.dynamics)
+            rows = ranks.rows(config.batch_size)  # this rank's share of the global batch and its noise
+            noise = {k: v[rows] for k, v in model.draw_noise(config.batch_size, generator).items()}
+            batch = make_batch(train_set, indices[rows], device, config)
             model.train()
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-                loss, parts = model.loss(batch.obs, batch.instructions, batch.keyposes, generator)
+                loss, parts = net(batch.obs, batch.instructions, batch.keyposes, noise)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()
             step, taken = step + 1, taken + 1
-            log["train"].append(dict(step=step, loss=float(loss.detach()), **parts))
+            values = ranks.mean([float(loss.detach()), *parts.values()])  # over the global batch
+            log["train"].append(dict(step=step, **dict(zip(["loss", *parts], values))))
             bar.update(1)
             bar.set_postfix(loss=f"{log['train'][-1]['loss']:.3f}")
+            if not ranks.main:
+                continue
             if step % config.val_every == 0 or step == config.steps:
                 model.eval()
                 val = validation_loss(model, val_set, config.batch_size, device) if len(val_set) else float("nan")
@@ -226,7 +258,8 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
                 write_log(run, log)
     finally:
         bar.close()
-    if step == config.steps and len(val_set) and log.get("val_keyposes", {}).get("step") != step:
+        distributed.stop(ranks)
+    if ranks.main and step == config.steps and len(val_set) and log.get("val_keyposes", {}).get("step") != step:
         errors = keypose_errors(load_policy(run / "best.pt").to(device), val_set, config.batch_size, device)
         log["val_keyposes"] = dict(errors, step=step)
         write_log(run, log)

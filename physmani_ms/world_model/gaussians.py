@@ -15,7 +15,8 @@ rasteriser's alpha cap), colour of the pixel each point came from.
 ``depth`` [C, H, W] metres (0 = no return), ``viewmats`` [C, 4, 4] world-to-camera OpenCV, ``Ks``
 [C, 3, 3], and optionally ``segmentation`` [C, H, W] (int, ManiSkill per-scene ids).
 :meth:`RGBDFrame.from_maniskill_obs` reads ManiSkill's rgbd observation, whose depth is int16
-millimetres. A Gaussians set made from a segmented frame keeps, in the buffer ``labels`` [N], the
+millimetres; :meth:`RGBDFrame.from_maniskill_pointcloud` its ``pointcloud`` observation, whose
+depth is each point's exact camera z. A Gaussians set made from a segmented frame keeps, in the buffer ``labels`` [N], the
 segmentation id of the pixel each Gaussian came from (-1 where unknown).
 """
 
@@ -42,6 +43,23 @@ def unproject(depth: torch.Tensor, Ks: torch.Tensor, viewmats: torch.Tensor) -> 
     cam = torch.stack([(u - K[..., 0, 2]) * depth / K[..., 0, 0], (v - K[..., 1, 2]) * depth / K[..., 1, 1], depth], -1)
     R, t = viewmats[:, :3, :3].to(depth.dtype), viewmats[:, :3, 3].to(depth.dtype)
     return (cam - t[:, None, None]) @ R[:, None]  # R^T (x_cam - t), row vectors
+
+
+def pointcloud_images(obs: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """ManiSkill's ``obs_mode="pointcloud"`` points as camera images: ``rgb`` [B, C, S, S, 3]
+    uint8, ``xyzw`` [B, C, S, S, 4] (world m; w = 0 where nothing was hit) and ``segmentation``
+    [B, C, S, S]. Its points come camera by camera, in ``sensor_param``'s order, S x S each (square
+    cameras), in pixel order; a one-line error if the count does not split so."""
+    if "pointcloud" not in obs or "sensor_param" not in obs:
+        raise ValueError(f"expected obs_mode='pointcloud' observations; got keys {sorted(obs)}")
+    cloud = obs["pointcloud"]
+    cameras = len(obs["sensor_param"])
+    b, n = cloud["xyzw"].shape[:2]
+    side = math.isqrt(n // cameras)
+    if cameras * side * side != n:
+        raise ValueError(f"{n} points are not {cameras} square camera images")
+    shape = (b, cameras, side, side)
+    return cloud["rgb"].reshape(*shape, 3), cloud["xyzw"].reshape(*shape, 4), cloud["segmentation"].reshape(shape)
 
 
 @dataclass
@@ -75,6 +93,22 @@ class RGBDFrame:
         if "segmentation" in data[cameras[0]]:
             seg = torch.stack([data[c]["segmentation"][env_index, ..., 0] for c in cameras]).long().cpu()
         return cls(rgb.cpu(), depth.cpu(), viewmats.cpu(), Ks.cpu(), seg)
+
+    @classmethod
+    def from_maniskill_pointcloud(cls, obs: dict, env_index: int = 0) -> "RGBDFrame":
+        """One env's cameras (``sensor_param``'s order) from a ManiSkill ``pointcloud``
+        observation dict (:func:`pointcloud_images`): depth is each hit point's z in its camera's
+        OpenCV frame (m), 0 where nothing was hit."""
+        rgb, xyzw, seg = (t[env_index].cpu() for t in pointcloud_images(obs))
+        params = obs["sensor_param"]
+        bottom = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
+        viewmats = torch.stack([torch.cat([params[c]["extrinsic_cv"][env_index].float().cpu(), bottom]) for c in params])
+        Ks = torch.stack([params[c]["intrinsic_cv"][env_index].float().cpu() for c in params])
+        xyz = xyzw[..., :3].double()
+        R, t = viewmats[:, :3, :3].double(), viewmats[:, :3, 3].double()
+        z = (xyz @ R[:, None, 2:3].transpose(-1, -2))[..., 0] + t[:, None, None, 2]  # (R x + t)_z
+        depth = torch.where(xyzw[..., 3] > 0, z, torch.zeros_like(z)).float()
+        return cls(rgb.float() / 255.0, depth, viewmats, Ks, seg.long())
 
     def downsample(self, factor: int) -> "RGBDFrame":
         """The frame at 1/``factor`` resolution: RGB averaged over each block, depth averaged

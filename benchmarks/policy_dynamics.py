@@ -1,0 +1,98 @@
+"""The policy's dynamics sources compared on the same validation keyframes: ``none``, ``oracle``
+and ``world_model`` (paper Table 4's question, at CPU scale), with inference time per keyframe
+in one process, the world model's own update time reported apart.
+
+Protocol (everything resumes: runs continue from ``last.pt``, features are cached per episode):
+1. stage 1: the ``none`` backbone on every train demo of the tasks, ``--stage1-steps``;
+2. world-model features (``physmani-ms wm-features``) of the first ``--train-episodes`` train
+   and ``--val-episodes`` val demos per task, the main CPU cost;
+3. stage 2, ``--stage2-steps`` on those train demos from the stage-1 ``best.pt``, once per
+   source: ``oracle``, ``world_model``, and ``none`` (the control: the backbone fine-tuned as
+   long, on the same demos, at the same 0.1x lr);
+4. each ``best.pt`` (stage 1's too) on the same val keyframes: position (cm), rotation (deg),
+   openness accuracy and ms per keyframe (batch 8, flow noise fixed).
+
+    .venv/bin/python benchmarks/policy_dynamics.py [--data outputs/demos]
+        [--env-ids PhysManiPickCube-v1 PhysManiInsertPeg-v1] [--train-episodes 20] [--val-episodes 10]
+
+Writes policy_dynamics.{json,md} under --out (default outputs/bench), runs under --runs
+(default outputs/train/dynamics). Absolute times belong to the machine; compare the ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from physmani_ms.atomic_io import write_text_atomic
+from physmani_ms.data.dataset import KeyposeDataset
+from physmani_ms.policy.config import preset
+from physmani_ms.policy.features import cost_table, world_model_dir
+from physmani_ms.policy.train import keypose_errors, load_policy, train, write_features
+
+SOURCES = ("none", "oracle", "world_model")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, default=Path("outputs/demos"))
+    parser.add_argument("--env-ids", nargs="+", default=["PhysManiPickCube-v1", "PhysManiInsertPeg-v1"])
+    parser.add_argument("--train-episodes", type=int, default=20)
+    parser.add_argument("--val-episodes", type=int, default=10)
+    parser.add_argument("--stage1-steps", type=int, default=2400)
+    parser.add_argument("--stage2-steps", type=int, default=600)
+    parser.add_argument("--world-model-preset", default="small")
+    parser.add_argument("--runs", type=Path, default=Path("outputs/train/dynamics"))
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench"))
+    args = parser.parse_args()
+
+    stage1 = args.runs / "stage1_none"
+    base = preset("small", world_model_preset=args.world_model_preset)
+    train(replace(base, steps=args.stage1_steps), args.data, args.env_ids, stage1, resume=True)
+    episodes = (args.train_episodes, args.val_episodes)
+    runs = {"stage 1 (none)": stage1}
+    for source in SOURCES:
+        run = args.runs / f"stage2_{source}"
+        train(replace(base, dynamics=source, steps=args.stage2_steps), args.data, args.env_ids, run, resume=True,
+              episodes=episodes, init=stage1 / "best.pt")
+        runs[f"stage 2 ({source})"] = run
+
+    val = KeyposeDataset(args.data, "val", args.env_ids, history=3, episodes=args.val_episodes)
+    rows = {}
+    for name, run in runs.items():
+        model = load_policy(run / "best.pt")
+        write_features(model.config, val.samples)
+        torch.manual_seed(0)
+        rows[name] = dict(keypose_errors(model, val, 8, torch.device("cpu")), run=str(run),
+                          dynamics=model.config.dynamics)
+    backbone_ms = rows["stage 2 (none)"]["ms_per_keyframe"]
+    task_dirs = sorted({task_dir for task_dir, _, _ in val.samples})
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
+    lines = [f"# Policy dynamics sources, {', '.join(args.env_ids)} ({machine})", "",
+             f"Stage 1: {args.stage1_steps} steps on every train demo; stage 2: {args.stage2_steps} steps on the "
+             f"first {args.train_episodes} train demos per task. Validation: the first {args.val_episodes} val demos "
+             f"per task, {len(val)} keyframes.", "",
+             "| policy (`best.pt`) | position | rotation | openness | ms / keyframe | x backbone |",
+             "|---|---|---|---|---|---|"]
+    for name, row in rows.items():
+        lines.append(f"| {name} | {row['position_cm']:.1f} cm | {row['rotation_deg']:.1f} deg | "
+                     f"{100 * row['openness_accuracy']:.1f}% | {row['ms_per_keyframe']:.0f} | "
+                     f"{row['ms_per_keyframe'] / backbone_ms:.2f} |")
+    lines += ["", "World-model features (the world model's own time, not in the ms / keyframe above):", "",
+              cost_table(task_dirs, args.world_model_preset)]
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.out / "policy_dynamics.json", json.dumps(dict(
+        vars(args) | dict(data=str(args.data), runs=str(args.runs), out=str(args.out)), machine=machine, rows=rows,
+        features=[str(world_model_dir(d, args.world_model_preset)) for d in task_dirs]), indent=2) + "\n")
+    write_text_atomic(args.out / "policy_dynamics.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

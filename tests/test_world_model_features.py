@@ -1,0 +1,131 @@
+"""The ``world_model`` dynamics source: ManiSkill point-cloud frames against the RGB-D frames of
+the same state, the feature cache against the world model run directly over the recorded
+states, its resumption, and the closed loop's features against the world model over the
+stepping env's own states."""
+
+import json
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+import torch
+from mani_skill.trajectory.utils import index_dict
+
+from physmani_ms.data.collect import collect
+from physmani_ms.world_model import online
+from physmani_ms.world_model.gaussians import RGBDFrame
+from physmani_ms.world_model.online import WorldModel, WorldModelConfig
+
+ENV_ID = "PhysManiPickCube-v1"
+TINY = WorldModelConfig(num_gaussians=120, densify_to=120, canonical_iters=4, densify_at=4, velocity_iters=2,
+                        refine_iters=1, update_views=2, image_size=32)
+
+
+@pytest.fixture(autouse=True)
+def tiny_preset(monkeypatch):
+    monkeypatch.setitem(online.PRESETS, "tiny", TINY)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wm_demos")
+    collect(ENV_ID, 2, root, observations="keyposes", progress=False)
+    return root
+
+
+def _episode(task_dir, name):
+    """The recorded env states of every step, the keypose steps and the episode seed."""
+    seed = next(e["episode_seed"] for e in json.loads((task_dir / "trajectory.json").read_text())["episodes"]
+                if f"traj_{e['episode_id']}" == name)
+    with h5py.File(task_dir / "trajectory.h5", "r") as f:
+        states = f[name]["env_states"]
+        count = len(f[name]["actions"]) + 1
+        return [index_dict(states, i) for i in range(count)], f[name]["keyposes"]["step"][:], seed
+
+
+def _batch_of_one(value):
+    return {k: _batch_of_one(v) for k, v in value.items()} if isinstance(value, dict) else np.asarray(value)[None]
+
+
+def _set(env, state):
+    env.unwrapped.set_state_dict(_batch_of_one(state))
+
+
+def _world_model_run(frames_by_step, record_at):
+    """The reference: WorldModel fitted at step 0, updated at step * 0.05 s on every later frame."""
+    model = WorldModel(TINY)
+    out = {}
+    for step, frame in enumerate(frames_by_step):
+        if step == 0:
+            model.fit_canonical(frame)
+        else:
+            model.update(frame, step * 0.05)
+        if step in record_at:
+            out[step] = model.velocity_components()
+    return out
+
+
+def test_a_pointcloud_frame_is_the_rgbd_frame_of_the_same_state(dataset):
+    states, _, _ = _episode(dataset / ENV_ID, "traj_0")
+    envs = {mode: gym.make(ENV_ID, obs_mode=mode) for mode in ("pointcloud", "rgb+depth+segmentation")}
+    try:
+        frames = {}
+        for mode, env in envs.items():
+            env.reset(seed=0)
+            _set(env, states[10])
+            obs = env.unwrapped.get_obs()
+            frames[mode] = (RGBDFrame.from_maniskill_pointcloud(obs) if mode == "pointcloud"
+                            else RGBDFrame.from_maniskill_obs(obs, cameras=tuple(obs["sensor_param"])))
+    finally:
+        for env in envs.values():
+            env.close()
+    cloud, rgbd = frames["pointcloud"], frames["rgb+depth+segmentation"]
+    torch.testing.assert_close(cloud.viewmats, rgbd.viewmats)
+    torch.testing.assert_close(cloud.Ks, rgbd.Ks)
+    assert torch.equal(cloud.rgb, rgbd.rgb) and torch.equal(cloud.segmentation, rgbd.segmentation)
+    hit = rgbd.depth > 0
+    assert torch.equal(cloud.depth > 0, hit) and hit.float().mean() > 0.5
+    assert float((cloud.depth - rgbd.depth)[hit].abs().max()) <= 0.0006  # the RGB-D depth is in whole mm
+
+
+def test_the_cache_is_the_world_model_over_the_recorded_states_and_resumes(dataset):
+    from physmani_ms.policy.features import load_features, world_model_dir, write_world_model_features
+
+    task_dir = dataset / ENV_ID
+    costs = write_world_model_features(task_dir, "tiny", [0], progress=False)
+    assert [c["episode"] for c in costs] == ["traj_0"]
+    states, keyposes, seed = _episode(task_dir, "traj_0")
+    needed = sorted({0, *keyposes[:-1].tolist()})
+    assert costs[0]["updates"] == needed[-1]
+    env = gym.make(ENV_ID, obs_mode="pointcloud")
+    try:
+        env.reset(seed=seed)
+        frames = []
+        for state in states[:needed[-1] + 1]:
+            _set(env, state)
+            frames.append(RGBDFrame.from_maniskill_pointcloud(env.unwrapped.get_obs()))
+    finally:
+        env.close()
+    reference = _world_model_run(frames, set(needed))
+    for step in needed:
+        gaussians, components = load_features(task_dir, "traj_0", step, "world_model", "tiny")
+        torch.testing.assert_close(gaussians, reference[step][0].float(), rtol=0, atol=1e-5)
+        torch.testing.assert_close(components, reference[step][1].float(), rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="no traj_0"):
+        load_features(task_dir, "traj_0", next(s for s in range(1, 1000) if s not in needed), "world_model", "tiny")
+
+    first = world_model_dir(task_dir, "tiny") / "traj_0.h5"
+    stamp = first.stat().st_mtime_ns
+    assert [c["episode"] for c in write_world_model_features(task_dir, "tiny", [0, 1], progress=False)] == ["traj_1"]
+    assert first.stat().st_mtime_ns == stamp  # resumed: the cached episode is kept
+    online.PRESETS["tiny"] = WorldModelConfig(**{**TINY.__dict__, "velocity_iters": 3})
+    assert len(write_world_model_features(task_dir, "tiny", [0], progress=False)) == 1  # another config: recomputed
+
+
+def test_missing_world_model_features_name_the_command(dataset):
+    from physmani_ms.policy.features import load_features
+
+    with pytest.raises(ValueError, match=r"^no world-model features .*; run physmani-ms wm-features --data") as err:
+        load_features(dataset / ENV_ID, "traj_0", 0, "world_model", "paper")
+    assert "\n" not in str(err.value)
