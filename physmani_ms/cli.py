@@ -120,6 +120,12 @@ class Train:
     """Validate on the first N val-split episodes per task (default: all)."""
     head: str = "flow"
     """flow (3DFA's rectified flow) or ddpm (3D Diffuser Actor's denoising diffusion)."""
+    clip_weights: str | None = None
+    """A local OpenAI-format CLIP RN50 checkpoint (RN50.pt): the frozen 2D encoder (default: a
+    small ResNet trained from scratch)."""
+    clip_vocab: str | None = None
+    """CLIP's bpe_simple_vocab_16e6.txt.gz: with --clip-weights, CLIP text for the instruction
+    (default: a learned embedding)."""
     init: Path | None = None
     """Stage 2: start from this stage-1 (dynamics none) checkpoint, inherited weights at 0.1x lr."""
     steps: int | None = None
@@ -251,7 +257,8 @@ def _train(args: Train) -> None:
     from physmani_ms.policy.config import preset
     from physmani_ms.policy.train import train
 
-    overrides = dict(dynamics=args.dynamics, head=args.head, world_model_preset=args.world_model_preset)
+    overrides = dict(dynamics=args.dynamics, head=args.head, world_model_preset=args.world_model_preset,
+                     clip_weights=args.clip_weights, clip_vocab=args.clip_vocab)
     overrides |= {} if args.steps is None else dict(steps=args.steps)
     log = train(preset(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume,
                 init=args.init, episodes=(args.train_episodes, args.val_episodes))

@@ -32,6 +32,15 @@ class PolicyConfig:
     self_attention_layers: int = 2
     branch_layers: int = 1
     max_instruction_words: int = 16
+    """Words of the learned instruction embedding (CLIP text: its 77 tokens)."""
+    clip_weights: str | None = None
+    """A local OpenAI-format CLIP RN50 checkpoint (clip.py): the 2D encoder is its frozen trunk
+    with a trained FPN; None: a small ResNet trained from scratch. The file is read whenever the
+    model is built, and its frozen weights are saved in the policy's checkpoints too."""
+    clip_vocab: str | None = None
+    """CLIP's BPE vocabulary file (bpe_simple_vocab_16e6.txt.gz): with ``clip_weights``, the
+    instruction goes through the checkpoint's frozen text transformer; None: a learned embedding
+    over the instructions' vocabulary."""
     # action
     head: str = "flow"
     """flow: 3DFA's rectified flow; ddpm: 3D Diffuser Actor's denoising diffusion (heads.py)."""
@@ -84,6 +93,8 @@ class PolicyConfig:
         if self.world_model_preset not in WORLD_MODEL_PRESETS:
             raise ValueError(f"invalid world_model_preset {self.world_model_preset!r}; allowed: "
                              f"{', '.join(WORLD_MODEL_PRESETS)}")
+        if self.clip_vocab is not None and self.clip_weights is None:
+            raise ValueError(f"clip_vocab {self.clip_vocab!r} needs clip_weights, the checkpoint with the text weights")
         if self.dim % self.heads or self.dim % 6 or (self.dim // 6) % 2:
             raise ValueError(f"invalid dim {self.dim}; allowed: a multiple of heads ({self.heads}) and of 12 (3D RoPE)")
 

@@ -1,12 +1,14 @@
-"""The keypose policy: a 3D FlowMatch Actor (3DFA) trunk with a rectified-flow head.
+"""The keypose policy: a 3D FlowMatch Actor (3DFA) trunk with a rectified-flow or DDPM head.
 
 Inputs: a :class:`~physmani_ms.policy.observation.PolicyObservation` and instructions (words of
 ``data/instructions.py``'s vocabulary). Output: the next keypose ``[B, 8]``: TCP position
 (world m), quaternion (wxyz) and gripper openness (1 open, 0 closed).
 
-1. A 2D encoder (ResNet stages at strides 2..16, an FPN to D channels at stride 8) per camera;
-   each stride-8 token is lifted to 3D at the mean of its valid pixels' points.
-2. Scene tokens attend to the language tokens; with ``dynamics`` other than ``none``, the
+1. A 2D encoder per camera: a small ResNet trained from scratch (strides 2..16), or CLIP RN50's
+   frozen trunk from a local checkpoint (``clip.py``); an FPN to D channels at stride 8. Each
+   stride-8 token is lifted to 3D at the mean of its valid pixels' points.
+2. Language tokens: a learned word embedding, or CLIP's frozen text transformer (``clip.py``)
+   through a linear map. Scene tokens attend to them; with ``dynamics`` other than ``none``, the
    future-aware module's dynamics tokens are added to them (``future_aware.py``).
 3. Density sampling keeps the ``sample_fraction`` of valid tokens sparsest in feature space,
    for the self-attention; cross-attention sees all valid tokens.
@@ -29,6 +31,7 @@ import torch
 from torch import nn
 
 from physmani_ms.data.instructions import PARAPHRASES
+from physmani_ms.policy import clip
 from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.future_aware import FutureAwareModule
 from physmani_ms.policy.heads import make_head
@@ -95,9 +98,16 @@ class KeyposePolicy(nn.Module):
         config.check()
         self.config = config
         d, h = config.dim, config.heads
-        self.encoder = ImageEncoder(config.encoder_widths, d)
-        self.words = nn.Embedding(len(VOCABULARY), d)
-        self.word_positions = nn.Parameter(torch.zeros(config.max_instruction_words, d))
+        clip_state = clip.load_state_dict(config.clip_weights) if config.clip_weights else None
+        self.encoder = (ImageEncoder(config.encoder_widths, d) if clip_state is None
+                        else clip.ClipImageEncoder(config.clip_weights, d, clip_state))
+        self.clip_text = None
+        if config.clip_vocab:
+            self.clip_text = clip.ClipTextEncoder(config.clip_weights, config.clip_vocab, clip_state)
+            self.text_in = nn.Linear(clip.TEXT_WIDTH, d)
+        else:
+            self.words = nn.Embedding(len(VOCABULARY), d)
+            self.word_positions = nn.Parameter(torch.zeros(config.max_instruction_words, d))
         layers = lambda n, adaln=False: nn.ModuleList(AttentionLayer(d, h, adaln) for _ in range(n))  # noqa: E731
         self.scene_language = layers(config.scene_language_layers)
         self.future = None if config.dynamics == "none" else FutureAwareModule(
@@ -145,10 +155,7 @@ class KeyposePolicy(nn.Module):
         pos = nn.functional.avg_pool2d(xyz, STRIDE) / count.clamp_min(1e-6)
         pos = pos.reshape(b, c, 3, h * w).permute(0, 1, 3, 2).reshape(b, c * h * w, 3)
         mask = (count.reshape(b, c * h * w) > 0)
-        ids, lang_mask = tokenize(instructions, self.config.max_instruction_words)
-        ids, lang_mask = ids.to(tokens.device), lang_mask.to(tokens.device)
-        lang_mask[:, 0] = True  # an empty instruction still attends to its <pad> slot
-        language = self.words(ids) + self.word_positions
+        language, lang_mask = self.encode_language(instructions, tokens.device)
         for layer in self.scene_language:
             tokens = layer(tokens, language, context_mask=lang_mask)
         if self.future is not None:
@@ -157,6 +164,17 @@ class KeyposePolicy(nn.Module):
                                  "gaussians and components; none were given")
             tokens = tokens + self.future(pos, obs.gaussians, obs.components) * mask[..., None]
         return tokens, pos, mask, language, lang_mask
+
+    def encode_language(self, instructions: list[str], device) -> tuple[torch.Tensor, torch.Tensor]:
+        """Language tokens [B, L, D] and mask [B, L]: CLIP text through a linear map, or the
+        learned word embedding (+ positions)."""
+        if self.clip_text is not None:
+            hidden, mask = self.clip_text(instructions)
+            return self.text_in(hidden.to(device)), mask.to(device)
+        ids, mask = tokenize(instructions, self.config.max_instruction_words)
+        ids, mask = ids.to(device), mask.to(device)
+        mask[:, 0] = True  # an empty instruction still attends to its <pad> slot
+        return self.words(ids) + self.word_positions, mask
 
     def context(self, obs: PolicyObservation, instructions: list[str]) -> dict:
         """Everything the head's prediction needs that does not depend on its time: the scene
