@@ -186,7 +186,9 @@ def test_training_fits_a_batch(dataset, head):
 
 @pytest.mark.parametrize("argv, needle", [
     (["--preset", "huge"], "invalid preset 'huge'; allowed: small, paper"),
-    (["--dynamics", "world_model"], "invalid dynamics 'world_model'; allowed: none, oracle"),
+    (["--dynamics", "psychic"], "invalid dynamics 'psychic'; allowed: none, oracle, world_model"),
+    (["--head", "gan"], "invalid head 'gan'; allowed: flow, ddpm"),
+    (["--world-model-preset", "huge"], "invalid world_model_preset 'huge'; allowed: small, paper"),
     (["--data", "/nonexistent/demos"], "dataset folder '/nonexistent/demos' does not exist"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):

@@ -3,6 +3,7 @@ the same state, the feature cache against the world model run directly over the 
 states, its resumption, and the closed loop's features against the world model over the
 stepping env's own states."""
 
+import copy
 import json
 
 import gymnasium as gym
@@ -129,3 +130,53 @@ def test_missing_world_model_features_name_the_command(dataset):
     with pytest.raises(ValueError, match=r"^no world-model features .*; run physmani-ms wm-features --data") as err:
         load_features(dataset / ENV_ID, "traj_0", 0, "world_model", "paper")
     assert "\n" not in str(err.value)
+
+
+def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):
+    """A world_model checkpoint in the closed loop: the Gaussians and components it is given at
+    each query are those of a world model run over every one of the stepping env's states since
+    reset (rendered in a fresh point-cloud env), and the update runs at every step."""
+    from physmani_ms.eval.closed_loop import run_keypose_episodes
+    from physmani_ms.eval.latency import Latency
+    from physmani_ms.eval.policies import CheckpointPolicy
+    from physmani_ms.policy.config import preset
+    from physmani_ms.policy.model import KeyposePolicy
+
+    config = preset("small", dim=12, heads=2, encoder_widths=(8, 8, 8), dynamics="world_model",
+                    world_model_preset="tiny")
+    torch.save(dict(config=config.to_dict(), model=KeyposePolicy(config).state_dict(), tasks=[ENV_ID]),
+               tmp_path / "policy.pt")
+    policy = CheckpointPolicy(str(tmp_path / "policy.pt"), ENV_ID)
+    states, queries = [], []
+    observe, select = policy.observe, policy.model.select_action
+
+    def recording_observe(task, obs, step):
+        states.append((step, copy.deepcopy(task.get_state_dict())))
+        observe(task, obs, step)
+
+    def recording_select(obs, instructions, generator=None):
+        queries.append((states[-1][0], obs.gaussians[0].clone(), obs.components[0].clone()))
+        return select(obs, instructions, generator)
+
+    policy.observe, policy.model.select_action = recording_observe, recording_select
+    env = gym.make(ENV_ID, obs_mode="state", control_mode="pd_joint_pos", render_backend="none", max_episode_steps=7)
+    observer = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos", max_episode_steps=7)
+    try:
+        run_keypose_episodes(env, policy, ENV_ID, [3], 3, Latency.parse("0"), observer)
+    finally:
+        env.close()
+        observer.close()
+    assert [s for s, _ in states] == list(range(7)) and queries[0][0] == 0 and len(queries) >= 2
+    reference_env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
+    try:
+        reference_env.reset(seed=3)
+        frames = []
+        for _, state in states:
+            reference_env.unwrapped.set_state_dict(state)
+            frames.append(RGBDFrame.from_maniskill_pointcloud(reference_env.unwrapped.get_obs()))
+    finally:
+        reference_env.close()
+    reference = _world_model_run(frames, {q[0] for q in queries})
+    for step, gaussians, components in queries:
+        torch.testing.assert_close(gaussians, reference[step][0].float(), rtol=0, atol=1e-5)
+        torch.testing.assert_close(components, reference[step][1].float(), rtol=0, atol=1e-5)
