@@ -333,3 +333,19 @@ def test_a_corrupt_feature_cache_is_one_line(dataset, tmp_path):
     with pytest.raises(ValueError) as err:
         load_features(task_dir, "traj_0", 0)
     assert "\n" not in str(err.value) and f"corrupt feature cache {str(task_dir / CACHE)!r}" in str(err.value)
+
+
+def test_select_action_takes_the_pointcloud_observation_dict_as_it_is():
+    """``gym.make(id, obs_mode="pointcloud")``'s dict goes straight in, and gives the keypose of
+    its ``PolicyObservation`` (current TCP as the history) under the same noise."""
+    model = KeyposePolicy(preset("small", **TINY)).eval()
+    env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
+    try:
+        obs, _ = env.reset(seed=0)
+    finally:
+        env.close()
+    direct = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))
+    built = model.select_action(from_pointcloud_obs(obs), ["pick up the cube"], torch.Generator().manual_seed(0))
+    assert direct.shape == (1, 8) and torch.equal(direct, built)
+    with pytest.raises(ValueError, match="^expected obs_mode='pointcloud' observations"):
+        model.select_action({"agent": {}}, ["pick up the cube"])

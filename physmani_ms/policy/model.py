@@ -36,7 +36,7 @@ from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.future_aware import FutureAwareModule
 from physmani_ms.policy.heads import make_head
 from physmani_ms.policy.layers import AttentionLayer, density_sample, sinusoids
-from physmani_ms.policy.observation import PolicyObservation
+from physmani_ms.policy.observation import PolicyObservation, from_pointcloud_obs
 from physmani_ms.policy.rotation import quat_to_6d, sixd_to_quat
 
 ACTION_DIM = 9  # normalised xyz + 6D rotation
@@ -243,9 +243,14 @@ class KeyposePolicy(nn.Module):
         return total, {k: float(v.detach()) for k, v in parts.items()}
 
     @torch.no_grad()
-    def select_action(self, obs: PolicyObservation, instructions: list[str],
+    def select_action(self, obs: PolicyObservation | dict, instructions: list[str],
                       generator: torch.Generator | None = None) -> torch.Tensor:
-        """The next keypose [B, 8] (world xyz, wxyz, openness in {0, 1})."""
+        """The next keypose [B, 8] (world xyz, wxyz, openness in {0, 1}). ``obs``: a
+        :class:`PolicyObservation`, or the dict of ``gym.make(id, obs_mode="pointcloud")`` as it
+        is (its proprioception history is then the current TCP alone; a dynamics source's
+        features need a ``PolicyObservation``, as the eval harness builds)."""
+        if isinstance(obs, dict):
+            obs = from_pointcloud_obs(obs).to(next(self.parameters()).device)
         ctx = self.context(obs, instructions)
         logits = []
 
