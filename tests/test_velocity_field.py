@@ -3,9 +3,9 @@
 import math
 
 import torch
+from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.integrator import integrate, quat_multiply
-from physmani_ms.world_model.rasterizer import quat_to_rotmat
+from physmani_ms.world_model.integrator import integrate
 from physmani_ms.world_model.velocity_field import (
     VelocityField,
     basis,
@@ -78,13 +78,14 @@ def test_integrating_a_rigid_rotation_matches_the_closed_form_to_second_order():
     a = omega * 1.0
     Rz = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=torch.float64)
     g_true = (g0 - center) @ Rz.T + center
-    q_rot = torch.tensor([math.cos(a / 2), 0, 0, math.sin(a / 2)], dtype=torch.float64).expand(20, 4)
-    R_true = quat_to_rotmat(quat_multiply(q_rot, q0))
+    # the reference rotation from scipy (quaternions there are xyzw), not the integrator's helpers
+    as_matrix = lambda q: torch.from_numpy(Rotation.from_quat(q.roll(-1, dims=-1).numpy()).as_matrix())  # noqa: E731
+    R_true = Rz @ as_matrix(q0)  # the body turned by the world-frame rotation about z
     errors = []
     for steps in (10, 20, 40):
         g, q = integrate(comps, g0, q0, 0.0, 1.0, steps)
         errors.append(float((g - g_true).norm(dim=-1).max()))
-        torch.testing.assert_close(quat_to_rotmat(q), R_true, atol=1e-10, rtol=0)  # exact for constant w
+        torch.testing.assert_close(as_matrix(q), R_true, atol=1e-10, rtol=0)  # exact for constant w
     orders = [math.log2(errors[i] / errors[i + 1]) for i in range(2)]
     assert all(1.8 < p < 2.3 for p in orders), (errors, orders)
     assert errors[-1] < 1e-3
