@@ -68,7 +68,6 @@ def main() -> None:
     for name, run in runs.items():
         model = load_policy(run / "best.pt")
         write_features(model.config, val.samples)
-        torch.manual_seed(0)
         rows[name] = dict(keypose_errors(model, val, 8, torch.device("cpu")), run=str(run),
                           dynamics=model.config.dynamics)
     backbone_ms = rows["stage 2 (none)"]["ms_per_keyframe"]

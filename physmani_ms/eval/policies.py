@@ -177,7 +177,8 @@ class CheckpointPolicy(KeyposePolicy):
         self.instructions = [instruction_for(env_id, seed) for seed in seeds]
         self.history: list[list[torch.Tensor]] = [[] for _ in seeds]
         self.generator = torch.Generator().manual_seed(seeds[0])  # the flow noise: one stream per episode batch
-        self.world_models = [WorldModelDynamics(self.model.config.world_model_preset) for _ in seeds]
+        self.world_models = ([WorldModelDynamics(self.model.config.world_model_preset) for _ in seeds]
+                             if self.observes_every_step else [])
 
     def observe(self, task, obs: dict, step: int) -> None:
         for i, dynamics in enumerate(self.world_models):

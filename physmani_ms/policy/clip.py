@@ -120,31 +120,32 @@ class ResNetTrunk(_Frozen):
         self.register_buffer("mean", torch.tensor(MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, rgb: torch.Tensor) -> list[torch.Tensor]:
-        """[N, 3, H, W] in [0, 1] -> features at strides 4 (layer1, 256 ch), 8 (512), 16 (1024)."""
+    def forward(self, rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[N, 3, H, W] in [0, 1] -> features at strides 8 (layer2, 512 ch) and 16 (layer3, 1024)."""
         x = (rgb - self.mean) / self.std
         for conv, bn in ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.conv3, self.bn3)):
             x = torch.relu(bn(conv(x)))
         x = self.layer1(self.avgpool(x))
         x8 = self.layer2(x)
-        return [x, x8, self.layer3(x8)]
+        return x8, self.layer3(x8)
 
 
 class ClipImageEncoder(nn.Module):
-    """The frozen RN50 trunk of a checkpoint file, then a trained FPN to D channels at stride 8
-    (lateral stride 8 + upsampled lateral stride 16, then a 3x3 conv), as ``ImageEncoder``."""
+    """The frozen RN50 trunk of a checkpoint's state dict (:func:`load_state_dict` of ``path``),
+    then a trained FPN to D channels at stride 8 (lateral stride 8 + upsampled lateral stride 16,
+    then a 3x3 conv), as ``ImageEncoder``."""
 
-    def __init__(self, path: str | Path, dim: int, state: dict | None = None):
+    def __init__(self, state: dict, path: str | Path, dim: int):
         super().__init__()
         self.trunk = ResNetTrunk()
-        _load_part(self.trunk, load_state_dict(path) if state is None else state, "visual.", path)
+        _load_part(self.trunk, state, "visual.", path)
         self.lateral8, self.lateral16 = nn.Conv2d(512, dim, 1), nn.Conv2d(1024, dim, 1)
         self.smooth = nn.Conv2d(dim, dim, 3, 1, 1)
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         """[N, 3, H, W] in [0, 1] -> [N, D, H/8, W/8]."""
         with torch.no_grad():
-            _, x8, x16 = self.trunk(rgb)
+            x8, x16 = self.trunk(rgb)
         top = nn.functional.interpolate(self.lateral16(x16), size=x8.shape[-2:], mode="nearest")
         return self.smooth(self.lateral8(x8) + top)
 
@@ -176,17 +177,18 @@ class _Transformer(nn.Module):
 
 
 class ClipTextEncoder(_Frozen):
-    """CLIP's text transformer (causal) of a checkpoint file, and its tokenizer; the last hidden
-    state after ``ln_final``, [B, 77, 512], with the mask of the tokens up to ``<|endoftext|>``."""
+    """CLIP's text transformer (causal) of a checkpoint's state dict (:func:`load_state_dict` of
+    ``path``), and its tokenizer; the last hidden state after ``ln_final``, [B, 77, 512], with the
+    mask of the tokens up to ``<|endoftext|>``."""
 
-    def __init__(self, path: str | Path, vocab_path: str | Path, state: dict | None = None):
+    def __init__(self, state: dict, path: str | Path, vocab_path: str | Path):
         super().__init__()
         self.tokenizer = Tokenizer(vocab_path)
         self.token_embedding = nn.Embedding(VOCAB_SIZE, TEXT_WIDTH)
         self.positional_embedding = nn.Parameter(torch.empty(CONTEXT, TEXT_WIDTH))
         self.transformer = _Transformer(TEXT_WIDTH, TEXT_LAYERS, TEXT_HEADS)
         self.ln_final = nn.LayerNorm(TEXT_WIDTH)
-        _load_part(self, load_state_dict(path) if state is None else state, "", path)
+        _load_part(self, state, "", path)
         self.register_buffer("causal", torch.full((CONTEXT, CONTEXT), float("-inf")).triu(1), persistent=False)
 
     def forward(self, instructions: list[str]) -> tuple[torch.Tensor, torch.Tensor]:

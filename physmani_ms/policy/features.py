@@ -41,6 +41,7 @@ from physmani_ms.experts.runner import make_expert_env
 from physmani_ms.policy.dynamics import WorldModelDynamics, oracle_components
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
 from physmani_ms.world_model.gaussians import RGBDFrame
+from physmani_ms.world_model.online import preset as world_model_preset
 
 CACHE = "dynamics_oracle.h5"
 SOURCES = ("oracle", "world_model")
@@ -128,9 +129,10 @@ def write_world_model_features(task_dir: Path, preset_name: str, episode_ids: li
     ``update_ms``, ``updates``, ``rollbacks``)."""
     task_dir = Path(task_dir)
     meta = json.loads((task_dir / "trajectory.json").read_text())
-    wanted = [e for e in meta["episodes"] if episode_ids is None or e["episode_id"] in set(episode_ids)]
+    ids = None if episode_ids is None else set(episode_ids)
+    wanted = [e for e in meta["episodes"] if ids is None or e["episode_id"] in ids]
     out_dir = world_model_dir(task_dir, preset_name)
-    config_json = json.dumps(asdict(WorldModelDynamics(preset_name).config), sort_keys=True)
+    config_json = json.dumps(asdict(world_model_preset(preset_name)), sort_keys=True)
     todo = [e for e in wanted if not _wm_file_matches(out_dir / f"traj_{e['episode_id']}.h5", config_json)]
     costs = []
     if not todo:

@@ -100,10 +100,10 @@ class KeyposePolicy(nn.Module):
         d, h = config.dim, config.heads
         clip_state = clip.load_state_dict(config.clip_weights) if config.clip_weights else None
         self.encoder = (ImageEncoder(config.encoder_widths, d) if clip_state is None
-                        else clip.ClipImageEncoder(config.clip_weights, d, clip_state))
+                        else clip.ClipImageEncoder(clip_state, config.clip_weights, d))
         self.clip_text = None
         if config.clip_vocab:
-            self.clip_text = clip.ClipTextEncoder(config.clip_weights, config.clip_vocab, clip_state)
+            self.clip_text = clip.ClipTextEncoder(clip_state, config.clip_weights, config.clip_vocab)
             self.text_in = nn.Linear(clip.TEXT_WIDTH, d)
         else:
             self.words = nn.Embedding(len(VOCABULARY), d)
