@@ -1,34 +1,85 @@
-"""The world model's figures for the issue report, in one run:
+"""The world model's figures for the issue report, in one run (resumable):
 
-1. ``wm-eval`` (Table-2 rows for ours, static, const-vel and freegave-online) on a linear-motion
-   task and a rotating task, 3 episodes each, with the default rasteriser (native on CPU);
-2. ms per update of ours on one recorded stream, in one process: ``small`` with the native and
-   the pure-torch rasteriser, ``small`` native with ``compile=True``, and ``paper`` native (its
-   canonical stage shortened to --paper-canonical-iters, which leaves the Gaussian count and so
-   the update's cost as they are; ``--paper-torch`` adds the torch path, about 45 min per update
-   on 2 cores);
-3. freegave-online's time per update over ours', from (1).
+1. **Streams**: ``--episodes`` expert streams of ``--frames`` frames per task (default: the four
+   of the issue, Pick Cube and Deposit Rubbish moving linearly, Insert Peg and Place Cup
+   rotating), recorded once and cached under ``<out>/streams``.
+2. **Ablation**: ours (and ``static``, its reconstruction held still) on the same streams, for
+   the paper's update alone and for each of ours' additions alone and together
+   (``ABLATIONS``): tracking after each update and traj_err at +5/+10 against the truth.
+3. **Table 2**: every method (ours, static, const_vel, freegave_online) with the ``small``
+   preset on the same streams; figures of episode 0 per task.
+4. **Time**: ms per update of ours on one stream, in one process: ``small`` (native and torch
+   rasterisers, and ``compile=True``) and ``paper`` (its canonical stage shortened to
+   ``--paper-canonical-iters``, which leaves the Gaussian count and the update's cost as they
+   are); freegave-online's time per update over ours', from (3).
 
-    .venv/bin/python benchmarks/world_model.py [--env-ids A B] [--episodes 3] [--frames 24]
+    .venv/bin/python benchmarks/world_model.py [--env-ids A B] [--episodes 3] [--frames 60]
 
-Writes ``<out>/<env_id>/wm_eval.{json,md}`` (+ figures) per task and ``<out>/world_model.{json,md}``.
-Episodes already finished are reused (see ``wm-eval``), so an interrupted run resumes.
+Writes ``<out>/world_model.{json,md}``, ``<out>/ablation.md``, ``<out>/wm_eval.{json,md}`` and
+``<out>/<env_id>/*.png``. Each (config, episode) result is cached under ``<out>/episodes``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from physmani_ms.atomic_io import write_text_atomic
-from physmani_ms.world_model.evaluation import EvalSettings, run_wm_eval
+from physmani_ms.atomic_io import atomic_path, write_text_atomic
+from physmani_ms.world_model import report
+from physmani_ms.world_model.evaluation import EpisodeResult, EvalSettings, aggregate, evaluate_stream, forecasters
 from physmani_ms.world_model.online import WorldModel, preset
-from physmani_ms.world_model.report import markdown_table
 from physmani_ms.world_model.streams import record_stream
+
+TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
+PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0)
+ABLATIONS = {
+    "paper's update (T=8, T'=2)": PAPER_UPDATE,
+    "+ label codes": dict(PAPER_UPDATE, label_codes=True),
+    "+ rigidity": dict(PAPER_UPDATE, lambda_rigidity=10.0),
+    "+ point term": dict(PAPER_UPDATE, lambda_points=3.0),
+    "all three (small)": {},
+    "all three at 128 px": dict(image_size=128),
+    "all three, forecasts with the velocity held": dict(forecast_velocity="held"),
+}
+
+
+def cached_stream(out: Path, env_id: str, seed: int, frames: int):
+    path = out / "streams" / f"{env_id}_seed{seed}_f{frames}.pt"
+    if path.exists():
+        return torch.load(path, weights_only=False)
+    stream = record_stream(env_id, seed, frames)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        torch.save(stream, tmp)
+    return stream
+
+
+def run(settings: EvalSettings, streams: dict, out: Path, tag: str, figures: bool = False) -> dict:
+    """Every task's summary (:func:`aggregate`) of ``settings`` over ``streams``, cached per episode."""
+    key = json.dumps({k: v for k, v in asdict(settings).items() if k not in ("env_ids", "episodes", "seed")}, sort_keys=True)
+    fitted = sum(m.fitted for m in forecasters(settings.methods))
+    tasks = {}
+    for env_id in settings.env_ids:
+        episodes = []
+        for i, stream in enumerate(streams[env_id]):
+            cache = out / "episodes" / tag / f"{env_id}_seed{stream.seed}.json"
+            if cache.exists() and json.loads(cache.read_text())["settings"] == key:
+                episodes.append(EpisodeResult(**json.loads(cache.read_text())["result"]))
+                continue
+            figure_dir = out / env_id if figures and i == 0 else None
+            if figure_dir is not None:
+                figure_dir.mkdir(parents=True, exist_ok=True)
+            with tqdm(total=fitted * (len(stream.frames) - 2), desc=f"{tag} {env_id} seed {stream.seed}", leave=False) as bar:
+                result = evaluate_stream(stream, settings, figure_dir, bar)
+            write_text_atomic(cache, json.dumps({"settings": key, "result": asdict(result)}))
+            episodes.append(result)
+        tasks[env_id] = aggregate(settings, env_id, episodes)
+    return tasks
 
 
 def update_ms(stream, config) -> list[float]:
@@ -36,65 +87,111 @@ def update_ms(stream, config) -> list[float]:
     model = WorldModel(config)
     model.fit_canonical(stream.frames[0])
     times = []
-    for k in tqdm(range(1, len(stream.frames)), desc=f"updates ({config.rasterizer or 'default'} rasteriser)",
-                  leave=False):
+    for k in tqdm(range(1, len(stream.frames)), desc=f"updates ({config.rasterizer or 'default'} rasteriser)", leave=False):
         times.append(model.update(stream.frames[k], k * stream.dt).ms)
     return times
 
 
+def cached_timing(args, stream, tasks: dict) -> dict:
+    """ms per update on the first frames of ``stream`` (kept in ``<out>/timing.json`` for a rerun
+    with the same arguments) and freegave-online / ours from ``tasks``."""
+    key = dict(env_id=stream.env_id, seed=stream.seed, frames=args.timing_frames, paper_frames=args.paper_frames,
+               paper_canonical_iters=args.paper_canonical_iters, paper_torch=args.paper_torch)
+    path = args.out / "timing.json"
+    if path.exists() and json.loads(path.read_text())["key"] == key:
+        timing = json.loads(path.read_text())["timing"]
+    else:
+        mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+        cut = lambda n: type(stream)(**{**stream.__dict__, "frames": stream.frames[:n]})  # noqa: E731
+        small = cut(args.timing_frames)
+        runs = {"small, native": update_ms(small, preset("small", rasterizer="native")),
+                "small, torch": update_ms(small, preset("small", rasterizer="torch")),
+                "small, native, compile=True": update_ms(small, preset("small", rasterizer="native", compile=True))}
+        short = {"canonical_iters": args.paper_canonical_iters, "densify_at": args.paper_canonical_iters * 6 // 7}
+        runs["paper, native"] = update_ms(cut(args.paper_frames), preset("paper", rasterizer="native", **short))
+        if args.paper_torch:
+            runs["paper, torch"] = update_ms(cut(args.paper_frames), preset("paper", rasterizer="torch", **short))
+        timing = {
+            "device": "cuda" if torch.cuda.is_available() else f"cpu ({torch.get_num_threads()} threads)",
+            "env_id": stream.env_id, "seed": stream.seed, "paper_canonical_iters": args.paper_canonical_iters,
+            "runs": {name: {"updates": len(ms) - 1, "ms_per_update": mean(ms[1:]), "first_update_ms": ms[0]}
+                     for name, ms in runs.items()},
+            "torch_over_native_small": mean(runs["small, torch"][1:]) / mean(runs["small, native"][1:]),
+        }
+        write_text_atomic(path, json.dumps({"key": key, "timing": timing}, indent=2))
+    timing["freegave_over_ours"] = {env: s["methods"]["freegave_online"]["ms_per_update"] / s["methods"]["ours"]["ms_per_update"]
+                                    for env, s in tasks.items()}
+    return timing
+
+
+def ablation_table(results: dict) -> str:
+    lines = ["| setting | task | tracking err. mean (m) | tracking err. max (m) | ours +5 (m) | static +5 (m) | "
+             "ours +10 (m) | static +10 (m) | ours / static at +10 | collapses | ms / update |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, tasks in results.items():
+        for env_id, s in tasks.items():
+            ours, static = s["methods"]["ours"], s["methods"]["static"]
+            h = lambda entry, k: entry.get(f"h{k}", {}).get("traj_err", float("nan"))  # noqa: E731
+            lines.append(f"| {name} | {env_id.removeprefix('PhysMani').removesuffix('-v1')} | {ours['h0']['traj_err']:.4f} | "
+                         f"{ours['h0']['traj_err_max']:.4f} | {h(ours, 5):.4f} | {h(static, 5):.4f} | {h(ours, 10):.4f} | "
+                         f"{h(static, 10):.4f} | {h(ours, 10) / h(static, 10):.2f} | {ours['collapses']} | "
+                         f"{ours['ms_per_update']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env-ids", nargs="+", default=["PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1"])
+    parser.add_argument("--env-ids", nargs="+", default=list(TASKS))
     parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--frames", type=int, default=24)
-    parser.add_argument("--preset", default="small")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--ablations", nargs="*", default=list(ABLATIONS), help="names from ABLATIONS (none: skip)")
+    parser.add_argument("--ablation-episodes", type=int, default=2, help="the first N of each task's streams")
     parser.add_argument("--timing-frames", type=int, default=12)
     parser.add_argument("--paper-frames", type=int, default=4)
     parser.add_argument("--paper-canonical-iters", type=int, default=350)
     parser.add_argument("--paper-torch", action="store_true", help="also time paper with the torch rasteriser")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/world_model"))
     args = parser.parse_args()
+    bad = [a for a in args.ablations if a not in ABLATIONS]
+    if bad:
+        parser.error(f"unknown ablation {bad[0]!r}; allowed: {', '.join(map(repr, ABLATIONS))}")
 
-    summaries = {}
-    for env_id in args.env_ids:
-        settings = EvalSettings(env_id, episodes=args.episodes, frames=args.frames, preset=args.preset)
-        summaries[env_id] = run_wm_eval(settings, args.out / env_id / "wm_eval.json")
+    streams = {env_id: [cached_stream(args.out, env_id, args.seed + i, args.frames) for i in range(args.episodes)]
+               for env_id in tqdm(args.env_ids, desc="streams")}
+    base = dict(env_ids=tuple(args.env_ids), episodes=args.episodes, seed=args.seed, frames=args.frames)
 
-    # Updates on one stream per preset, in this process. The first update of each run (where a
-    # compiled model compiles) is reported apart and left out of the mean.
-    mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
-    small = record_stream(args.env_ids[0], 0, args.timing_frames)
-    runs = {"small, native": update_ms(small, preset(args.preset, rasterizer="native")),
-            "small, torch": update_ms(small, preset(args.preset, rasterizer="torch")),
-            "small, native, compile=True": update_ms(small, preset(args.preset, rasterizer="native", compile=True))}
-    paper = record_stream(args.env_ids[0], 0, args.paper_frames)
-    short = {"canonical_iters": args.paper_canonical_iters, "densify_at": args.paper_canonical_iters * 6 // 7}
-    runs["paper, native"] = update_ms(paper, preset("paper", rasterizer="native", **short))
-    if args.paper_torch:
-        runs["paper, torch"] = update_ms(paper, preset("paper", rasterizer="torch", **short))
-    timing = {
-        "device": "cuda" if torch.cuda.is_available() else f"cpu ({torch.get_num_threads()} threads)",
-        "env_id": args.env_ids[0], "seed": 0, "paper_canonical_iters": args.paper_canonical_iters,
-        "runs": {name: {"updates": len(ms) - 1, "ms_per_update": mean(ms[1:]), "first_update_ms": ms[0]}
-                 for name, ms in runs.items()},
-        "torch_over_native_small": mean(runs["small, torch"][1:]) / mean(runs["small, native"][1:]),
-        "freegave_over_ours": {env: s["methods"]["freegave_online"]["ms_per_update"] / s["methods"]["ours"]["ms_per_update"]
-                               for env, s in summaries.items()},
-    }
-    lines = [markdown_table(s) for s in summaries.values()]
+    tasks = run(EvalSettings(**base), streams, args.out, "table2", figures=True)
+    combined = {"tasks": tasks}
+    write_text_atomic(args.out / "wm_eval.json", json.dumps(combined, indent=2))
+    write_text_atomic(args.out / "wm_eval.md", report.markdown_table(combined))
+    for env_id, summary in tasks.items():
+        report.psnr_over_time_png(args.out / env_id / "psnr_over_time.png", summary)
+
+    few = {env_id: s[:args.ablation_episodes] for env_id, s in streams.items()}
+    ablation = {name: run(EvalSettings(**dict(base, episodes=args.ablation_episodes), methods=("ours", "static"),
+                                       overrides=ABLATIONS[name]), few, args.out, f"ablation_{i}")
+                for i, name in enumerate(ABLATIONS) if name in args.ablations}
+    if ablation:
+        write_text_atomic(args.out / "ablation.md", ablation_table(ablation))
+
+    timing = cached_timing(args, streams[args.env_ids[0]][0], tasks)
+    lines = [report.markdown_table(combined), "## Ablation (ours and static on the same streams)\n"]
+    lines.append(ablation_table(ablation) if ablation else "(not run)\n")
     lines.append("## Time per update\n")
-    lines.append(f"Device: {timing['device']}; {timing['env_id']} seed 0, one process; `paper` with its canonical stage "
-                 f"shortened to {args.paper_canonical_iters} iterations (same Gaussian count).\n")
+    lines.append(f"Device: {timing['device']}; {timing['env_id']} seed {timing['seed']}, one process; `paper` with its canonical "
+                 f"stage shortened to {args.paper_canonical_iters} iterations (same Gaussian count).\n")
     lines.append("| preset, rasteriser | updates | ms per update | first update ms |")
     lines.append("|---|---:|---:|---:|")
-    for name, run in timing["runs"].items():
-        lines.append(f"| {name} | {run['updates']} | {run['ms_per_update']:.0f} | {run['first_update_ms']:.0f} |")
+    for name, r in timing["runs"].items():
+        lines.append(f"| {name} | {r['updates']} | {r['ms_per_update']:.0f} | {r['first_update_ms']:.0f} |")
     lines.append("")
     lines.append(f"- torch / native, `small`: {timing['torch_over_native_small']:.2f}")
     for env, ratio in timing["freegave_over_ours"].items():
         lines.append(f"- freegave-online / ours, ms per update, {env}: {ratio:.2f}")
     text = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "world_model.json", json.dumps({"timing": timing, "tasks": summaries}, indent=2))
+    write_text_atomic(args.out / "world_model.json",
+                      json.dumps({"timing": timing, "tasks": tasks, "ablation": ablation}, indent=2))
     write_text_atomic(args.out / "world_model.md", text)
     print(text)
 

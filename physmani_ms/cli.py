@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,26 +34,47 @@ class Demo:
 
 @dataclass
 class WmEval:
-    """Stream episodes of a task through the world model and the baselines; forecast 1..horizon
-    steps ahead at every frame; write JSON, a Markdown table and PNG figures."""
+    """Stream episodes of tasks through the world model and the baselines; forecast 1..horizon
+    steps ahead at every frame and score against the simulator's truth; write JSON, a Markdown
+    Table 2 across the tasks and PNG figures per task."""
 
-    env_id: str = "PhysManiPickCube-v1"
+    env_ids: tuple[str, ...] = ("PhysManiPickCube-v1",)
+    all_tasks: bool = False
+    """Evaluate every task (ignores --env-ids)."""
     episodes: int = 3
-    """Episodes, with seeds seed, seed+1, ..."""
+    """Episodes per task, with seeds seed, seed+1, ..."""
     seed: int = 0
     horizon: int = 10
     """Forecast steps (50 ms each)."""
     preset: str = "small"
     """World-model preset: small (CPU-sized default) or paper."""
-    frames: int = 24
-    """Frames streamed per episode."""
+    frames: int = 60
+    """Frames streamed per episode (60 = 3 s)."""
+    stream: str = "expert"
+    """expert (the task's expert, rendered as ManiSkill point clouds) or scripted (an arm sway)."""
     methods: tuple[str, ...] = ("ours", "static", "const_vel", "freegave_online")
+    set: tuple[str, ...] = ()
+    """World-model settings over the preset, as KEY=VALUE (JSON values), e.g. label_codes=false."""
     compile: bool = False
     """torch.compile the fixed-shape part of each iteration (CUDA graphs on CUDA)."""
     json: Path = Path("outputs/wm_eval/wm_eval.json")
-    """Output JSON; the .md table, figures and per-episode results go beside it."""
+    """Output JSON; the .md table, per-task figures and per-episode results go beside it."""
     lpips_weights: Path | None = None
     """A local lpips.LPIPS(net='alex') state-dict file; without it LPIPS is skipped (and said so)."""
+
+
+def parse_settings(pairs) -> dict:
+    """``("KEY=VALUE", ...)`` with JSON values (a bare word is a string) -> a dict."""
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise ValueError(f"invalid setting {pair!r}; allowed: KEY=VALUE, e.g. lambda_points=3")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
 
 
 @dataclass
@@ -207,12 +229,15 @@ def _wm_eval(args: WmEval) -> None:
     from physmani_ms.world_model.evaluation import EvalSettings, run_wm_eval
     from physmani_ms.world_model.report import markdown_table
 
-    settings = EvalSettings(args.env_id, args.episodes, args.seed, args.horizon, args.preset, args.frames,
-                            tuple(args.methods), args.compile,
-                            str(args.lpips_weights) if args.lpips_weights else None)
+    from physmani_ms.tasks import ALL_ENV_IDS
+
+    settings = EvalSettings(tuple(ALL_ENV_IDS) if args.all_tasks else tuple(args.env_ids), args.episodes, args.seed,
+                            args.horizon, args.preset, args.frames, tuple(args.methods), args.compile,
+                            str(args.lpips_weights) if args.lpips_weights else None, args.stream,
+                            parse_settings(args.set))
     summary = run_wm_eval(settings, args.json)
     print(markdown_table(summary))
-    print(f"results: {args.json} (+ .md, psnr_over_time.png, future_frames.png, velocity.png)")
+    print(f"results: {args.json} (+ .md; per task: <env_id>/psnr_over_time.png, future_frames.png, velocity.png)")
 
 
 def _expert(args: Expert) -> None:
@@ -241,8 +266,6 @@ def _eval_merge(args: EvalMerge) -> None:
 
 
 def _eval_checkpoints(args: EvalCheckpoints) -> None:
-    import json
-
     from physmani_ms.atomic_io import write_text_atomic
     from physmani_ms.eval.report import best_of_checkpoints, best_of_table
 

@@ -11,6 +11,7 @@ import torch
 
 from physmani_ms.world_model.gaussians import RGBDFrame
 from physmani_ms.world_model.rasterizer import rasterize
+from physmani_ms.world_model.streams import Stream
 
 TARGET_ID = 1
 
@@ -53,6 +54,18 @@ class RigidScene:
 
     def centre(self, t: float) -> torch.Tensor:
         return self.block.mean(0) + self.velocity * t
+
+    def pose(self, t: float) -> torch.Tensor:
+        """[7] the block's pose (p xyz, q wxyz): its centre, and its yaw about z."""
+        a = self.yaw_rate * t
+        return torch.cat([self.centre(t), torch.tensor([math.cos(a / 2), 0.0, 0.0, math.sin(a / 2)])])
+
+    def stream(self, num_frames: int, dt: float = 0.05, seed: int = 0) -> Stream:
+        """Frames k * dt, with the truth: the table (id 0) at rest at the origin, the block (id 1)."""
+        table = torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+        poses = torch.stack([torch.stack([table, self.pose(k * dt)]) for k in range(num_frames)])
+        return Stream("synthetic", seed, dt, TARGET_ID, [self.frame(k * dt) for k in range(num_frames)],
+                      torch.tensor([0, TARGET_ID]), poses)
 
     def frame(self, t: float) -> RGBDFrame:
         means = torch.cat([self.table, self.block_at(t)])

@@ -1,59 +1,86 @@
-"""``physmani-ms wm-eval``: the harness against a closed-form motion, and the CLI end to end on
-a real PhysMani stream (JSON shape of the issue, Markdown from that JSON, figures, resume)."""
+"""``physmani-ms wm-eval``: the harness against closed-form motions (truth from the synthetic
+scene's block pose), and the CLI end to end on real PhysMani expert streams over two tasks (JSON
+shape of the issue, Markdown from that JSON, figures per task, resume, bad input)."""
 
 import json
 
 import pytest
+import torch
 from PIL import Image
 
 from physmani_ms.cli import main
 from physmani_ms.world_model import evaluation
 from physmani_ms.world_model.evaluation import EvalSettings, evaluate_stream
-from physmani_ms.world_model.streams import Stream
 from synthetic_scene import TARGET_ID, RigidScene
+
+TASKS = ["PhysManiPickCube-v1", "PhysManiInsertPeg-v1"]
 
 
 def test_const_vel_recovers_a_constant_velocity_through_the_harness():
-    """The block moves 3 cm per frame; the harness' observed centres (segmented pixels back-
-    projected) extrapolated at their finite-difference velocity must land within 5 mm at +5
-    (15 cm away), which checks the stream's timing and the centre measurement together."""
+    """The block moves 3 cm per frame; its observed centroid (segmented pixels back-projected)
+    extrapolated at its finite-difference velocity must land within 5 mm of the true centroid
+    of frame 0's block pixels at +5 (15 cm away): the stream's timing, the centre measurement
+    and the truth's attachment together."""
     scene = RigidScene(velocity=(0.6, 0.0, 0.0), size=64)
-    stream = Stream("synthetic", 0, 0.05, TARGET_ID, [scene.frame(k * 0.05) for k in range(8)])
-    result = evaluate_stream(stream, EvalSettings("synthetic", horizon=5, frames=8, methods=("const_vel",)))
+    result = evaluate_stream(scene.stream(8), EvalSettings(("synthetic",), horizon=5, frames=8, methods=("const_vel",)))
     h5 = result.samples["const_vel"]["5"]["traj_err"]
     assert len(h5) == 2  # k = 1, 2 have a frame 5 steps later
     assert max(h5) < 0.005
 
 
+def test_the_harness_truth_turns_frame_0_points_with_the_block():
+    """A block turning at 2 rad/s about its vertical axis while translating: the harness' truth
+    for frame 0's block pixels at frame k is their closed-form motion, rotated by 2 k dt about
+    the block's centre and carried by k dt times the velocity."""
+    import math
+
+    scene = RigidScene(velocity=(0.2, 0.1, 0.0), yaw_rate=2.0, size=64)
+    truth = evaluation.EpisodeTruth(scene.stream(6), None)
+    points = truth.target_points[0]
+    attached = truth.attach(points, torch.full((len(points),), TARGET_ID))
+    c0 = scene.centre(0.0)
+    for k in (1, 5):
+        a, t = 2.0 * k * 0.05, k * 0.05
+        R = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        expected = (points - c0) @ R.T + c0 + scene.velocity * t
+        torch.testing.assert_close(attached.at(k), expected, atol=1e-5, rtol=0)
+
+
 @pytest.fixture(scope="module")
 def wm_eval_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("wm_eval") / "run.json"
-    argv = ["wm-eval", "--env-id", "PhysManiPickCube-v1", "--episodes", "1", "--frames", "7", "--horizon", "5",
-            "--json", str(out)]
+    argv = ["wm-eval", "--env-ids", *TASKS, "--episodes", "1", "--frames", "7", "--horizon", "5", "--json", str(out)]
     assert main(argv) == 0
     return argv, out
 
 
 def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
     _, out = wm_eval_run
-    summary = json.loads(out.read_text())
-    methods = summary["methods"]
-    assert set(methods) == {"ours", "static", "const_vel", "freegave_online"}
-    for name in ("ours", "freegave_online"):
-        assert set(methods[name]) == {"h1", "h5", "ms_per_update"}
-        assert set(methods[name]["h1"]) == {"psnr", "ssim", "logrmse", "target_psnr", "traj_err"}
-        assert methods[name]["ms_per_update"] > 0
-        assert 5 < methods[name]["h1"]["psnr"] < 60 and 0 < methods[name]["h1"]["ssim"] <= 1
-    assert set(methods["static"]) == {"h1", "h5"}  # no fitting of its own, so no time
-    assert set(methods["const_vel"]["h1"]) == {"traj_err"}  # a centre only
-    assert summary["lpips"].startswith("skipped")
-    # 5 updates (frames 1..5), each forecasting as far as frame 6 allows.
-    assert len(summary["psnr_over_time"]["ours"]) == 5
+    combined = json.loads(out.read_text())
+    assert list(combined["tasks"]) == TASKS
     table = out.with_suffix(".md").read_text()
-    assert f"| ours | +1 (50 ms) | {methods['ours']['h1']['psnr']:.2f} |" in table
-    for png in ("psnr_over_time.png", "future_frames.png", "velocity.png"):
-        with Image.open(out.parent / png) as img:
-            assert img.size[0] > 200 and img.size[1] > 150
+    for env_id, summary in combined["tasks"].items():
+        assert summary["stream"] == "expert" and summary["seeds"] == [0]
+        methods = summary["methods"]
+        assert set(methods) == {"ours", "static", "const_vel", "freegave_online"}
+        for name in ("ours", "freegave_online"):
+            assert set(methods[name]) == {"h0", "h1", "h5", "ms_per_update", "collapses"}
+            assert set(methods[name]["h1"]) == {"psnr", "ssim", "logrmse", "target_psnr", "traj_err", "track_err"}
+            assert set(methods[name]["h0"]) == {"traj_err", "track_err", "traj_err_max"}
+            assert methods[name]["ms_per_update"] > 0
+            assert 5 < methods[name]["h1"]["psnr"] < 60 and 0 < methods[name]["h1"]["ssim"] <= 1
+            # A centroid is never farther from the truth's than the points are on average.
+            assert methods[name]["h1"]["traj_err"] <= methods[name]["h1"]["track_err"] + 1e-9
+        assert set(methods["static"]) == {"h1", "h5"}  # no fitting (and no state) of its own
+        assert set(methods["const_vel"]["h1"]) == {"traj_err"}  # a centre only
+        assert summary["lpips"].startswith("skipped")
+        # 5 updates (frames 1..5), each forecasting as far as frame 6 allows.
+        assert len(summary["psnr_over_time"]["ours"]) == 5
+        assert f"| {env_id} | [0] | ours | +1 (50 ms) | {methods['ours']['h1']['psnr']:.2f} |" in table
+        for png in ("psnr_over_time.png", "future_frames.png", "velocity.png"):
+            with Image.open(out.parent / env_id / png) as img:
+                assert img.size[0] > 200 and img.size[1] > 150
+    assert f"| {TASKS[0]} | ours | {combined['tasks'][TASKS[0]]['methods']['ours']['h0']['traj_err']:.4f} |" in table
 
 
 def test_wm_eval_resumes_from_finished_episodes(wm_eval_run, monkeypatch):
@@ -68,10 +95,19 @@ def test_wm_eval_resumes_from_finished_episodes(wm_eval_run, monkeypatch):
     assert json.loads(out.read_text()) == before
 
 
-def test_wm_eval_bad_method_is_one_line(capsys, tmp_path):
-    assert main(["wm-eval", "--methods", "ours", "oracle", "--json", str(tmp_path / "x.json")]) == 2
+@pytest.mark.parametrize("argv, line", [
+    (["--methods", "ours", "oracle"], "unknown method 'oracle'; allowed: ours, static, const_vel, freegave_online"),
+    (["--stream", "replayed"], "unknown stream 'replayed'; allowed: expert, scripted"),
+    (["--set", "lambda_pointz=3"], "unknown world-model setting(s) ['lambda_pointz']; allowed: the fields of WorldModelConfig"),
+    (["--set", "lambda_points"], "invalid setting 'lambda_points'; allowed: KEY=VALUE, e.g. lambda_points=3"),
+    (["--env-ids", "PhysManiPickCube-v1", "PickCube-v1"], None),
+])
+def test_wm_eval_bad_input_is_one_line(capsys, tmp_path, monkeypatch, argv, line):
+    monkeypatch.setattr(evaluation, "record_stream", lambda *a, **k: pytest.fail("streamed before checking the input"))
+    assert main(["wm-eval", *argv, "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["physmani-ms: error: unknown method 'oracle'; allowed: ours, static, const_vel, freegave_online"]
+    assert len(err) == 1
+    assert err[0] == f"physmani-ms: error: {line}" if line else "PickCube-v1" in err[0]
 
 
 def test_wm_eval_bad_lpips_file_fails_before_any_streaming(capsys, tmp_path, monkeypatch):

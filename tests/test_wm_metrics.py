@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from physmani_ms.world_model import metrics
+from physmani_ms.world_model.gaussians import RGBDFrame
 from physmani_ms.world_model.losses import render_loss
 from physmani_ms.world_model.lpips import LPIPS
 from synthetic_scene import TARGET_ID, RigidScene
@@ -58,6 +59,19 @@ def test_downsampled_frame_backprojects_onto_the_same_surfaces():
     assert metrics.traj_err(metrics.target_centre(small_pts), metrics.target_centre(full_pts)) < 0.01
     with pytest.raises(ValueError, match="does not divide"):
         frame.downsample(5)
+
+
+def test_downsampled_depth_never_lies_between_two_bodies():
+    """A block across an edge between a near body (id 7, 0.5 m) and a far wall (id 2, 3 m) takes
+    the depth of the body its id names, not their mean (which would float a point in the air)."""
+    depth = torch.full((1, 4, 4), 3.0)
+    seg = torch.full((1, 4, 4), 2)
+    depth[:, :, :1], seg[:, :, :1] = 0.5, 7  # column 0: the left half of the left blocks
+    depth[:, 3, 3] = 0.0  # and a hole without a return
+    frame = RGBDFrame(torch.zeros(1, 4, 4, 3), depth, torch.eye(4)[None], torch.eye(3)[None], seg)
+    small = frame.downsample(2)
+    assert small.segmentation[0].tolist() == [[7, 2], [7, 2]]
+    assert small.depth[0].tolist() == [[0.5, 3.0], [0.5, 3.0]]
 
 
 def _lpips_file(path):

@@ -111,9 +111,11 @@ class RGBDFrame:
         return cls(rgb.float() / 255.0, depth, viewmats, Ks, seg.long())
 
     def downsample(self, factor: int) -> "RGBDFrame":
-        """The frame at 1/``factor`` resolution: RGB averaged over each block, depth averaged
-        over the block's pixels with a return, segmentation taken at the block's top-left
-        pixel; intrinsics scaled so that pixel centres stay at integer + 0.5."""
+        """The frame at 1/``factor`` resolution: RGB averaged over each block; segmentation taken
+        at the block's top-left pixel, and depth averaged over the block's pixels with a return
+        and that same id (without segmentation, over all with a return), so that a block across
+        an edge takes one body's depth, not a point between two bodies; intrinsics scaled so
+        that pixel centres stay at integer + 0.5."""
         if factor == 1:
             return self
         C, H, W = self.depth.shape
@@ -121,11 +123,15 @@ class RGBDFrame:
             raise ValueError(f"downsample factor {factor} does not divide the frame size {W}x{H}")
         pool = torch.nn.functional.avg_pool2d
         rgb = pool(self.rgb.permute(0, 3, 1, 2), factor).permute(0, 2, 3, 1)
-        valid = pool((self.depth > 0).float()[:, None], factor)[:, 0]
-        depth = pool(self.depth[:, None], factor)[:, 0] / valid.clamp_min(1e-6)
+        seg = None if self.segmentation is None else self.segmentation[:, ::factor, ::factor].contiguous()
+        returns = self.depth > 0
+        if seg is not None:
+            block_id = seg.repeat_interleave(factor, 1).repeat_interleave(factor, 2)
+            returns &= self.segmentation == block_id
+        valid = pool(returns.float()[:, None], factor)[:, 0]
+        depth = pool((self.depth * returns)[:, None], factor)[:, 0] / valid.clamp_min(1e-6)
         Ks = self.Ks.clone()
         Ks[:, :2] /= factor
-        seg = None if self.segmentation is None else self.segmentation[:, ::factor, ::factor].contiguous()
         return RGBDFrame(rgb, depth, self.viewmats, Ks, seg)
 
     def backproject(self, mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

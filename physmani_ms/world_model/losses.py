@@ -30,3 +30,62 @@ def render_loss(rgb: torch.Tensor, depth: torch.Tensor, obs_rgb: torch.Tensor, o
     ssim_rgb = image_ssim(rgb, obs_rgb)
     ssim_depth = image_ssim(d[..., None].clamp(0, 1), d_obs[..., None].clamp(0, 1))
     return ((1 - lambda_ssim) * (l1_rgb + l1_depth) + lambda_ssim * (2.0 - ssim_rgb - ssim_depth))
+
+
+# ---- geometric terms of the online updates (ours, not the paper's Eq. 4) ---------------------
+# Positions are world metres. Neighbour indices are found without gradients (scipy's cKDTree,
+# NOTES.md Sec. 3) and the positions are gathered in torch, so gradients reach the means.
+
+LABEL_GAP = 1000.0  # m: segmentation ids spread this far apart in x keep every match within a label
+
+
+def nearest_same_label(queries: torch.Tensor, query_labels: torch.Tensor, points: torch.Tensor,
+                       point_labels: torch.Tensor) -> torch.Tensor:
+    """[M] index into ``points`` [N, 3] of the nearest point with the same label as each of the
+    ``queries`` [M, 3] (labels [M] / [N], ints; a query whose label no point has gets its
+    nearest point of the nearest label, so callers drop those)."""
+    from scipy.spatial import cKDTree
+
+    def lift(x, labels):
+        x = x.detach().double().cpu().clone()
+        x[:, 0] += LABEL_GAP * labels.cpu().double()
+        return x.numpy()
+
+    _, idx = cKDTree(lift(points, point_labels)).query(lift(queries, query_labels), k=1)
+    return torch.as_tensor(idx, dtype=torch.long, device=points.device)
+
+
+def point_loss(means: torch.Tensor, labels: torch.Tensor, observed: torch.Tensor, observed_labels: torch.Tensor,
+               cap: float = 0.05) -> torch.Tensor:
+    """Mean distance (m) from each observed point [M, 3] to the nearest Gaussian ``means``
+    [N, 3] of its own segmentation id, each distance capped at ``cap``; observed points whose
+    id no Gaussian has are left out."""
+    keep = torch.isin(observed_labels, labels)
+    observed, observed_labels = observed[keep], observed_labels[keep]
+    if len(observed) == 0:
+        return means.sum() * 0.0
+    idx = nearest_same_label(observed, observed_labels, means, labels)
+    return torch.linalg.norm(means[idx] - observed.to(means), dim=-1).clamp_max(cap).mean()
+
+
+def rigidity_neighbours(means: torch.Tensor, labels: torch.Tensor, k: int) -> torch.Tensor:
+    """[N, k] indices of each Gaussian's k nearest other Gaussians of its own label (the
+    canonical neighbourhoods of :func:`rigidity_loss`). Where a label has k or fewer members,
+    the missing neighbours are the Gaussian itself, which adds nothing to the loss."""
+    from scipy.spatial import cKDTree
+
+    x = means.detach().double().cpu().clone()
+    x[:, 0] += LABEL_GAP * labels.cpu().double()
+    _, idx = cKDTree(x.numpy()).query(x.numpy(), k=k + 1)
+    idx = torch.as_tensor(idx[:, 1:], dtype=torch.long)
+    own = torch.arange(len(idx))[:, None].expand_as(idx)
+    labels = labels.cpu()
+    return torch.where(labels[idx] == labels[:, None], idx, own).to(means.device)
+
+
+def rigidity_loss(means: torch.Tensor, canonical: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """Mean |(|x_i - x_j|) - (|x0_i - x0_j|)| (m) over each Gaussian i and its canonical
+    ``neighbours`` [N, k] j: zero for any rigid motion of every neighbourhood."""
+    now = torch.linalg.norm(means[:, None] - means[neighbours], dim=-1)
+    then = torch.linalg.norm(canonical[:, None] - canonical[neighbours], dim=-1)
+    return (now - then).abs().mean()

@@ -1,10 +1,11 @@
 """PhysMani's online world model (paper Sec. 3.2, Algorithm 1, Appendix A.1 and A.3).
 
-A streaming API over posed multi-camera RGB-D frames (:class:`RGBDFrame`):
+A streaming API over ManiSkill's ``obs_mode="pointcloud"`` observations, or posed multi-camera
+RGB-D frames (:class:`RGBDFrame`) for those who render images only:
 
     model = WorldModel(PRESETS["small"])
-    model.fit_canonical(frame0)            # t = 0: canonical Gaussians, count fixed afterwards
-    report = model.update(frame, t)        # advance t' -> t with f_vel, T + T' iterations
+    model.fit_canonical(obs0)              # t = 0: canonical Gaussians, count fixed afterwards
+    report = model.update(obs, t)          # advance t' -> t with f_vel, T + T' iterations
     g, V = model.velocity_components()     # positions [N, 3] (m), V_t [N, 6] (m/s, rad/s)
     future = model.predict(10)             # 10 Forecasts, one per frame interval ahead
     view = model.render(future[-1])        # Render of a forecast (or of the current state)
@@ -25,6 +26,22 @@ t with ``f_vel`` frozen. A non-finite loss or parameter, or a loss over ``diverg
 times the update's first loss, rolls the whole model back to its state before the update; the
 returned :class:`UpdateReport` says so and ``model.rollbacks`` counts it.
 
+Ours over the paper's update (each measured alone in ``benchmarks/world_model.py``), all of them
+using the segmentation ids that the Gaussians keep from the frame they were made from:
+- ``label_codes``: code logits learned per segmentation id (:class:`LabelCodes`) and added to
+  ``f_code``'s, so that one body's Gaussians choose their velocity slots together; f_code alone
+  has to tell the moving cube from the table under it through the encoding of g_0;
+- ``lambda_points``: in the velocity stage, the mean distance from the frame's back-projected
+  points to the nearest integrated Gaussian of the same id (:func:`losses.point_loss`), a pull
+  that, unlike the photometric loss, does not fade for sub-pixel motion of a small target;
+- ``lambda_rigidity``: each Gaussian's distances to its k nearest same-id Gaussians at the
+  canonical frame are kept (:func:`losses.rigidity_loss`; PhysMani's code has a kNN term too);
+- collapse recovery: after each update, a segmentation id whose points lie more than
+  ``collapse_error`` off its Gaussians while those sit on the static slot (weight over
+  ``collapse_static``) has its codes reset and its Gaussians moved back onto its points
+  (:meth:`WorldModel.recover_collapses`); ``UpdateReport.collapsed`` names the ids and
+  ``model.collapses`` counts them.
+
 ``compile=True`` wraps the fixed-shape part of an iteration (``f_vel`` and the integration) in
 ``torch.compile``; on CUDA with ``mode="reduce-overhead"``, i.e. CUDA graphs. The rasteriser's
 CPU path has data-dependent pair counts and stays eager.
@@ -43,11 +60,15 @@ import torch
 
 from physmani_ms.world_model.gaussians import Gaussians, RGBDFrame
 from physmani_ms.world_model.integrator import integrate
-from physmani_ms.world_model.losses import render_loss
+from physmani_ms.world_model.losses import (nearest_same_label, point_loss, render_loss, rigidity_loss,
+                                            rigidity_neighbours)
 from physmani_ms.world_model.rasterizer import Render, render
-from physmani_ms.world_model.velocity_field import VelocityField, VelocityFieldConfig
+from physmani_ms.world_model.velocity_field import LabelCodes, VelocityField, VelocityFieldConfig
 
 log = logging.getLogger(__name__)
+
+
+FORECAST_VELOCITIES = ("field", "held")
 
 
 @dataclass(frozen=True)
@@ -77,7 +98,17 @@ class WorldModelConfig:
     static_slot_bias: float = 2.0  # initial logit of f_vel's static slot over the K dynamic ones
     velocity_init_gain: float = 0.1  # scale of f_weight's initial output layer
     lr_pose_in_velocity_stage: float = 1e-4  # positions / rotations at t' while f_vel is fitted
+    # Ours over the paper (README, benchmarks/world_model.py measures each alone):
+    label_codes: bool = True  # velocity_field.LabelCodes: per-segmentation-id code logits
+    lr_label_codes: float = 0.1
+    lambda_points: float = 3.0  # weight of losses.point_loss (m) in the velocity stage; 0 = off
+    points_per_iter: int = 4096  # observed points drawn per update for it
+    lambda_rigidity: float = 10.0  # weight of losses.rigidity_loss (m) in the velocity stage; 0 = off
+    rigidity_neighbours: int = 8  # k of the canonical same-label neighbourhoods
     divergence_factor: float = 20.0
+    forecast_velocity: str = "field"  # "field": f_vel at the future times (the paper); "held": at the present
+    collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
+    collapse_error: float = 0.01  # m ... and collapsed while what is seen of it lies this far off its Gaussians
     compile: bool = False
     rasterizer: str | None = None  # rasterize()'s backend; None: gsplat on CUDA, native on CPU
     seed: int = 0
@@ -121,12 +152,17 @@ class Forecast(NamedTuple):
 
 @dataclass
 class UpdateReport:
+    """One update: its first and last loss, its time (ms), whether it was rolled back and why,
+    and the segmentation ids whose codes had collapsed onto the static slot and were recovered
+    after it (:meth:`WorldModel.recover_collapses`)."""
+
     time: float
     first_loss: float
     last_loss: float
     ms: float
     rolled_back: bool = False
     reason: str | None = None
+    collapsed: list[int] = field(default_factory=list)
 
 
 class WorldModel:
@@ -135,35 +171,49 @@ class WorldModel:
     def __init__(self, config: WorldModelConfig | None = None, device: str | torch.device | None = None):
         self.config = cfg = config or WorldModelConfig()
         self.device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+        if cfg.forecast_velocity not in FORECAST_VELOCITIES:
+            raise ValueError(f"unknown forecast_velocity {cfg.forecast_velocity!r}; allowed: {', '.join(FORECAST_VELOCITIES)}")
         if cfg.densify_to < cfg.num_gaussians:
             raise ValueError(f"densify_to={cfg.densify_to} is below num_gaussians={cfg.num_gaussians}")
         self.generator = torch.Generator().manual_seed(cfg.seed)
         torch.manual_seed(cfg.seed)
-        self.field = VelocityField(cfg.velocity).to(self.device)
-        # f_vel starts near rest: the static slot holds most of every code, the dynamic slots'
-        # velocities are small, but neither is zero, so both get gradients from the start.
-        with torch.no_grad():
-            if cfg.velocity.static_slot:
-                self.field.code_head[-1].bias[-1] += cfg.static_slot_bias
-            self.field.weight_mlp[-1].weight.mul_(cfg.velocity_init_gain)
-            self.field.weight_mlp[-1].bias.mul_(cfg.velocity_init_gain)
+        self.field = self._fresh_field()
         self.gaussians: Gaussians | None = None
+        self.label_codes: LabelCodes | None = None  # made with the canonical Gaussians
         self.canonical_means: torch.Tensor | None = None  # g_0 [N, 3], the input of f_vel
         self.time = 0.0
         self.rollbacks = 0
+        self.collapses = 0  # labels recovered from a collapse onto the static slot, over all updates
         self._advance = self._advance_eager
         if cfg.compile:
             mode = "reduce-overhead" if self.device.type == "cuda" else "default"
             self._advance = torch.compile(self._advance_eager, mode=mode, dynamic=False)
 
+    @torch.no_grad()
+    def _fresh_field(self) -> VelocityField:
+        """A new ``f_vel``, started near rest: the static slot holds most of every code, the
+        dynamic slots' velocities are small, but neither is zero, so both get gradients."""
+        cfg = self.config
+        fresh = VelocityField(cfg.velocity).to(self.device)
+        if cfg.velocity.static_slot:
+            fresh.code_head[-1].bias[-1] += cfg.static_slot_bias
+        fresh.weight_mlp[-1].weight.mul_(cfg.velocity_init_gain)
+        fresh.weight_mlp[-1].bias.mul_(cfg.velocity_init_gain)
+        return fresh
+
     # ---- frames ---------------------------------------------------------------------------
-    def prepare(self, frame: RGBDFrame) -> RGBDFrame:
-        """The frame at the model's resolution (``image_size``), on the model's device."""
+    def prepare(self, frame: RGBDFrame | dict) -> RGBDFrame:
+        """The frame at the model's resolution (``image_size``), on the model's device. ``frame``
+        is an :class:`RGBDFrame` or, as the closed loop gives it, ManiSkill's
+        ``obs_mode="pointcloud"`` observation dict of one env (env 0 of the batch)."""
+        if isinstance(frame, dict):
+            frame = RGBDFrame.from_maniskill_pointcloud(frame)
         return resample(frame, self.config.image_size).to(self.device)
 
     # ---- canonical stage ------------------------------------------------------------------
-    def fit_canonical(self, frame: RGBDFrame) -> float:
-        """Fit the canonical Gaussians to the frame at t = 0; returns the final loss."""
+    def fit_canonical(self, frame: RGBDFrame | dict) -> float:
+        """Fit the canonical Gaussians to the frame (or point-cloud observation, :meth:`prepare`)
+        at t = 0; returns the final loss."""
         cfg = self.config
         frame = self.prepare(frame)
         self.gaussians = Gaussians.from_frame(frame.to("cpu"), cfg.num_gaussians, generator=self.generator,
@@ -187,14 +237,19 @@ class WorldModel:
         if len(self.gaussians) < cfg.densify_to:  # densify_at at or past the last iteration
             self._split(grad_accum, cfg.densify_to - len(self.gaussians))
         self.canonical_means = self.gaussians.means.detach().clone()
+        self.neighbours = (rigidity_neighbours(self.canonical_means, self.gaussians.labels, cfg.rigidity_neighbours)
+                           if cfg.lambda_rigidity > 0 else None)
         self.time = 0.0
         self._pose_optimizer = torch.optim.Adam(
             [self.gaussians.means, self.gaussians.quats], lr=cfg.lr_pose_in_velocity_stage)
         code_params = [*self.field.code_in.parameters(), *self.field.code_hidden.parameters(),
                        *self.field.code_out.parameters(), *self.field.code_head.parameters()]
+        self.label_codes = (LabelCodes(self.gaussians.labels, self.field.config.num_codes + int(self.field.config.static_slot))
+                            if cfg.label_codes else None)
         self._velocity_optimizer = torch.optim.Adam([
             {"params": code_params, "lr": cfg.lr_velocity * cfg.code_lr_ratio},
             {"params": self.field.weight_mlp.parameters(), "lr": cfg.lr_velocity},
+            *([{"params": self.label_codes.parameters(), "lr": cfg.lr_label_codes}] if self.label_codes else []),
         ])
         self._refine_optimizer = self._property_optimizer()
         return float(loss.detach())
@@ -240,20 +295,28 @@ class WorldModel:
     def _integrate(self, means, quats, t0: float, t1: float):
         """Carry Gaussians from t0 to t1 (s) through f_vel. The times enter as 0-d tensors and
         the step count as a constant, so a compiled ``_advance`` is reused across frames."""
-        steps = max(1, round(self.config.integration_steps * abs(t1 - t0) / self.config.frame_dt))
         times = torch.tensor([t0, t1], dtype=means.dtype, device=self.device)
-        return self._advance(means, quats, times[0], times[1], steps)
+        return self._advance(means, quats, times[0], times[1], self._steps(t0, t1))
+
+    def _steps(self, t0: float, t1: float) -> int:
+        return max(1, round(self.config.integration_steps * abs(t1 - t0) / self.config.frame_dt))
 
     def _advance_eager(self, means, quats, t0: torch.Tensor, t1: torch.Tensor, steps: int):
-        codes = self.field.codes(self.canonical_means)  # once per integration, not per RK2 stage
+        codes = self.codes()  # once per integration, not per RK2 stage
         return integrate(lambda t: self.field.from_codes(codes, t), means, quats, t0, t1, steps)
+
+    def codes(self) -> torch.Tensor:
+        """[N, K (+ 1)] every Gaussian's slot weights of ``f_vel`` (last slot static)."""
+        return self.field.codes(self.canonical_means, None if self.label_codes is None else self.label_codes())
 
     def _stateful(self) -> list:
         """Everything an update changes that has a ``state_dict``: restored on rollback."""
-        return [self.gaussians, self.field, self._pose_optimizer, self._velocity_optimizer, self._refine_optimizer]
+        return [self.gaussians, self.field, *([self.label_codes] if self.label_codes else []),
+                self._pose_optimizer, self._velocity_optimizer, self._refine_optimizer]
 
-    def update(self, frame: RGBDFrame, t: float) -> UpdateReport:
-        """Algorithm 1 for the frame observed at time ``t`` (s, > the model's time)."""
+    def update(self, frame: RGBDFrame | dict, t: float) -> UpdateReport:
+        """Algorithm 1 for the frame (or point-cloud observation, :meth:`prepare`) observed at
+        time ``t`` (s, > the model's time)."""
         if self.gaussians is None:
             raise RuntimeError("fit_canonical(frame) must run before update()")
         if not t > self.time:
@@ -276,7 +339,8 @@ class WorldModel:
             log.warning("world model update at t=%.3f s rolled back: %s", t, reason)
             return UpdateReport(t, first, last, ms, rolled_back=True, reason=reason)
         self._commit(frame, t)
-        return UpdateReport(t, first, last, ms)
+        collapsed = self.recover_collapses(frame)
+        return UpdateReport(t, first, last, 1000 * (time.perf_counter() - start), collapsed=collapsed)
 
     def _commit(self, frame: RGBDFrame, t: float) -> None:
         """A successful update with the (prepared) ``frame`` at ``t`` becomes the model's present."""
@@ -302,9 +366,10 @@ class WorldModel:
         to t, then T' iterations on every Gaussian property with f_vel frozen."""
         cfg, g = self.config, self.gaussians
         views = torch.arange(len(frame.viewmats), device=self.device)
+        observed = self._observed_points(frame) if cfg.lambda_points > 0 else None
         for it in range(cfg.velocity_iters):
             means, quats = self._integrate(g.means, g.quats, self.time, t)
-            loss = self._loss(frame, self._views(views, it), means, quats)
+            loss = self._loss(frame, self._views(views, it), means, quats) + self._geometry_loss(means, observed)
             if reason := self._step(loss, [self._velocity_optimizer, self._pose_optimizer], losses):
                 return reason
         with torch.no_grad():
@@ -317,6 +382,98 @@ class WorldModel:
                 return reason
         return None
 
+    def _observed_points(self, frame: RGBDFrame) -> tuple[torch.Tensor, torch.Tensor]:
+        """Up to ``points_per_iter`` of the frame's back-projected points [M, 3] and their ids [M]."""
+        points, _, labels = frame.backproject()
+        pick = torch.randperm(len(points), generator=self.generator)[:self.config.points_per_iter]
+        return points[pick.to(points.device)], labels[pick.to(labels.device)]
+
+    def _geometry_loss(self, means: torch.Tensor, observed) -> torch.Tensor | float:
+        """The weighted point and rigidity terms of the velocity stage (0.0 where both are off)."""
+        cfg, loss = self.config, 0.0
+        if observed is not None:
+            loss = loss + cfg.lambda_points * point_loss(means, self.gaussians.labels, *observed)
+        if self.neighbours is not None:
+            loss = loss + cfg.lambda_rigidity * rigidity_loss(means, self.canonical_means, self.neighbours)
+        return loss
+
+    # ---- collapse onto the static slot -----------------------------------------------------
+    @torch.no_grad()
+    def label_offsets(self, frame: RGBDFrame) -> dict[int, torch.Tensor]:
+        """Per segmentation id of the Gaussians: the mean [3] over the frame's points of that id of
+        (point - the nearest Gaussian of that id), each offset capped at 5 cm: the shift that
+        would move the id's Gaussians onto what is seen of it (about zero where they are on it)."""
+        points, _, labels = frame.backproject()
+        means, own = self.gaussians.means.detach(), self.gaussians.labels
+        keep = torch.isin(labels, own.cpu())
+        points, labels = points[keep], labels[keep]
+        if len(points) == 0:
+            return {}
+        offset = points - means[nearest_same_label(points, labels, means, own)].cpu()
+        norm = torch.linalg.norm(offset, dim=-1, keepdim=True)
+        offset = offset * (0.05 / norm.clamp_min(0.05))
+        return {label: offset[labels == label].mean(0) for label in labels.unique().tolist()}
+
+    def collapsed_labels(self, frame: RGBDFrame) -> list[int]:
+        """Ids that moved away from their Gaussians (:meth:`label_offsets` longer than
+        ``collapse_error``) while those sit on the static slot (mean weight over
+        ``collapse_static``): with :class:`LabelCodes`, the id's own Gaussians; without, every
+        Gaussian, since f_code can then only collapse and recover as a whole."""
+        cfg, labels = self.config, self.gaussians.labels
+        moved = [label for label, o in self.label_offsets(frame).items() if float(o.norm()) > cfg.collapse_error]
+        static = self.codes().detach()[:, -1]
+        if self.label_codes is None:
+            return moved if float(static.mean()) > cfg.collapse_static else []
+        return [label for label in moved if float(static[labels == label].mean()) > cfg.collapse_static]
+
+    @torch.no_grad()
+    def recover_collapses(self, frame: RGBDFrame) -> list[int]:
+        """Detect collapsed ids (:meth:`collapsed_labels`) and recover each: its code logits are
+        set back to their initial pattern (with :class:`LabelCodes`, the id's row; without, the
+        whole of ``f_code`` is re-initialised), and its Gaussians are translated onto the frame's
+        points of that id (5 steps of :meth:`label_offsets`). Returns the ids; ``collapses``
+        counts them. A field without a static slot cannot collapse onto it."""
+        if not self.field.config.static_slot:
+            return []
+        collapsed = self.collapsed_labels(frame)
+        if not collapsed:
+            return []
+        if self.label_codes is None:
+            self._reinit_code_net()
+        else:
+            self._reset_label_codes(collapsed)
+        g = self.gaussians
+        for _ in range(5):
+            offsets = self.label_offsets(frame)
+            for label in collapsed:
+                g.means[g.labels == label] += offsets[label].to(g.means)
+        self.collapses += len(collapsed)
+        log.warning("world model at t=%.3f s: ids %s had collapsed onto the static slot; recovered", self.time, collapsed)
+        return collapsed
+
+    def _reset_label_codes(self, labels: list[int]) -> None:
+        """Give each id's Gaussians the mean code logits of a fresh field (zeros and the static
+        bias), whatever f_code now says for them; its optimiser moments are cleared."""
+        param = self.label_codes.logits
+        raw = self.field.codes_logits(self.canonical_means)
+        fresh = torch.zeros(raw.shape[-1], device=self.device)
+        fresh[-1] = self.config.static_slot_bias
+        state = self._velocity_optimizer.state.get(param, {})
+        for label in labels:
+            row = self.label_codes.index[self.gaussians.labels == label][0]
+            param[row] = fresh - raw[self.gaussians.labels == label].mean(0)
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in state:
+                    state[key][row] = 0.0
+
+    def _reinit_code_net(self) -> None:
+        """A fresh ``f_code`` (the initialisation of ``__init__``), with fresh optimiser moments."""
+        fresh = self._fresh_field()
+        for name in ("code_in", "code_hidden", "code_out", "code_head"):
+            getattr(self.field, name).load_state_dict(getattr(fresh, name).state_dict())
+            for p in getattr(self.field, name).parameters():
+                self._velocity_optimizer.state.pop(p, None)
+
     def _views(self, views: torch.Tensor, it: int) -> torch.Tensor:
         """The ``update_views`` cameras of iteration ``it``, cycling through all of them."""
         n = self.config.update_views
@@ -327,7 +484,7 @@ class WorldModel:
     def velocity_components(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Current positions [N, 3] (m) and basic velocity components V_t [N, 6]
         ([v_x, v_y, v_z, w_z, w_y, w_x], m/s and rad/s)."""
-        return self.gaussians.means.detach().clone(), self.field(self.canonical_means, self.time)
+        return self.gaussians.means.detach().clone(), self.field.from_codes(self.codes(), self.time)
 
     @torch.no_grad()
     def current(self) -> Forecast:
@@ -336,12 +493,18 @@ class WorldModel:
     @torch.no_grad()
     def predict(self, horizon_steps: int, dt: float | None = None) -> list[Forecast]:
         """The Gaussians 1 ... ``horizon_steps`` intervals of ``dt`` (default ``frame_dt``) ahead,
-        integrated through ``f_vel`` at the future times."""
+        integrated through ``f_vel`` at the future times (``forecast_velocity="field"``), or
+        through its components at the present time held constant (``"held"``)."""
         dt = self.config.frame_dt if dt is None else dt
         state = self.current()
+        held = self.field.from_codes(self.codes(), self.time) if self.config.forecast_velocity == "held" else None
         out = []
         for _ in range(horizon_steps):
-            means, quats = self._integrate(state.means, state.quats, state.time, state.time + dt)
+            if held is None:
+                means, quats = self._integrate(state.means, state.quats, state.time, state.time + dt)
+            else:
+                means, quats = integrate(lambda t: held, state.means, state.quats, state.time, state.time + dt,
+                                         self._steps(state.time, state.time + dt))
             state = Forecast(state.time + dt, means, quats)
             out.append(state)
         return out

@@ -1,6 +1,8 @@
 """What ``wm-eval`` shows people: the Table-2 Markdown, and three figures.
 
-- ``markdown_table(summary)``: one row per method and horizon (+1/+5/+10 steps = 50/250/500 ms);
+- ``markdown_table(combined)``: Table 2 across the run's tasks, one row per task, method and
+  horizon (+1/+5/+10 steps = 50/250/500 ms), then the tracking table (each method's state after
+  every update against the truth, and the static-slot collapses it recovered from);
 - ``psnr_over_time.png``: for episode 0, each method's PSNR at every frame, averaged over the
   forecasts 1 ... horizon made there (as the paper's PSNR-per-timestep figure);
 - ``future_frames.png``: the front camera's ground truth beside each method's forecast at
@@ -22,7 +24,7 @@ from physmani_ms.atomic_io import atomic_path
 
 COLUMNS = (("psnr", "PSNR ↑", "{:.2f}"), ("logrmse", "logRMSE ↓", "{:.3f}"), ("ssim", "SSIM ↑", "{:.3f}"),
            ("lpips", "LPIPS ↓", "{:.3f}"), ("target_psnr", "target PSNR ↑", "{:.2f}"),
-           ("traj_err", "Traj. err. (m) ↓", "{:.4f}"))
+           ("traj_err", "Traj. err. (m) ↓", "{:.4f}"), ("track_err", "Track. err. (m) ↓", "{:.4f}"))
 COMPONENT_NAMES = ("v_x", "v_y", "v_z", "w_z", "w_y", "w_x")
 
 
@@ -30,16 +32,30 @@ def _fmt(value, pattern: str) -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else pattern.format(value)
 
 
-def markdown_table(summary: dict) -> str:
-    lines = [f"# World-model forecasts: {summary['env_id']} (preset `{summary['preset']}`, seeds {summary['seeds']})", "",
-             f"{summary['frames_per_episode']} frames per episode at {summary['dt'] * 1000:.0f} ms; LPIPS {summary['lpips']}.", "",
-             "| method | horizon | " + " | ".join(c[1] for c in COLUMNS) + " | ms / update |",
-             "|---|---|" + "---|" * (len(COLUMNS) + 1)]
-    for name, entry in summary["methods"].items():
-        for key in sorted((k for k in entry if k.startswith("h")), key=lambda k: int(k[1:])):
-            cells = [_fmt(entry[key].get(metric), pattern) for metric, _, pattern in COLUMNS]
-            ms = _fmt(entry.get("ms_per_update"), "{:.0f}")
-            lines.append(f"| {name} | +{key[1:]} ({int(key[1:]) * summary['dt'] * 1000:.0f} ms) | " + " | ".join(cells) + f" | {ms} |")
+def markdown_table(combined: dict) -> str:
+    tasks = combined["tasks"]
+    first = next(iter(tasks.values()))
+    lines = [f"# World-model forecasts (preset `{first['preset']}`, {first['stream']} streams)", "",
+             f"{first['frames_per_episode']} frames per episode at {first['dt'] * 1000:.0f} ms; LPIPS {first['lpips']}.",
+             f"Settings over the preset: {first['overrides'] or 'none'}.", "",
+             "| task | seeds | method | horizon | " + " | ".join(c[1] for c in COLUMNS) + " | ms / update |",
+             "|---|---|---|---|" + "---|" * (len(COLUMNS) + 1)]
+    for env_id, summary in tasks.items():
+        for name, entry in summary["methods"].items():
+            for key in sorted((k for k in entry if k.startswith("h") and k != "h0"), key=lambda k: int(k[1:])):
+                cells = [_fmt(entry[key].get(metric), pattern) for metric, _, pattern in COLUMNS]
+                ms = _fmt(entry.get("ms_per_update"), "{:.0f}")
+                lines.append(f"| {env_id} | {summary['seeds']} | {name} | +{key[1:]} ({int(key[1:]) * summary['dt'] * 1000:.0f} ms) | "
+                             + " | ".join(cells) + f" | {ms} |")
+    lines += ["", "Tracking: each method's current target estimate after every update, against the simulator's truth.", "",
+              "| task | method | traj. err. mean (m) | traj. err. max (m) | track. err. mean (m) | collapses recovered |",
+              "|---|---|---|---|---|---|"]
+    for env_id, summary in tasks.items():
+        for name, entry in summary["methods"].items():
+            if "h0" in entry:
+                now = entry["h0"]
+                lines.append(f"| {env_id} | {name} | {_fmt(now.get('traj_err'), '{:.4f}')} | {_fmt(now.get('traj_err_max'), '{:.4f}')} | "
+                             f"{_fmt(now.get('track_err'), '{:.4f}')} | {entry.get('collapses', '–')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -1,11 +1,21 @@
-"""Posed RGB-D streams of PhysMani episodes, for the world model and its evaluation.
+"""Posed RGB-D streams of PhysMani episodes, with the simulator's body poses as ground truth.
 
-:func:`record_stream` runs one episode of a task in ``rgb+depth+segmentation`` mode and keeps
-every control step's four-camera frame (:class:`RGBDFrame`, with segmentation). The moving
-scene comes from the task; the arm follows a scripted slow sway in ``pd_joint_delta_pos`` (each
-of joints 1, 2 and 4 a sinusoid of period ``ARM_PERIOD`` s), so that the stream also holds a
-moving robot, as expert rollouts would. Frame k is at time k * dt (s), dt = the env's control
-period (0.05 s).
+:func:`record_stream` keeps every control step's four-camera frame (:class:`RGBDFrame`, with
+segmentation) of one episode, and, per frame, the world pose of every body that has a
+segmentation id (each actor and each robot link), so that forecasts can be scored against the
+truth (:mod:`ground_truth`). Two kinds of stream (``STREAM_KINDS``):
+
+- ``expert`` (the default): the task's scripted expert does the task in ``state`` mode (the way
+  demos are collected, :mod:`physmani_ms.experts`); its env states are then replayed in
+  ``obs_mode="pointcloud"``, after a reset with the same seed (the scene's colours are drawn at
+  reset, not held in the state), and each frame is ``RGBDFrame.from_maniskill_pointcloud`` of
+  that observation, as the closed loop sees it. When the expert finishes early, the stream holds
+  its last action until it has ``num_frames`` frames.
+- ``scripted``: ``rgb+depth+segmentation`` observations while the arm follows a slow sway in
+  ``pd_joint_delta_pos`` (each of joints 1, 2 and 4 a sinusoid of period ``ARM_PERIOD`` s).
+
+Frame k is at time k * dt (s), dt = the env's control period (0.05 s). Poses are [7] world
+``p xyz`` (m) then ``q wxyz``.
 """
 
 from __future__ import annotations
@@ -19,6 +29,7 @@ import torch
 from physmani_ms.tasks import check_env_ids
 from physmani_ms.world_model.gaussians import RGBDFrame
 
+STREAM_KINDS = ("expert", "scripted")
 ARM_PERIOD = 2.0  # s
 ARM_JOINTS = (0, 1, 3)
 ARM_AMPLITUDE = 0.3  # fraction of the delta-position action range (0.1 rad per step)
@@ -26,15 +37,37 @@ ARM_AMPLITUDE = 0.3  # fraction of the delta-position action range (0.1 rad per 
 
 @dataclass
 class Stream:
+    """One episode's frames and truth: ``body_ids`` [B] segmentation ids and ``poses`` [F, B, 7]
+    their world poses at each of the F frames."""
+
     env_id: str
     seed: int
     dt: float
     target_id: int  # segmentation id of the env's moving_target
     frames: list[RGBDFrame]
+    body_ids: torch.Tensor | None = None
+    poses: torch.Tensor | None = None
 
     def target_mask(self, k: int) -> torch.Tensor:
         """[C, H, W] bool: frame k's moving-target pixels."""
         return self.frames[k].segmentation == self.target_id
+
+    def body_poses(self, k: int, ids: torch.Tensor) -> torch.Tensor:
+        """[M, 7] frame k's pose of the body of each segmentation id in ``ids`` [M]."""
+        if self.poses is None:
+            raise ValueError(f"stream {self.env_id} seed {self.seed} has no recorded body poses")
+        lookup = {int(b): i for i, b in enumerate(self.body_ids)}
+        missing = sorted({int(i) for i in ids.unique()} - set(lookup))
+        if missing:
+            raise ValueError(f"segmentation ids {missing} have no recorded body; recorded: {sorted(lookup)}")
+        return self.poses[k][torch.tensor([lookup[int(i)] for i in ids], dtype=torch.long)]
+
+
+def body_poses(task) -> tuple[torch.Tensor, torch.Tensor]:
+    """Env 0's segmentation ids [B] (sorted) and their bodies' world poses [B, 7] now."""
+    ids = sorted(i for i in task.segmentation_id_map if i > 0)
+    poses = torch.stack([task.segmentation_id_map[i].pose.raw_pose[0].float().cpu() for i in ids])
+    return torch.tensor(ids), poses
 
 
 def scripted_arm_action(step: int, dt: float, action_dim: int) -> torch.Tensor:
@@ -44,18 +77,90 @@ def scripted_arm_action(step: int, dt: float, action_dim: int) -> torch.Tensor:
     return action
 
 
-def record_stream(env_id: str, seed: int, num_frames: int) -> Stream:
+def record_stream(env_id: str, seed: int, num_frames: int, kind: str = "expert") -> Stream:
     """``num_frames`` frames (reset plus ``num_frames - 1`` steps) of episode ``seed``."""
     check_env_ids([env_id])
+    if kind not in STREAM_KINDS:
+        raise ValueError(f"unknown stream {kind!r}; allowed: {', '.join(STREAM_KINDS)}")
+    if kind == "expert":
+        return _replay(env_id, seed, expert_states(env_id, seed, num_frames))
     env = gym.make(env_id, obs_mode="rgb+depth+segmentation", control_mode="pd_joint_delta_pos", num_envs=1)
     try:
         obs, _ = env.reset(seed=seed)
-        base = env.unwrapped
-        dt = 1.0 / base.control_freq
-        frames = [RGBDFrame.from_maniskill_obs(obs)]
+        task = env.unwrapped
+        dt = 1.0 / task.control_freq
+        frames, poses = [RGBDFrame.from_maniskill_obs(obs)], [body_poses(task)[1]]
         for step in range(num_frames - 1):
             obs, *_ = env.step(scripted_arm_action(step, dt, env.action_space.shape[-1]))
             frames.append(RGBDFrame.from_maniskill_obs(obs))
-        return Stream(env_id, seed, dt, int(base.moving_target.per_scene_id[0]), frames)
+            poses.append(body_poses(task)[1])
+        return Stream(env_id, seed, dt, int(task.moving_target.per_scene_id[0]), frames, body_poses(task)[0],
+                      torch.stack(poses))
+    finally:
+        env.close()
+
+
+class _Full(Exception):
+    """Raised by :class:`_StateRecorder` once it holds the states it was asked for."""
+
+
+class _StateRecorder(gym.Wrapper):
+    """Keeps the env state after every step (and after reset); stops the episode at ``limit``."""
+
+    def __init__(self, env: gym.Env, limit: int):
+        super().__init__(env)
+        self.limit, self.states, self.last_action = limit, [], None
+
+    def keep(self) -> None:
+        self.states.append(_clone(self.env.unwrapped.get_state_dict()))
+        if len(self.states) >= self.limit:
+            raise _Full
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.last_action = action
+        self.keep()
+        return out
+
+
+def _clone(state):
+    return {k: _clone(v) for k, v in state.items()} if isinstance(state, dict) else state.clone()
+
+
+def expert_states(env_id: str, seed: int, num_frames: int) -> list[dict]:
+    """The env states (batched dicts, as ``set_state_dict`` takes them) of the first
+    ``num_frames`` frames of the expert's episode ``seed``."""
+    from physmani_ms.experts import expert_for
+    from physmani_ms.experts.runner import make_expert_env
+
+    env = _StateRecorder(make_expert_env(env_id), num_frames)
+    try:
+        env.reset(seed=seed)
+        env.keep()
+        expert_for(env_id)(env).run()
+        while True:  # the expert is done: hold its last command
+            _, _, _, truncated, _ = env.step(env.last_action)
+            if bool(truncated):
+                raise ValueError(f"{env_id} seed {seed}: the episode ends after {len(env.states)} frames; "
+                                 f"asked for {num_frames}")
+    except _Full:
+        return env.states
+    finally:
+        env.close()
+
+
+def _replay(env_id: str, seed: int, states: list[dict]) -> Stream:
+    """Render ``states`` of episode ``seed`` as ManiSkill point-cloud observations."""
+    env = gym.make(env_id, obs_mode="pointcloud", control_mode="pd_joint_pos", num_envs=1)
+    try:
+        env.reset(seed=seed)
+        task = env.unwrapped
+        frames, poses = [], []
+        for state in states:
+            task.set_state_dict(state)
+            frames.append(RGBDFrame.from_maniskill_pointcloud(task.get_obs()))
+            poses.append(body_poses(task)[1])
+        return Stream(env_id, seed, 1.0 / task.control_freq, int(task.moving_target.per_scene_id[0]), frames,
+                      body_poses(task)[0], torch.stack(poses))
     finally:
         env.close()

@@ -103,13 +103,19 @@ class VelocityField(nn.Module):
         layers.append(nn.Linear(d, 6 * cfg.num_codes))
         self.weight_mlp = nn.Sequential(*layers)
 
-    def codes(self, g0: torch.Tensor) -> torch.Tensor:
-        """[N, 3] canonical positions -> [N, K (+ 1)] slot weights (softmax; last slot static)."""
+    def codes(self, g0: torch.Tensor, offsets: torch.Tensor | None = None) -> torch.Tensor:
+        """[N, 3] canonical positions -> [N, K (+ 1)] slot weights (softmax; last slot static),
+        with ``offsets`` [N, K (+ 1)] added to the logits if given (:class:`LabelCodes`)."""
+        logits = self.codes_logits(g0)
+        return torch.softmax(logits if offsets is None else logits + offsets, dim=-1)
+
+    def codes_logits(self, g0: torch.Tensor) -> torch.Tensor:
+        """[N, 3] canonical positions -> [N, K (+ 1)] ``f_code``'s logits, before the softmax."""
         enc = positional_encoding(g0, self.config.position_freqs)
         h = torch.relu(self.code_in(enc))
         for i, layer in enumerate(self.code_hidden, start=1):
             h = torch.relu(layer(torch.cat([h, enc], -1) if i == self.skip_at else h))
-        return torch.softmax(self.code_head(self.code_out(h)), dim=-1)
+        return self.code_head(self.code_out(h))
 
     def weights(self, t: float | torch.Tensor) -> torch.Tensor:
         """Time -> [K (+ 1), 6] per-slot velocity components; the static slot's row is zero."""
@@ -122,6 +128,21 @@ class VelocityField(nn.Module):
         g_0 only: an integration over several times computes them once."""
         return codes @ self.weights(t)
 
-    def forward(self, g0: torch.Tensor, t: float | torch.Tensor) -> torch.Tensor:
+    def forward(self, g0: torch.Tensor, t: float | torch.Tensor, offsets: torch.Tensor | None = None) -> torch.Tensor:
         """Basic velocity components V_t [N, 6] of Gaussians with canonical positions ``g0``."""
-        return self.from_codes(self.codes(g0), t)
+        return self.from_codes(self.codes(g0, offsets), t)
+
+
+class LabelCodes(nn.Module):
+    """Learned code logits per segmentation id, shared by the Gaussians of that id: ``forward()``
+    is [N, K (+ 1)], each Gaussian's row of its label's logits (zero at the start), added to
+    ``f_code``'s logits, so that one body's Gaussians can pick their slots together."""
+
+    def __init__(self, labels: torch.Tensor, slots: int):
+        super().__init__()
+        ids, index = torch.unique(labels, return_inverse=True)
+        self.register_buffer("index", index)
+        self.logits = nn.Parameter(torch.zeros(len(ids), slots, device=labels.device))
+
+    def forward(self) -> torch.Tensor:
+        return self.logits[self.index]

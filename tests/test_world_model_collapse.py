@@ -1,0 +1,59 @@
+"""A collapse of f_code onto the static slot, forced on the synthetic rigid scene, is detected
+within the few updates it takes for the block to move off its Gaussians, counted, and recovered from: the block's
+Gaussians are back on it and follow it afterwards, where a model that does not recover stays
+behind by the whole motion. Truth: the scene's closed-form block pose (tests/synthetic_scene.py)."""
+
+import pytest
+import torch
+
+from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
+from physmani_ms.world_model.online import WorldModel, preset
+from synthetic_scene import TARGET_ID, RigidScene
+
+DT = 0.05
+SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
+UPDATES = 8
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return RigidScene(velocity=(0.3, 0.0, 0.0))
+
+
+def force_collapse(model: WorldModel) -> None:
+    """Saturate the static slot: the block's label row (label codes) or f_code's output bias."""
+    with torch.no_grad():
+        if model.label_codes is not None:
+            row = model.label_codes.index[model.gaussians.labels == TARGET_ID][0]
+            model.label_codes.logits[row, -1] = 30.0
+        else:
+            model.field.code_head[-1].bias[-1] += 30.0
+
+
+def run(scene, recover: bool, **settings):
+    cfg = preset("small", **SYNTHETIC, **settings, **({} if recover else {"collapse_static": 2.0}))
+    model = WorldModel(cfg)
+    model.fit_canonical(scene.frame(0.0))
+    force_collapse(model)
+    target = model.gaussians.labels == TARGET_ID
+    truth = BodyAttachment(model.gaussians.means[target], scene.pose(0.0).expand(int(target.sum()), 7))
+    reports = [model.update(scene.frame(k * DT), k * DT) for k in range(1, UPDATES + 1)]
+    static = float(model.codes().detach()[target, -1].mean())
+    error = traj_err(model.gaussians.means[target], truth.at(scene.pose(UPDATES * DT).expand(int(target.sum()), 7)))
+    return model, reports, static, error
+
+
+@pytest.mark.parametrize("label_codes", [True, False], ids=["label codes", "f_code alone"])
+def test_a_forced_collapse_is_detected_counted_and_recovered(scene, label_codes):
+    model, reports, static, error = run(scene, recover=True, label_codes=label_codes)
+    # Nearest-point offsets see a shift of the 10 cm block once it is a few cm (1.5 cm a frame).
+    detected = [k for k, r in enumerate(reports, start=1) if r.collapsed]
+    assert detected and detected[0] <= 3, detected
+    assert all(r.collapsed in ([], [TARGET_ID]) for r in reports)
+    assert model.collapses == sum(len(r.collapsed) for r in reports) >= 1
+    assert static < 0.9  # the static slot no longer holds the block
+    _, held_reports, held_static, held_error = run(scene, recover=False, label_codes=label_codes)
+    assert not any(r.collapsed for r in held_reports) and held_static > 0.99
+    moved = 0.3 * UPDATES * DT  # 12 cm
+    assert held_error > 0.8 * moved  # unrecovered, the block's Gaussians stay where they were
+    assert error < 0.3 * moved, (error, held_error)

@@ -1,0 +1,88 @@
+"""The world model and its truth on real SAPIEN frames: Pick Cube's expert stream (seed 0),
+rendered as ManiSkill point clouds. The stream's body poses are checked against the expert run
+again in a fresh ``state``-mode env, the truth against the pixels, and the model's tracking
+against the truth."""
+
+import gymnasium as gym
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+import physmani_ms.tasks  # noqa: F401  (registers the envs)
+from physmani_ms.experts import expert_for
+from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
+from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.streams import record_stream
+
+ENV_ID, SEED, FRAMES = "PhysManiPickCube-v1", 0, 14
+
+
+@pytest.fixture(scope="module")
+def stream():
+    return record_stream(ENV_ID, SEED, FRAMES)
+
+
+class _Enough(Exception):
+    pass
+
+
+class TargetPoses(gym.Wrapper):
+    """The moving target's pose after reset and after every step, until ``limit`` of them."""
+
+    def __init__(self, env, limit):
+        super().__init__(env)
+        self.limit, self.poses = limit, []
+
+    def keep(self):
+        self.poses.append(self.env.unwrapped.moving_target.pose.raw_pose[0].clone())
+        if len(self.poses) == self.limit:
+            raise _Enough
+
+    def step(self, action):
+        out = self.env.step(action)
+        self.keep()
+        return out
+
+
+def test_the_streams_poses_are_the_experts_episode(stream):
+    env = TargetPoses(gym.make(ENV_ID, obs_mode="state", control_mode="pd_joint_pos", render_backend="none"), FRAMES)
+    try:
+        env.reset(seed=SEED)
+        env.keep()
+        with pytest.raises(_Enough):
+            expert_for(ENV_ID)(env).run()
+    finally:
+        env.close()
+    target = (stream.body_ids == stream.target_id).nonzero()[0, 0]
+    torch.testing.assert_close(stream.poses[:, target], torch.stack(env.poses).float(), atol=1e-5, rtol=0)
+    assert float((env.poses[-1][:3] - env.poses[0][:3]).norm()) > 0.03  # the cube is on its way
+
+
+def test_the_truth_lies_on_what_the_cameras_see(stream):
+    """Frame 0's target pixels, carried by the simulator's pose to the last frame, cover that
+    frame's target pixels (128 px: about 2 mm between neighbouring pixels on the cube)."""
+    frame0, last = stream.frames[0], stream.frames[-1]
+    points0 = frame0.backproject(frame0.segmentation == stream.target_id)[0]
+    seen = last.backproject(last.segmentation == stream.target_id)[0]
+    ids = torch.full((len(points0),), stream.target_id)
+    carried = BodyAttachment(points0, stream.body_poses(0, ids)).at(stream.body_poses(len(stream.frames) - 1, ids))
+    gap, _ = cKDTree(carried.numpy()).query(seen.numpy())
+    assert float(torch.tensor(gap).median()) < 0.003
+    assert float((seen.mean(0) - points0.mean(0)).norm()) > 0.03
+
+
+def test_the_small_world_model_tracks_the_cube(stream):
+    """After every update the centroid of the cube's Gaussians is within 1.5 cm of their true
+    centroid, while the cube moves about 5 cm. Measured on this stream (2 CPU threads): 0.7 cm
+    mean and 0.9 cm worst; the paper's update alone (no label codes, point or rigidity term)
+    was 2.6 cm mean and 4.8 cm worst (README, benchmarks/world_model.py)."""
+    model = WorldModel(preset("small"))
+    model.fit_canonical(stream.frames[0])
+    target = model.gaussians.labels == stream.target_id
+    ids = model.gaussians.labels[target]
+    truth = BodyAttachment(model.gaussians.means[target], stream.body_poses(0, ids))
+    errors = []
+    for k in range(1, len(stream.frames)):
+        assert not model.update(stream.frames[k], k * stream.dt).rolled_back
+        errors.append(traj_err(model.gaussians.means[target], truth.at(stream.body_poses(k, ids))))
+    assert max(errors) < 0.015, errors
