@@ -44,9 +44,9 @@ class BodyAttachment:
 
 def traj_err(predicted: torch.Tensor, true: torch.Tensor) -> float:
     """Distance (m) between the centroids of the predicted [N, 3] and true [N, 3] positions."""
-    return float(torch.linalg.norm(predicted.cpu().double().mean(0) - true.cpu().double().mean(0)))
+    return float(torch.linalg.norm(predicted.detach().cpu().double().mean(0) - true.cpu().double().mean(0)))
 
 
 def track_err(predicted: torch.Tensor, true: torch.Tensor) -> float:
     """Mean over points of each predicted position's distance (m) to its own true position."""
-    return float(torch.linalg.norm(predicted.cpu().double() - true.cpu().double(), dim=-1).mean())
+    return float(torch.linalg.norm(predicted.detach().cpu().double() - true.cpu().double(), dim=-1).mean())
