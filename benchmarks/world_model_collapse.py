@@ -6,7 +6,7 @@ second half of the seeds, also turning at 2 rad/s) and updated ``--updates`` tim
 update an independent check, from the scene's closed-form pose, asks whether the block is left
 collapsed: its Gaussians' mean static-slot weight above ``collapse_static`` while their centroid
 is more than ``collapse_error`` from the truth. Reported per configuration (``small`` as it is,
-and with f_code alone, where the collapse was first seen): collapses detected and recovered
+with f_code alone, and the paper's update, where the collapse was first seen): collapses detected and recovered
 (``UpdateReport.collapsed``), updates left collapsed after the check (should be 0), and the
 final tracking error.
 
@@ -34,7 +34,9 @@ from synthetic_scene import TARGET_ID, RigidScene  # noqa: E402
 
 DT = 0.05
 SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
-CONFIGS = {"small": {}, "small, f_code alone (no label codes)": {"label_codes": False}}
+CONFIGS = {"small": {}, "small, f_code alone (no label codes)": {"label_codes": False},
+           "the paper's update (no label codes, point or rigidity term)": {"label_codes": False, "lambda_points": 0.0,
+                                                                            "lambda_rigidity": 0.0}}
 
 
 def episode(scene: RigidScene, seed: int, updates: int, overrides: dict) -> dict:
