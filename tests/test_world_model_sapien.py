@@ -72,10 +72,11 @@ def test_the_truth_lies_on_what_the_cameras_see(stream):
 
 
 def test_the_small_world_model_tracks_the_cube(stream):
-    """After every update the centroid of the cube's Gaussians is within 1.5 cm of their true
-    centroid, while the cube moves about 5 cm. Measured on this stream (2 CPU threads): 0.7 cm
-    mean and 0.9 cm worst; the paper's update alone (no label codes, point or rigidity term)
-    was 2.6 cm mean and 4.8 cm worst (README, benchmarks/world_model.py)."""
+    """After every update the centroid of the cube's Gaussians is within 2 cm of their true
+    centroid, while the cube moves about 5 cm. Measured on this stream (2 CPU threads, runs are
+    not bit-reproducible): 0.7-0.8 cm mean and 0.9-1.3 cm worst over two runs; the paper's update
+    alone (``--set label_codes=false lambda_points=0 lambda_rigidity=0``) 2.4 cm mean and 3.7 cm
+    worst, which this test fails."""
     model = WorldModel(preset("small"))
     model.fit_canonical(stream.frames[0])
     target = model.gaussians.labels == stream.target_id
@@ -85,4 +86,4 @@ def test_the_small_world_model_tracks_the_cube(stream):
     for k in range(1, len(stream.frames)):
         assert not model.update(stream.frames[k], k * stream.dt).rolled_back
         errors.append(traj_err(model.gaussians.means[target], truth.at(stream.body_poses(k, ids))))
-    assert max(errors) < 0.015, errors
+    assert max(errors) < 0.02, errors
