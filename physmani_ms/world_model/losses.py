@@ -39,6 +39,13 @@ def render_loss(rgb: torch.Tensor, depth: torch.Tensor, obs_rgb: torch.Tensor, o
 LABEL_GAP = 1000.0  # m: segmentation ids spread this far apart in x keep every match within a label
 
 
+def _lift(x: torch.Tensor, labels: torch.Tensor):
+    """[N, 3] points as a float64 array with each label moved ``LABEL_GAP`` m apart in x."""
+    x = x.detach().double().cpu().clone()
+    x[:, 0] += LABEL_GAP * labels.cpu().double()
+    return x.numpy()
+
+
 def nearest_same_label(queries: torch.Tensor, query_labels: torch.Tensor, points: torch.Tensor,
                        point_labels: torch.Tensor) -> torch.Tensor:
     """[M] index into ``points`` [N, 3] of the nearest point with the same label as each of the
@@ -46,12 +53,7 @@ def nearest_same_label(queries: torch.Tensor, query_labels: torch.Tensor, points
     nearest point of the nearest label, so callers drop those)."""
     from scipy.spatial import cKDTree
 
-    def lift(x, labels):
-        x = x.detach().double().cpu().clone()
-        x[:, 0] += LABEL_GAP * labels.cpu().double()
-        return x.numpy()
-
-    _, idx = cKDTree(lift(points, point_labels)).query(lift(queries, query_labels), k=1)
+    _, idx = cKDTree(_lift(points, point_labels)).query(_lift(queries, query_labels), k=1)
     return torch.as_tensor(idx, dtype=torch.long, device=points.device)
 
 
@@ -74,9 +76,8 @@ def rigidity_neighbours(means: torch.Tensor, labels: torch.Tensor, k: int) -> to
     the missing neighbours are the Gaussian itself, which adds nothing to the loss."""
     from scipy.spatial import cKDTree
 
-    x = means.detach().double().cpu().clone()
-    x[:, 0] += LABEL_GAP * labels.cpu().double()
-    _, idx = cKDTree(x.numpy()).query(x.numpy(), k=k + 1)
+    x = _lift(means, labels)
+    _, idx = cKDTree(x).query(x, k=k + 1)
     idx = torch.as_tensor(idx[:, 1:], dtype=torch.long)
     own = torch.arange(len(idx))[:, None].expand_as(idx)
     labels = labels.cpu()
