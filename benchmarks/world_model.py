@@ -36,15 +36,18 @@ from physmani_ms.world_model.online import WorldModel, preset
 from physmani_ms.world_model.streams import record_stream
 
 TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
-PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0)
+PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0)
 ABLATIONS = {
     "paper's update (T=8, T'=2)": PAPER_UPDATE,
     "+ label codes": dict(PAPER_UPDATE, label_codes=True),
     "+ rigidity": dict(PAPER_UPDATE, lambda_rigidity=10.0),
     "+ point term": dict(PAPER_UPDATE, lambda_points=3.0),
-    "all three (small)": {},
-    "all three at 128 px": dict(image_size=128),
-    "all three, forecasts with the velocity held": dict(forecast_velocity="held"),
+    "+ history term": dict(PAPER_UPDATE, velocity_window=5),
+    "all three, no history term": dict(velocity_window=0),
+    "all four (small)": {},
+    "all four + known robot poses": dict(known_poses=True),
+    "all four at 128 px": dict(image_size=128),
+    "all four, forecasts with the velocity held": dict(forecast_velocity="held"),
 }
 
 

@@ -71,19 +71,44 @@ def test_the_truth_lies_on_what_the_cameras_see(stream):
     assert float((seen.mean(0) - points0.mean(0)).norm()) > 0.03
 
 
-def test_the_small_world_model_tracks_the_cube(stream):
+def test_the_robots_links_move_as_their_recorded_poses_say(stream):
+    """The stream's robot link ids (``known_poses``' source): frame 0's pixels of each link,
+    carried by that link's recorded pose to the last frame, lie on the link's pixels there, while
+    the arm moves several cm; the moving target is not among them. Links come into view and go
+    out of it as the arm moves, so the gap is measured from the smaller of the two point sets
+    to the larger."""
+    assert stream.target_id not in stream.robot_ids.tolist()
+    frame0, last = stream.frames[0], stream.frames[-1]
+    points0, _, ids0 = frame0.backproject(torch.isin(frame0.segmentation, stream.robot_ids))
+    seen, _, seen_ids = last.backproject(torch.isin(last.segmentation, stream.robot_ids))
+    carried = BodyAttachment(points0, stream.body_poses(0, ids0)).at(stream.body_poses(len(stream.frames) - 1, ids0))
+    gaps, moved = [], []
+    for link in seen_ids.unique().tolist():
+        if int((ids0 == link).sum()) < 20 or int((seen_ids == link).sum()) < 20:
+            continue  # a link barely in view at either end
+        smaller, larger = sorted([carried[ids0 == link], seen[seen_ids == link]], key=len)
+        gap, _ = cKDTree(larger.numpy()).query(smaller.numpy())
+        gaps.append(float(torch.tensor(gap).median()))
+        moved.append(float((carried[ids0 == link] - points0[ids0 == link]).norm(dim=-1).mean()))
+    assert len(gaps) >= 4 and max(gaps) < 0.006, gaps  # about a pixel at 128 px on the far links
+    assert max(moved) > 0.03, moved
+
+
+@pytest.mark.parametrize("known_poses", [False, True], ids=["f_vel only", "robot links from their poses"])
+def test_the_small_world_model_tracks_the_cube(stream, known_poses):
     """After every update the centroid of the cube's Gaussians is within 2 cm of their true
     centroid, while the cube moves about 5 cm. Measured on this stream (2 CPU threads, runs are
     not bit-reproducible): 0.7-0.8 cm mean and 0.9-1.3 cm worst over two runs; the paper's update
     alone (``--set label_codes=false lambda_points=0 lambda_rigidity=0``) 2.4 cm mean and 3.7 cm
     worst, which this test fails."""
-    model = WorldModel(preset("small"))
-    model.fit_canonical(stream.frames[0])
+    model = WorldModel(preset("small", known_poses=known_poses))
+    known = (lambda k: {"known_poses": stream.robot_poses(k)}) if known_poses else (lambda k: {})  # noqa: E731
+    model.fit_canonical(stream.frames[0], **known(0))
     target = model.gaussians.labels == stream.target_id
     ids = model.gaussians.labels[target]
     truth = BodyAttachment(model.gaussians.means[target], stream.body_poses(0, ids))
     errors = []
     for k in range(1, len(stream.frames)):
-        assert not model.update(stream.frames[k], k * stream.dt).rolled_back
+        assert not model.update(stream.frames[k], k * stream.dt, **known(k)).rolled_back
         errors.append(traj_err(model.gaussians.means[target], truth.at(stream.body_poses(k, ids))))
     assert max(errors) < 0.02, errors

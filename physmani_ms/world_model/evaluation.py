@@ -198,15 +198,19 @@ class ModelForecaster(Forecaster):
     def start(self, truth: EpisodeTruth, config: WorldModelConfig) -> None:
         super().start(truth, config)
         self.model = self.cls(config)
-        self.model.fit_canonical(truth.stream.frames[0])
+        self.model.fit_canonical(truth.stream.frames[0], **self._known(0))
         g = self.model.gaussians
         self.target = g.labels == truth.stream.target_id
         self.attached = truth.attach(g.means[self.target].detach().cpu(), g.labels[self.target].cpu())
 
     def observe(self, k: int) -> None:
-        report = self.model.update(self.truth.stream.frames[k], k * self.truth.stream.dt)
+        report = self.model.update(self.truth.stream.frames[k], k * self.truth.stream.dt, **self._known(k))
         self.ms.append(report.ms)
         self.collapsed.extend(report.collapsed)
+
+    def _known(self, k: int) -> dict:
+        """The robot links' poses at frame k, for a model that takes them (``known_poses``)."""
+        return {"known_poses": self.truth.stream.robot_poses(k)} if self.model.config.known_poses else {}
 
     def now(self, k: int) -> Prediction:
         return Prediction(self.model.current().means[self.target].cpu(), self.attached.at(k))

@@ -22,9 +22,10 @@ of the Gaussians with the largest accumulated position gradients, so that exactl
 Update (Algorithm 1): the Gaussians at t' are carried to t by RK2 through ``f_vel``; then
 ``velocity_iters`` (T) iterations optimise ``f_vel`` and the positions and rotations at t'
 through that integration, and ``refine_iters`` (T') iterations refine every Gaussian property at
-t with ``f_vel`` frozen. A non-finite loss or parameter, or a loss over ``divergence_factor``
-times the update's first loss, rolls the whole model back to its state before the update; the
-returned :class:`UpdateReport` says so and ``model.rollbacks`` counts it.
+t with ``f_vel`` frozen. A non-finite loss or parameter, a loss over ``divergence_factor``
+times the update's first loss, or a Gaussian moved faster than ``max_speed`` rolls the whole
+model back to its state before the update; the returned :class:`UpdateReport` says so and
+``model.rollbacks`` counts it.
 
 Ours over the paper's update (each measured alone in ``benchmarks/world_model.py``), all of them
 using the segmentation ids that the Gaussians keep from the frame they were made from:
@@ -36,15 +37,23 @@ using the segmentation ids that the Gaussians keep from the frame they were made
   that, unlike the photometric loss, does not fade for sub-pixel motion of a small target;
 - ``lambda_rigidity``: each Gaussian's distances to its k nearest same-id Gaussians at the
   canonical frame are kept (:func:`losses.rigidity_loss`; PhysMani's code has a kNN term too);
+- ``velocity_window`` (5 frames): in the velocity stage, f_vel must also carry the oldest
+  of the model's committed states of the last ``velocity_window`` frames through each later one
+  (:meth:`WorldModel._history_loss`, weight ``lambda_history``), so that the velocity it holds,
+  and forecasts with, is that of the recent track rather than of one noisy frame interval;
+- ``known_poses`` (off by default; the caller must then give poses): the Gaussians of bodies whose
+  poses are known, a robot's links, move rigidly with them instead of through f_vel, and
+  forecasts hold them (:meth:`WorldModel.update`);
 - collapse recovery: after each update, a segmentation id whose points lie more than
   ``collapse_error`` off its Gaussians while those sit on the static slot (weight over
   ``collapse_static``) has its codes reset and its Gaussians moved back onto its points
   (:meth:`WorldModel.recover_collapses`); ``UpdateReport.collapsed`` names the ids and
   ``model.collapses`` counts them.
 
-``compile=True`` wraps the fixed-shape part of an iteration (``f_vel`` and the integration) in
-``torch.compile``; on CUDA with ``mode="reduce-overhead"``, i.e. CUDA graphs. The rasteriser's
-CPU path has data-dependent pair counts and stays eager.
+``compile=True`` wraps the fixed-shape part of an iteration (the integration through
+``f_weight`` and the basis, given the iteration's ``f_code`` weights, computed once per
+iteration) in ``torch.compile``; on CUDA with ``mode="reduce-overhead"``, i.e. CUDA graphs. The
+rasteriser's CPU path has data-dependent pair counts and stays eager.
 """
 
 from __future__ import annotations
@@ -59,7 +68,8 @@ from typing import NamedTuple
 import torch
 
 from physmani_ms.world_model.gaussians import Gaussians, RGBDFrame
-from physmani_ms.world_model.integrator import integrate
+from physmani_ms.world_model.ground_truth import quat_wxyz_to_matrix
+from physmani_ms.world_model.integrator import integrate, quat_multiply
 from physmani_ms.world_model.losses import (nearest_same_label, point_loss, render_loss, rigidity_loss,
                                             rigidity_neighbours)
 from physmani_ms.world_model.rasterizer import Render, render
@@ -105,7 +115,11 @@ class WorldModelConfig:
     points_per_iter: int = 4096  # observed points drawn per update for it
     lambda_rigidity: float = 10.0  # weight of losses.rigidity_loss (m) in the velocity stage; 0 = off
     rigidity_neighbours: int = 8  # k of the canonical same-label neighbourhoods
+    known_poses: bool = False  # fit_canonical/update get known bodies' poses (the robot's links), which move their Gaussians
+    velocity_window: int = 5  # frames of the model's own committed past that f_vel must also carry; 0 = off
+    lambda_history: float = 3.0  # weight of the history term (m), with velocity_window > 0
     divergence_factor: float = 20.0
+    max_speed: float = 10.0  # m/s; an update that moves a Gaussian faster than this diverged
     forecast_velocity: str = "field"  # "field": f_vel at the future times (the paper); "held": at the present
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
     collapse_error: float = 0.01  # m ... and collapsed while what is seen of it lies this far off its Gaussians
@@ -180,6 +194,7 @@ class WorldModel:
         self.field = self._fresh_field()
         self.gaussians: Gaussians | None = None
         self.label_codes: LabelCodes | None = None  # made with the canonical Gaussians
+        self.history: list[Forecast] = []  # the committed states of the last velocity_window frames, oldest first
         self.canonical_means: torch.Tensor | None = None  # g_0 [N, 3], the input of f_vel
         self.time = 0.0
         self.rollbacks = 0
@@ -211,11 +226,13 @@ class WorldModel:
         return resample(frame, self.config.image_size).to(self.device)
 
     # ---- canonical stage ------------------------------------------------------------------
-    def fit_canonical(self, frame: RGBDFrame | dict) -> float:
+    def fit_canonical(self, frame: RGBDFrame | dict, known_poses: dict[int, torch.Tensor] | None = None) -> float:
         """Fit the canonical Gaussians to the frame (or point-cloud observation, :meth:`prepare`)
-        at t = 0; returns the final loss."""
+        at t = 0; returns the final loss. ``known_poses`` (with ``known_poses=True`` in the config):
+        see :meth:`update`."""
         cfg = self.config
         frame = self.prepare(frame)
+        self._check_known(known_poses)
         self.gaussians = Gaussians.from_frame(frame.to("cpu"), cfg.num_gaussians, generator=self.generator,
                                               init_scale=cfg.init_scale, min_per_label=cfg.min_per_label).to(self.device)
         self.viewmats, self.Ks = frame.viewmats, frame.Ks
@@ -240,6 +257,11 @@ class WorldModel:
         self.neighbours = (rigidity_neighbours(self.canonical_means, self.gaussians.labels, cfg.rigidity_neighbours)
                            if cfg.lambda_rigidity > 0 else None)
         self.time = 0.0
+        self.known_ids = (torch.tensor(sorted(known_poses), dtype=self.gaussians.labels.dtype, device=self.device)
+                          if known_poses else torch.zeros(0, dtype=self.gaussians.labels.dtype, device=self.device))
+        self.known = torch.isin(self.gaussians.labels, self.known_ids)  # [N] Gaussians that follow known poses
+        self.known_pose_table = self._pose_table(known_poses)
+        self.history = [self.current()]
         self._pose_optimizer = torch.optim.Adam(
             [self.gaussians.means, self.gaussians.quats], lr=cfg.lr_pose_in_velocity_stage)
         code_params = [*self.field.code_in.parameters(), *self.field.code_hidden.parameters(),
@@ -292,17 +314,19 @@ class WorldModel:
                            lambda_ssim=self.config.lambda_ssim, depth_scale=self.config.depth_scale)
 
     # ---- online stage ---------------------------------------------------------------------
-    def _integrate(self, means, quats, t0: float, t1: float):
-        """Carry Gaussians from t0 to t1 (s) through f_vel. The times enter as 0-d tensors and
-        the step count as a constant, so a compiled ``_advance`` is reused across frames."""
+    def _integrate(self, means, quats, t0: float, t1: float, codes: torch.Tensor | None = None):
+        """Carry Gaussians from t0 to t1 (s) through f_vel, with the slot weights ``codes``
+        (default: :meth:`codes`; an iteration that integrates several times computes them once).
+        The times enter as 0-d tensors and the step count as a constant, so a compiled
+        ``_advance`` is reused across frames."""
         times = torch.tensor([t0, t1], dtype=means.dtype, device=self.device)
-        return self._advance(means, quats, times[0], times[1], self._steps(t0, t1))
+        codes = self.codes() if codes is None else codes
+        return self._advance(codes, means, quats, times[0], times[1], self._steps(t0, t1))
 
     def _steps(self, t0: float, t1: float) -> int:
         return max(1, round(self.config.integration_steps * abs(t1 - t0) / self.config.frame_dt))
 
-    def _advance_eager(self, means, quats, t0: torch.Tensor, t1: torch.Tensor, steps: int):
-        codes = self.codes()  # once per integration, not per RK2 stage
+    def _advance_eager(self, codes, means, quats, t0: torch.Tensor, t1: torch.Tensor, steps: int):
         return integrate(lambda t: self.field.from_codes(codes, t), means, quats, t0, t1, steps)
 
     def codes(self) -> torch.Tensor:
@@ -314,18 +338,32 @@ class WorldModel:
         return [self.gaussians, self.field, *([self.label_codes] if self.label_codes else []),
                 self._pose_optimizer, self._velocity_optimizer, self._refine_optimizer]
 
-    def update(self, frame: RGBDFrame | dict, t: float) -> UpdateReport:
+    def update(self, frame: RGBDFrame | dict, t: float, known_poses: dict[int, torch.Tensor] | None = None) -> UpdateReport:
         """Algorithm 1 for the frame (or point-cloud observation, :meth:`prepare`) observed at
-        time ``t`` (s, > the model's time)."""
+        time ``t`` (s, > the model's time).
+
+        ``known_poses`` (required with ``known_poses=True`` in the config, refused without):
+        segmentation id -> world pose [7] (``p xyz`` m, ``q wxyz``) at ``t`` of bodies whose motion
+        is known, in a robot's case its links (``env.unwrapped.agent.robot.links``; their poses come
+        from forward kinematics of ``qpos``). The Gaussians of those ids are carried rigidly by
+        each body's pose change instead of through ``f_vel``, which then learns only the rest of
+        the scene's motion; forecasts hold them where they are (what the robot will do is the
+        policy's to say)."""
         if self.gaussians is None:
             raise RuntimeError("fit_canonical(frame) must run before update()")
         if not t > self.time:
             raise ValueError(f"update time t={t} must be later than the model's time {self.time}")
+        self._check_known(known_poses)
         frame = self.prepare(frame)
+        self._next_pose_table = self._pose_table(known_poses)
         start = time.perf_counter()
         snapshot = copy.deepcopy([obj.state_dict() for obj in self._stateful()]), self.time
         losses: list[float] = []
+        before = self.gaussians.means.detach().clone()
         reason = self._optimise(frame, t, losses)
+        jump = float(torch.linalg.norm(self.gaussians.means.detach() - before, dim=-1).max())
+        if reason is None and jump > self.config.max_speed * (t - self.time):
+            reason = f"a Gaussian moved {jump:.3g} m in {t - self.time:.3g} s, over max_speed={self.config.max_speed:g} m/s"
         params = [p for obj in self._stateful() if isinstance(obj, torch.nn.Module) for p in obj.parameters()]
         if reason is None and not all(bool(torch.isfinite(p).all()) for p in params):
             reason = "non-finite parameters after the update"
@@ -339,12 +377,49 @@ class WorldModel:
             log.warning("world model update at t=%.3f s rolled back: %s", t, reason)
             return UpdateReport(t, first, last, ms, rolled_back=True, reason=reason)
         self._commit(frame, t)
+        self.known_pose_table = self._next_pose_table
         collapsed = self.recover_collapses(frame)
         return UpdateReport(t, first, last, 1000 * (time.perf_counter() - start), collapsed=collapsed)
+
+    # ---- bodies of known motion ------------------------------------------------------------
+    def _check_known(self, known_poses) -> None:
+        if self.config.known_poses and not known_poses:
+            raise ValueError("known_poses=True in the config: fit_canonical/update need known_poses "
+                             "{segmentation id: pose [7]}, e.g. of env.unwrapped.agent.robot.links")
+        if not self.config.known_poses and known_poses:
+            raise ValueError("known_poses were given but the config has known_poses=False; allowed: set it True")
+
+    def _pose_table(self, known_poses) -> torch.Tensor:
+        """[n, 7] the pose of the body of each Gaussian in :attr:`known` (rows in their order)."""
+        if not known_poses:
+            return torch.zeros(0, 7, device=self.device)
+        missing = sorted(set(self.known_ids.tolist()) - set(known_poses))
+        if missing:
+            raise ValueError(f"known_poses lack segmentation ids {missing}; given: {sorted(known_poses)}")
+        rows = [torch.as_tensor(known_poses[i], dtype=torch.float32) for i in self.gaussians.labels[self.known].tolist()]
+        return torch.stack(rows).to(self.device) if rows else torch.zeros(0, 7, device=self.device)
+
+    def _with_known(self, means: torch.Tensor, quats: torch.Tensor, start_means: torch.Tensor,
+                    start_quats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``means``/``quats`` [N, 3 / 4] (integrated from ``start_means``/``start_quats`` at the
+        model's time) with the rows of :attr:`known` replaced by the start's rows carried rigidly
+        by their bodies' pose change, from :attr:`known_pose_table` to ``_next_pose_table``:
+        x' = R' R^T (x - p) + p', q' = (q_b' q_b^-1) q."""
+        if not bool(self.known.any()):
+            return means, quats
+        then, now = self.known_pose_table, self._next_pose_table
+        R = quat_wxyz_to_matrix(now[:, 3:]) @ quat_wxyz_to_matrix(then[:, 3:]).transpose(-1, -2)
+        x = start_means.detach()[self.known]  # placed by their poses, not optimised through f_vel
+        carried = torch.einsum("nij,nj->ni", R, x - then[:, :3]) + now[:, :3]
+        inverse = then[:, 3:] * torch.tensor([1.0, -1.0, -1.0, -1.0], device=self.device)
+        turned = quat_multiply(quat_multiply(now[:, 3:], inverse), start_quats.detach()[self.known])
+        rows = self.known.nonzero()[:, 0]
+        return means.index_put((rows,), carried.to(means)), quats.index_put((rows,), turned.to(quats))
 
     def _commit(self, frame: RGBDFrame, t: float) -> None:
         """A successful update with the (prepared) ``frame`` at ``t`` becomes the model's present."""
         self.time = t
+        self.history = [*self.history, self.current()][-(self.config.velocity_window + 1):]
 
     def _step(self, loss: torch.Tensor, optimizers: list, losses: list[float]) -> str | None:
         """One optimiser step on ``loss``, unless it diverged: then the reason, and no step."""
@@ -368,12 +443,13 @@ class WorldModel:
         views = torch.arange(len(frame.viewmats), device=self.device)
         observed = self._observed_points(frame) if cfg.lambda_points > 0 else None
         for it in range(cfg.velocity_iters):
-            means, quats = self._integrate(g.means, g.quats, self.time, t)
-            loss = self._loss(frame, self._views(views, it), means, quats) + self._geometry_loss(means, observed)
+            codes = self.codes()
+            means, quats = self._with_known(*self._integrate(g.means, g.quats, self.time, t, codes), g.means, g.quats)
+            loss = self._loss(frame, self._views(views, it), means, quats) + self._geometry_loss(means, observed, codes)
             if reason := self._step(loss, [self._velocity_optimizer, self._pose_optimizer], losses):
                 return reason
         with torch.no_grad():
-            means, quats = self._integrate(g.means, g.quats, self.time, t)
+            means, quats = self._with_known(*self._integrate(g.means, g.quats, self.time, t), g.means, g.quats)
             g.means.copy_(means)
             g.quats.copy_(quats)
         for it in range(cfg.refine_iters):
@@ -388,14 +464,27 @@ class WorldModel:
         pick = torch.randperm(len(points), generator=self.generator)[:self.config.points_per_iter]
         return points[pick.to(points.device)], labels[pick.to(labels.device)]
 
-    def _geometry_loss(self, means: torch.Tensor, observed) -> torch.Tensor | float:
-        """The weighted point and rigidity terms of the velocity stage (0.0 where both are off)."""
+    def _geometry_loss(self, means: torch.Tensor, observed, codes: torch.Tensor) -> torch.Tensor | float:
+        """The weighted point, rigidity and history terms of the velocity stage (0.0 where all
+        are off); ``codes`` are the iteration's slot weights."""
         cfg, loss = self.config, 0.0
         if observed is not None:
             loss = loss + cfg.lambda_points * point_loss(means, self.gaussians.labels, *observed)
         if self.neighbours is not None:
             loss = loss + cfg.lambda_rigidity * rigidity_loss(means, self.canonical_means, self.neighbours)
+        if cfg.velocity_window > 0 and len(self.history) > 1:
+            loss = loss + cfg.lambda_history * self._history_loss(codes)
         return loss
+
+    def _history_loss(self, codes: torch.Tensor) -> torch.Tensor:
+        """Mean distance (m) between each committed state of :attr:`history` and the oldest one
+        carried to its time through ``f_vel``: f_vel must reproduce the model's own recent track,
+        not only the last frame interval, so that its present velocity is not one interval's."""
+        means, quats, loss = self.history[0].means, self.history[0].quats, 0.0
+        for before, after in zip(self.history, self.history[1:]):
+            means, quats = self._integrate(means, quats, before.time, after.time, codes)
+            loss = loss + torch.linalg.norm(means - after.means, dim=-1)[~self.known].mean()
+        return loss / (len(self.history) - 1)
 
     # ---- collapse onto the static slot -----------------------------------------------------
     @torch.no_grad()
@@ -420,7 +509,9 @@ class WorldModel:
         ``collapse_static``): with :class:`LabelCodes`, the id's own Gaussians; without, every
         Gaussian, since f_code can then only collapse and recover as a whole."""
         cfg, labels = self.config, self.gaussians.labels
-        moved = [label for label, o in self.label_offsets(frame).items() if float(o.norm()) > cfg.collapse_error]
+        known = set(self.known_ids.tolist())
+        moved = [label for label, o in self.label_offsets(frame).items()
+                 if float(o.norm()) > cfg.collapse_error and label not in known]
         static = self.codes().detach()[:, -1]
         if self.label_codes is None:
             return moved if float(static.mean()) > cfg.collapse_static else []
@@ -447,6 +538,7 @@ class WorldModel:
             offsets = self.label_offsets(frame)
             for label in collapsed:
                 g.means[g.labels == label] += offsets[label].to(g.means)
+        self.history = [self.current()]  # the jump is no motion for f_vel to reproduce
         self.collapses += len(collapsed)
         log.warning("world model at t=%.3f s: ids %s had collapsed onto the static slot; recovered", self.time, collapsed)
         return collapsed
@@ -483,8 +575,10 @@ class WorldModel:
     @torch.no_grad()
     def velocity_components(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Current positions [N, 3] (m) and basic velocity components V_t [N, 6]
-        ([v_x, v_y, v_z, w_z, w_y, w_x], m/s and rad/s)."""
-        return self.gaussians.means.detach().clone(), self.field.from_codes(self.codes(), self.time)
+        ([v_x, v_y, v_z, w_z, w_y, w_x], m/s and rad/s); zero for the Gaussians of known poses,
+        whose motion the model does not forecast."""
+        components = self.field.from_codes(self.codes(), self.time)
+        return self.gaussians.means.detach().clone(), components.masked_fill(self.known[:, None], 0.0)
 
     @torch.no_grad()
     def current(self) -> Forecast:
@@ -494,7 +588,8 @@ class WorldModel:
     def predict(self, horizon_steps: int, dt: float | None = None) -> list[Forecast]:
         """The Gaussians 1 ... ``horizon_steps`` intervals of ``dt`` (default ``frame_dt``) ahead,
         integrated through ``f_vel`` at the future times (``forecast_velocity="field"``), or
-        through its components at the present time held constant (``"held"``)."""
+        through its components at the present time held constant (``"held"``); the Gaussians of
+        known poses are held where they are."""
         dt = self.config.frame_dt if dt is None else dt
         state = self.current()
         held = self.field.from_codes(self.codes(), self.time) if self.config.forecast_velocity == "held" else None
@@ -505,7 +600,8 @@ class WorldModel:
             else:
                 means, quats = integrate(lambda t: held, state.means, state.quats, state.time, state.time + dt,
                                          self._steps(state.time, state.time + dt))
-            state = Forecast(state.time + dt, means, quats)
+            known = self.known[:, None]
+            state = Forecast(state.time + dt, torch.where(known, state.means, means), torch.where(known, state.quats, quats))
             out.append(state)
         return out
 

@@ -38,7 +38,8 @@ ARM_AMPLITUDE = 0.3  # fraction of the delta-position action range (0.1 rad per 
 @dataclass
 class Stream:
     """One episode's frames and truth: ``body_ids`` [B] segmentation ids and ``poses`` [F, B, 7]
-    their world poses at each of the F frames."""
+    their world poses at each of the F frames; ``robot_ids`` the ids among them of the robot's
+    links, whose poses a controller knows (:meth:`robot_poses`)."""
 
     env_id: str
     seed: int
@@ -47,6 +48,7 @@ class Stream:
     frames: list[RGBDFrame]
     body_ids: torch.Tensor | None = None
     poses: torch.Tensor | None = None
+    robot_ids: torch.Tensor | None = None
 
     def target_mask(self, k: int) -> torch.Tensor:
         """[C, H, W] bool: frame k's moving-target pixels."""
@@ -62,12 +64,23 @@ class Stream:
             raise ValueError(f"segmentation ids {missing} have no recorded body; recorded: {sorted(lookup)}")
         return self.poses[k][torch.tensor([lookup[int(i)] for i in ids], dtype=torch.long)]
 
+    def robot_poses(self, k: int) -> dict[int, torch.Tensor]:
+        """Frame k's pose [7] of each robot link, by segmentation id (``WorldModel``'s ``known_poses``)."""
+        if self.robot_ids is None:
+            raise ValueError(f"stream {self.env_id} seed {self.seed} has no recorded robot link ids")
+        return dict(zip(self.robot_ids.tolist(), self.body_poses(k, self.robot_ids)))
+
 
 def body_poses(task) -> tuple[torch.Tensor, torch.Tensor]:
     """Env 0's segmentation ids [B] (sorted) and their bodies' world poses [B, 7] now."""
     ids = sorted(i for i in task.segmentation_id_map if i > 0)
     poses = torch.stack([task.segmentation_id_map[i].pose.raw_pose[0].float().cpu() for i in ids])
     return torch.tensor(ids), poses
+
+
+def robot_ids(task) -> torch.Tensor:
+    """Env 0's segmentation ids of the robot's links."""
+    return torch.tensor(sorted(int(link.per_scene_id[0]) for link in task.agent.robot.links))
 
 
 def scripted_arm_action(step: int, dt: float, action_dim: int) -> torch.Tensor:
@@ -95,7 +108,7 @@ def record_stream(env_id: str, seed: int, num_frames: int, kind: str = "expert")
             frames.append(RGBDFrame.from_maniskill_obs(obs))
             poses.append(body_poses(task)[1])
         return Stream(env_id, seed, dt, int(task.moving_target.per_scene_id[0]), frames, body_poses(task)[0],
-                      torch.stack(poses))
+                      torch.stack(poses), robot_ids(task))
     finally:
         env.close()
 
@@ -161,6 +174,6 @@ def _replay(env_id: str, seed: int, states: list[dict]) -> Stream:
             frames.append(RGBDFrame.from_maniskill_pointcloud(task.get_obs()))
             poses.append(body_poses(task)[1])
         return Stream(env_id, seed, 1.0 / task.control_freq, int(task.moving_target.per_scene_id[0]), frames,
-                      body_poses(task)[0], torch.stack(poses))
+                      body_poses(task)[0], torch.stack(poses), robot_ids(task))
     finally:
         env.close()
