@@ -93,6 +93,25 @@ def test_a_diverging_update_rolls_back_to_the_last_good_state(scene, cls):
     assert not good.rolled_back and math.isfinite(good.last_loss)
 
 
+def test_an_update_that_moves_gaussians_faster_than_max_speed_rolls_back(scene):
+    """The block jumps 0.6 m in one frame and a strong point term pulls its Gaussians after it:
+    with max_speed = 0.05 m/s (2.5 mm in the interval) the update is rolled back and nothing has
+    moved; with a bound it cannot reach, the same update is kept and the Gaussians did move."""
+    settings = dict(SYNTHETIC, canonical_iters=10, densify_at=5, divergence_factor=1e9, lambda_points=300.0)
+    far = RigidScene(velocity=(12.0, 0.0, 0.0))
+    for max_speed, rolled_back in [(0.05, True), (1e3, False)]:
+        model = WorldModel(preset("small", **settings, max_speed=max_speed))
+        model.fit_canonical(scene.frame(0.0))
+        before = model.gaussians.means.detach().clone()
+        report = model.update(far.frame(DT), DT)
+        moved = float((model.gaussians.means.detach() - before).norm(dim=-1).max())
+        assert report.rolled_back == rolled_back, (max_speed, report.reason)
+        if rolled_back:
+            assert "max_speed=0.05" in report.reason and moved == 0.0
+        else:
+            assert moved > 0.05 * DT
+
+
 def test_update_needs_a_canonical_fit_and_a_later_time(scene):
     model = WorldModel(preset("small", **dict(SYNTHETIC, canonical_iters=2, densify_at=1)))
     with pytest.raises(RuntimeError, match="fit_canonical"):
