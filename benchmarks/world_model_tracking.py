@@ -3,7 +3,7 @@ their centroid against the simulator's, its error, the spread of the Gaussians, 
 static-slot weight (and every Gaussian's), for ``small`` with any settings over it.
 
     .venv/bin/python benchmarks/world_model_tracking.py --env-id PhysManiPickCube-v1 --seed 0 \\
-        --frames 16 --set label_codes=false lambda_points=0 lambda_rigidity=0
+        --frames 16 --set label_codes=false lambda_points=0 lambda_rigidity=0 velocity_window=0
 
 This is how the issue's diagnosis was made (README, world-model section): with the paper's
 update alone, Pick Cube's cube Gaussians sink into the table (their centroid goes 5.6 cm down
@@ -30,7 +30,8 @@ def main() -> None:
     args = parser.parse_args()
     stream = record_stream(args.env_id, args.seed, args.frames)
     model = WorldModel(preset("small", **parse_settings(args.set)))
-    model.fit_canonical(stream.frames[0])
+    known = (lambda k: {"known_poses": stream.robot_poses(k)}) if model.config.known_poses else (lambda k: {})  # noqa: E731
+    model.fit_canonical(stream.frames[0], **known(0))
     target = model.gaussians.labels == stream.target_id
     ids = model.gaussians.labels[target]
     truth = BodyAttachment(model.gaussians.means[target], stream.body_poses(0, ids))
@@ -41,7 +42,7 @@ def main() -> None:
           "static weight, target | static weight, all | collapsed ids |")
     print("|---|---|---|---|---|---|---|---|---|")
     for k in range(1, len(stream.frames)):
-        report = model.update(stream.frames[k], k * stream.dt)
+        report = model.update(stream.frames[k], k * stream.dt, **known(k))
         if k % args.every and k != len(stream.frames) - 1 and not report.collapsed:
             continue
         true = truth.at(stream.body_poses(k, ids))

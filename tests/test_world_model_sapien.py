@@ -97,10 +97,11 @@ def test_the_robots_links_move_as_their_recorded_poses_say(stream):
 @pytest.mark.parametrize("known_poses", [False, True], ids=["f_vel only", "robot links from their poses"])
 def test_the_small_world_model_tracks_the_cube(stream, known_poses):
     """After every update the centroid of the cube's Gaussians is within 2 cm of their true
-    centroid, while the cube moves about 5 cm. Measured on this stream (2 CPU threads, runs are
-    not bit-reproducible): 0.7-0.8 cm mean and 0.9-1.3 cm worst over two runs; the paper's update
-    alone (``--set label_codes=false lambda_points=0 lambda_rigidity=0``) 2.4 cm mean and 3.7 cm
-    worst, which this test fails."""
+    centroid, while the cube moves about 5 cm, with the arm's Gaussians moved by f_vel or by
+    the links' recorded poses. Measured on this stream before the history term (2 CPU threads,
+    runs are not bit-reproducible): 0.7-0.8 cm mean and 0.9-1.3 cm worst over two runs; the
+    paper's update alone (``--set label_codes=false lambda_points=0 lambda_rigidity=0
+    velocity_window=0``) 2.4 cm mean and 3.7 cm worst, which this test fails."""
     model = WorldModel(preset("small", known_poses=known_poses))
     known = (lambda k: {"known_poses": stream.robot_poses(k)}) if known_poses else (lambda k: {})  # noqa: E731
     model.fit_canonical(stream.frames[0], **known(0))
