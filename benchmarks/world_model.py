@@ -31,23 +31,26 @@ from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.world_model import report
-from physmani_ms.world_model.evaluation import EpisodeResult, EvalSettings, aggregate, evaluate_stream, forecasters
+from physmani_ms.world_model.evaluation import METHODS, EvalSettings, aggregate, cached_episodes, forecasters
 from physmani_ms.world_model.online import WorldModel, preset
 from physmani_ms.world_model.streams import record_stream
 
 TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
-PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0)
+PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, relocate_error=0.0)
 ABLATIONS = {
     "paper's update (T=8, T'=2)": PAPER_UPDATE,
     "+ label codes": dict(PAPER_UPDATE, label_codes=True),
     "+ rigidity": dict(PAPER_UPDATE, lambda_rigidity=10.0),
     "+ point term": dict(PAPER_UPDATE, lambda_points=3.0),
     "+ history term": dict(PAPER_UPDATE, velocity_window=5),
-    "all three, no history term": dict(velocity_window=0),
-    "all four (small)": {},
-    "all four + known robot poses": dict(known_poses=True),
-    "all four at 128 px": dict(image_size=128),
-    "all four, forecasts with the velocity held": dict(forecast_velocity="held"),
+    "+ relocation": dict(PAPER_UPDATE, relocate_error=0.005),
+    "all but the history term": dict(velocity_window=0),
+    "all but relocation": dict(relocate_error=0.0),
+    "small (all five)": {},
+    "small + known robot poses": dict(known_poses=True),
+    "small + known robot poses, no relocation": dict(known_poses=True, relocate_error=0.0),
+    "small at 128 px": dict(image_size=128),
+    "small, forecasts with the velocity held": dict(forecast_velocity="held"),
 }
 
 
@@ -63,24 +66,15 @@ def cached_stream(out: Path, env_id: str, seed: int, frames: int):
 
 
 def run(settings: EvalSettings, streams: dict, out: Path, tag: str, figures: bool = False) -> dict:
-    """Every task's summary (:func:`aggregate`) of ``settings`` over ``streams``, cached per episode."""
-    key = json.dumps({k: v for k, v in asdict(settings).items() if k not in ("env_ids", "episodes", "seed")}, sort_keys=True)
+    """Every task's summary (:func:`aggregate`) of ``settings`` over ``streams`` (per task, its
+    streams of seeds ``settings.seed``, +1, ...), cached per episode under ``<out>/episodes/<tag>``."""
     fitted = sum(m.fitted for m in forecasters(settings.methods))
     tasks = {}
     for env_id in settings.env_ids:
-        episodes = []
-        for i, stream in enumerate(streams[env_id]):
-            cache = out / "episodes" / tag / f"{env_id}_seed{stream.seed}.json"
-            if cache.exists() and json.loads(cache.read_text())["settings"] == key:
-                episodes.append(EpisodeResult(**json.loads(cache.read_text())["result"]))
-                continue
-            figure_dir = out / env_id if figures and i == 0 else None
-            if figure_dir is not None:
-                figure_dir.mkdir(parents=True, exist_ok=True)
-            with tqdm(total=fitted * (len(stream.frames) - 2), desc=f"{tag} {env_id} seed {stream.seed}", leave=False) as bar:
-                result = evaluate_stream(stream, settings, figure_dir, bar)
-            write_text_atomic(cache, json.dumps({"settings": key, "result": asdict(result)}))
-            episodes.append(result)
+        by_seed = {stream.seed: stream for stream in streams[env_id]}
+        with tqdm(total=fitted * settings.episodes * (settings.frames - 2), desc=f"{tag} {env_id}", leave=False) as bar:
+            episodes = cached_episodes(settings, env_id, by_seed.__getitem__, out / "episodes" / tag,
+                                       out / env_id if figures else None, bar)
         tasks[env_id] = aggregate(settings, env_id, episodes)
     return tasks
 
@@ -99,7 +93,8 @@ def cached_timing(args, stream, tasks: dict) -> dict:
     """ms per update on the first frames of ``stream`` (kept in ``<out>/timing.json`` for a rerun
     with the same arguments) and freegave-online / ours from ``tasks``."""
     key = dict(env_id=stream.env_id, seed=stream.seed, frames=args.timing_frames, paper_frames=args.paper_frames,
-               paper_canonical_iters=args.paper_canonical_iters, paper_torch=args.paper_torch)
+               paper_canonical_iters=args.paper_canonical_iters, paper_torch=args.paper_torch,
+               presets={name: asdict(preset(name)) for name in ("small", "paper")})
     path = args.out / "timing.json"
     if path.exists() and json.loads(path.read_text())["key"] == key:
         timing = json.loads(path.read_text())["timing"]
@@ -123,23 +118,35 @@ def cached_timing(args, stream, tasks: dict) -> dict:
         }
         write_text_atomic(path, json.dumps({"key": key, "timing": timing}, indent=2))
     timing["freegave_over_ours"] = {env: s["methods"]["freegave_online"]["ms_per_update"] / s["methods"]["ours"]["ms_per_update"]
-                                    for env, s in tasks.items()}
+                                    for env, s in tasks.items() if "freegave_online" in s["methods"]}
     return timing
 
 
 def ablation_table(results: dict) -> str:
     lines = ["| setting | task | tracking err. mean (m) | tracking err. max (m) | ours +5 (m) | static +5 (m) | "
-             "ours +10 (m) | static +10 (m) | ours / static at +10 | collapses | ms / update |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "ours +10 (m) | static +10 (m) | ours / static at +10 | collapses | relocations | ms / update |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, tasks in results.items():
         for env_id, s in tasks.items():
             ours, static = s["methods"]["ours"], s["methods"]["static"]
             h = lambda entry, k: entry.get(f"h{k}", {}).get("traj_err", float("nan"))  # noqa: E731
             lines.append(f"| {name} | {env_id.removeprefix('PhysMani').removesuffix('-v1')} | {ours['h0']['traj_err']:.4f} | "
                          f"{ours['h0']['traj_err_max']:.4f} | {h(ours, 5):.4f} | {h(static, 5):.4f} | {h(ours, 10):.4f} | "
-                         f"{h(static, 10):.4f} | {h(ours, 10) / h(static, 10):.2f} | {ours['collapses']} | "
+                         f"{h(static, 10):.4f} | {h(ours, 10) / h(static, 10):.2f} | {ours['collapses']} | {ours['relocations']} | "
                          f"{ours['ms_per_update']:.0f} |")
     return "\n".join(lines) + "\n"
+
+
+def timing_lines(timing: dict, args) -> list[str]:
+    lines = [f"Device: {timing['device']}; {timing['env_id']} seed {timing['seed']}, one process; `paper` with its canonical "
+             f"stage shortened to {args.paper_canonical_iters} iterations (same Gaussian count).\n",
+             "| preset, rasteriser | updates | ms per update | first update ms |", "|---|---:|---:|---:|"]
+    for name, r in timing["runs"].items():
+        lines.append(f"| {name} | {r['updates']} | {r['ms_per_update']:.0f} | {r['first_update_ms']:.0f} |")
+    lines += ["", f"- torch / native, `small`: {timing['torch_over_native_small']:.2f}"]
+    for env, ratio in timing["freegave_over_ours"].items():
+        lines.append(f"- freegave-online / ours, ms per update, {env}: {ratio:.2f}")
+    return lines
 
 
 def main() -> None:
@@ -150,12 +157,17 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--ablations", nargs="*", default=list(ABLATIONS), help="names from ABLATIONS (none: skip)")
     parser.add_argument("--ablation-episodes", type=int, default=2, help="the first N of each task's streams")
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), help="Table 2's methods")
+    parser.add_argument("--no-timing", action="store_true", help="skip the time per update (section 4)")
     parser.add_argument("--timing-frames", type=int, default=12)
     parser.add_argument("--paper-frames", type=int, default=4)
     parser.add_argument("--paper-canonical-iters", type=int, default=350)
     parser.add_argument("--paper-torch", action="store_true", help="also time paper with the torch rasteriser")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/world_model"))
     args = parser.parse_args()
+    bad = [m for m in args.methods if m not in METHODS]
+    if bad:
+        parser.error(f"unknown method {bad[0]!r}; allowed: {', '.join(METHODS)}")
     bad = [a for a in args.ablations if a not in ABLATIONS]
     if bad:
         parser.error(f"unknown ablation {bad[0]!r}; allowed: {', '.join(map(repr, ABLATIONS))}")
@@ -164,7 +176,7 @@ def main() -> None:
                for env_id in tqdm(args.env_ids, desc="streams")}
     base = dict(env_ids=tuple(args.env_ids), episodes=args.episodes, seed=args.seed, frames=args.frames)
 
-    tasks = run(EvalSettings(**base), streams, args.out, "table2", figures=True)
+    tasks = run(EvalSettings(**base, methods=tuple(args.methods)), streams, args.out, "table2", figures=True)
     combined = {"tasks": tasks}
     write_text_atomic(args.out / "wm_eval.json", json.dumps(combined, indent=2))
     write_text_atomic(args.out / "wm_eval.md", report.markdown_table(combined))
@@ -178,20 +190,11 @@ def main() -> None:
     if ablation:
         write_text_atomic(args.out / "ablation.md", ablation_table(ablation))
 
-    timing = cached_timing(args, streams[args.env_ids[0]][0], tasks)
+    timing = None if args.no_timing else cached_timing(args, streams[args.env_ids[0]][0], tasks)
     lines = [report.markdown_table(combined), "## Ablation (ours and static on the same streams)\n"]
     lines.append(ablation_table(ablation) if ablation else "(not run)\n")
     lines.append("## Time per update\n")
-    lines.append(f"Device: {timing['device']}; {timing['env_id']} seed {timing['seed']}, one process; `paper` with its canonical "
-                 f"stage shortened to {args.paper_canonical_iters} iterations (same Gaussian count).\n")
-    lines.append("| preset, rasteriser | updates | ms per update | first update ms |")
-    lines.append("|---|---:|---:|---:|")
-    for name, r in timing["runs"].items():
-        lines.append(f"| {name} | {r['updates']} | {r['ms_per_update']:.0f} | {r['first_update_ms']:.0f} |")
-    lines.append("")
-    lines.append(f"- torch / native, `small`: {timing['torch_over_native_small']:.2f}")
-    for env, ratio in timing["freegave_over_ours"].items():
-        lines.append(f"- freegave-online / ours, ms per update, {env}: {ratio:.2f}")
+    lines += timing_lines(timing, args) if timing else ["(not run: --no-timing)", ""]
     text = "\n".join(lines) + "\n"
     write_text_atomic(args.out / "world_model.json",
                       json.dumps({"timing": timing, "tasks": tasks, "ablation": ablation}, indent=2))

@@ -30,8 +30,7 @@ def main() -> None:
     args = parser.parse_args()
     stream = record_stream(args.env_id, args.seed, args.frames)
     model = WorldModel(preset("small", **parse_settings(args.set)))
-    known = (lambda k: {"known_poses": stream.robot_poses(k)}) if model.config.known_poses else (lambda k: {})  # noqa: E731
-    model.fit_canonical(stream.frames[0], **known(0))
+    model.fit_canonical(stream.frames[0], stream.known_poses(0, model.config))
     target = model.gaussians.labels == stream.target_id
     ids = model.gaussians.labels[target]
     truth = BodyAttachment(model.gaussians.means[target], stream.body_poses(0, ids))
@@ -39,10 +38,10 @@ def main() -> None:
     fmt = lambda v: "(" + ", ".join(f"{x:+.3f}" for x in v.tolist()) + ")"  # noqa: E731
     print(f"{args.env_id} seed {args.seed}, settings over small: {args.set or 'none'}\n")
     print("| update | t (s) | true displacement (m) | Gaussians' displacement (m) | error (m) | spread (m) | "
-          "static weight, target | static weight, all | collapsed ids |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "static weight, target | static weight, all | collapsed ids | relocated ids |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for k in range(1, len(stream.frames)):
-        report = model.update(stream.frames[k], k * stream.dt, **known(k))
+        report = model.update(stream.frames[k], k * stream.dt, stream.known_poses(k, model.config))
         if k % args.every and k != len(stream.frames) - 1 and not report.collapsed:
             continue
         true = truth.at(stream.body_poses(k, ids))
@@ -50,7 +49,7 @@ def main() -> None:
         static = model.codes().detach()[:, -1]
         print(f"| {k} | {k * stream.dt:.2f} | {fmt(true.mean(0) - start_true)} | {fmt(now.mean(0) - start)} | "
               f"{traj_err(now, true):.4f} | {fmt(now.std(0))} | {float(static[target].mean()):.3f} | "
-              f"{float(static.mean()):.3f} | {report.collapsed or '-'} |")
+              f"{float(static.mean()):.3f} | {report.collapsed or '-'} | {report.relocated or '-'} |")
 
 
 if __name__ == "__main__":

@@ -64,13 +64,14 @@ def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
         methods = summary["methods"]
         assert set(methods) == {"ours", "static", "const_vel", "freegave_online"}
         for name in ("ours", "freegave_online"):
-            assert set(methods[name]) == {"h0", "h1", "h5", "ms_per_update", "collapses"}
+            assert set(methods[name]) == {"h0", "h1", "h5", "ms_per_update", "collapses", "relocations"}
             assert set(methods[name]["h1"]) == {"psnr", "ssim", "logrmse", "target_psnr", "traj_err", "track_err"}
             assert set(methods[name]["h0"]) == {"traj_err", "track_err", "traj_err_max"}
             assert methods[name]["ms_per_update"] > 0
             assert 5 < methods[name]["h1"]["psnr"] < 60 and 0 < methods[name]["h1"]["ssim"] <= 1
             # A centroid is never farther from the truth's than the points are on average.
             assert methods[name]["h1"]["traj_err"] <= methods[name]["h1"]["track_err"] + 1e-9
+        assert methods["freegave_online"]["relocations"] == 0  # FreeGave as published: no relocation
         assert set(methods["static"]) == {"h1", "h5"}  # no fitting (and no state) of its own
         assert set(methods["const_vel"]["h1"]) == {"traj_err"}  # a centre only
         assert summary["lpips"].startswith("skipped")

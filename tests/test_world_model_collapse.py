@@ -11,7 +11,8 @@ from physmani_ms.world_model.online import WorldModel, preset
 from synthetic_scene import TARGET_ID, RigidScene
 
 DT = 0.05
-SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
+# Relocation off: it would move the collapsed block back onto its points without a recovery.
+SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80, relocate_error=0.0)
 UPDATES = 8
 
 

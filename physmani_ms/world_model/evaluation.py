@@ -31,7 +31,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import torch
 from tqdm import tqdm
@@ -90,7 +90,8 @@ class EvalSettings:
 class EpisodeResult:
     """Raw figures of one episode (frames ``dt`` s apart): ``samples[method][h][metric]``
     lists over frames k (h = 0: the state after the update at k), ``ms[method]`` per update,
-    ``collapses[method]`` the ids recovered from a static-slot collapse, ``psnr_over_time[method]``
+    ``collapses[method]`` the ids recovered from a static-slot collapse, ``relocations[method]``
+    those moved back onto their points without one, ``psnr_over_time[method]``
     the mean PSNR over horizons per k."""
 
     seed: int
@@ -98,6 +99,7 @@ class EpisodeResult:
     samples: dict = field(default_factory=dict)
     ms: dict = field(default_factory=dict)
     collapses: dict = field(default_factory=dict)
+    relocations: dict = field(default_factory=dict)
     psnr_over_time: dict = field(default_factory=dict)
 
     def add(self, method: str, h: int, values: dict) -> None:
@@ -171,7 +173,7 @@ class Forecaster:
     fitted = False  # has an update of its own (timed, and counted by the progress bar)
 
     def __init__(self, name: str):
-        self.name, self.ms, self.collapsed = name, [], []
+        self.name, self.ms, self.collapsed, self.relocated = name, [], [], []
 
     def start(self, truth: EpisodeTruth, config: WorldModelConfig) -> None:
         self.truth = truth
@@ -198,19 +200,17 @@ class ModelForecaster(Forecaster):
     def start(self, truth: EpisodeTruth, config: WorldModelConfig) -> None:
         super().start(truth, config)
         self.model = self.cls(config)
-        self.model.fit_canonical(truth.stream.frames[0], **self._known(0))
+        self.model.fit_canonical(truth.stream.frames[0], truth.stream.known_poses(0, self.model.config))
         g = self.model.gaussians
         self.target = g.labels == truth.stream.target_id
         self.attached = truth.attach(g.means[self.target].detach().cpu(), g.labels[self.target].cpu())
 
     def observe(self, k: int) -> None:
-        report = self.model.update(self.truth.stream.frames[k], k * self.truth.stream.dt, **self._known(k))
+        stream = self.truth.stream
+        report = self.model.update(stream.frames[k], k * stream.dt, stream.known_poses(k, self.model.config))
         self.ms.append(report.ms)
         self.collapsed.extend(report.collapsed)
-
-    def _known(self, k: int) -> dict:
-        """The robot links' poses at frame k, for a model that takes them (``known_poses``)."""
-        return {"known_poses": self.truth.stream.robot_poses(k)} if self.model.config.known_poses else {}
+        self.relocated.extend(report.relocated)
 
     def now(self, k: int) -> Prediction:
         return Prediction(self.model.current().means[self.target].cpu(), self.attached.at(k))
@@ -336,6 +336,7 @@ def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | N
         if method.name in settings.methods and method.fitted:
             result.ms[method.name] = method.ms
             result.collapses[method.name] = method.collapsed
+            result.relocations[method.name] = method.relocated
     if figures is not None:
         figures.write()
     return result
@@ -349,7 +350,7 @@ def _nanmean(values: list[float]) -> float | None:
 
 def aggregate(settings: EvalSettings, env_id: str, episodes: list[EpisodeResult]) -> dict:
     """One task's summary: ``{"methods": {NAME: {"h0": {...}, "h1": {METRIC: value}, ...,
-    "ms_per_update", "collapses"}}}`` (``h0``: tracking after each update, with its worst
+    "ms_per_update", "collapses", "relocations"}}}`` (``h0``: tracking after each update, with its worst
     ``traj_err_max``) plus the settings, the LPIPS note and episode 0's ``psnr_over_time``."""
     methods = {}
     for name in settings.methods:
@@ -370,6 +371,7 @@ def aggregate(settings: EvalSettings, env_id: str, episodes: list[EpisodeResult]
         if times:
             entry["ms_per_update"] = sum(times) / len(times)
             entry["collapses"] = sum(len(ep.collapses.get(name, [])) for ep in episodes)
+            entry["relocations"] = sum(len(ep.relocations.get(name, [])) for ep in episodes)
         methods[name] = entry
     return {
         "env_id": env_id, "preset": settings.preset, "overrides": settings.overrides, "stream": settings.stream,
@@ -382,29 +384,44 @@ def aggregate(settings: EvalSettings, env_id: str, episodes: list[EpisodeResult]
 
 
 def _cache_key(settings: EvalSettings) -> dict:
+    """What an episode's result depends on: the settings and the world-model config they resolve
+    to (so that a changed default is not read back from an older run's cache)."""
     key = {k: v for k, v in asdict(settings).items() if k not in ("episodes", "seed", "env_ids")}
     key["methods"] = list(key["methods"])
+    key["config"] = asdict(settings.config())
     return key
 
 
-def evaluate_task(settings: EvalSettings, env_id: str, out: Path, bar: tqdm) -> dict:
-    """One task's episodes (resumed from ``<out>/../episodes``), figures in ``out``."""
+def cached_episodes(settings: EvalSettings, env_id: str, stream_of: Callable[[int], Stream], cache_dir: Path,
+                    figure_dir: Path | None, bar: tqdm) -> list[EpisodeResult]:
+    """Episodes ``settings.seed``, +1, ... of ``env_id``: each read back from
+    ``<cache_dir>/<env_id>_seed<S>.json`` if that holds these settings, else evaluated on
+    ``stream_of(seed)`` and written there when it ends, so that an interrupted run resumes; the
+    first episode's figures go to ``figure_dir`` (None: none). ``bar`` counts updates."""
     key = _cache_key(settings)
     fitted = sum(m.fitted for m in forecasters(settings.methods))
     episodes = []
     for i in range(settings.episodes):
         seed = settings.seed + i
-        cache = out.parent / "episodes" / f"{env_id}_seed{seed}.json"
+        cache = cache_dir / f"{env_id}_seed{seed}.json"
         if cache.exists():
             saved = json.loads(cache.read_text())
             if saved.get("settings") == key:
                 episodes.append(EpisodeResult(**saved["result"]))
                 bar.update(fitted * (settings.frames - 2))
                 continue
-        stream = record_stream(env_id, seed, settings.frames, settings.stream)
-        result = evaluate_stream(stream, settings, figure_dir=out if i == 0 else None, progress=bar)
+        if figure_dir is not None and i == 0:
+            figure_dir.mkdir(parents=True, exist_ok=True)
+        result = evaluate_stream(stream_of(seed), settings, figure_dir=figure_dir if i == 0 else None, progress=bar)
         write_text_atomic(cache, json.dumps({"settings": key, "result": asdict(result)}))
         episodes.append(result)
+    return episodes
+
+
+def evaluate_task(settings: EvalSettings, env_id: str, out: Path, bar: tqdm) -> dict:
+    """One task's episodes (resumed from ``<out>/../episodes``), figures in ``out``."""
+    episodes = cached_episodes(settings, env_id, lambda seed: record_stream(env_id, seed, settings.frames, settings.stream),
+                               out.parent / "episodes", out, bar)
     summary = aggregate(settings, env_id, episodes)
     from physmani_ms.world_model import report
 

@@ -63,18 +63,18 @@ class FreeGaveOnline(WorldModel):
                  lr_deformation: float = 5e-3, device: str | torch.device | None = None):
         config = config or WorldModelConfig()
         # FreeGave as published: none of ours' additions (label codes, point, rigidity and history
-        # terms, known poses).
+        # terms, known poses, relocation).
         super().__init__(replace(config, velocity=replace(config.velocity, static_slot=False), label_codes=False,
                                  lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, known_poses=False,
-                                 forecast_velocity="field"), device)
+                                 relocate_error=0.0, forecast_velocity="field"), device)
         self.window, self.velocity_weight = window, velocity_weight
         self.deformation = DeformationField(self.config.velocity.position_freqs, self.config.velocity.time_freqs,
                                             self.config.velocity.width).to(self.device)
         self.lr_deformation = lr_deformation
         self.frames: deque[tuple[float, RGBDFrame]] = deque(maxlen=window)
 
-    def fit_canonical(self, frame: RGBDFrame) -> float:
-        loss = super().fit_canonical(frame)
+    def fit_canonical(self, frame: RGBDFrame, known_poses=None) -> float:
+        loss = super().fit_canonical(frame, known_poses)
         self.frames.clear()
         self.frames.append((0.0, self.prepare(frame)))
         self._joint_optimizer = torch.optim.Adam([
@@ -93,7 +93,7 @@ class FreeGaveOnline(WorldModel):
         super()._commit(frame, t)
         self.frames.append((t, frame))
 
-    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float]) -> str | None:
+    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried=None, seen=None) -> str | None:
         cfg = self.config
         window = [*self.frames, (t, frame)]
         views = torch.arange(len(frame.viewmats), device=self.device)

@@ -47,8 +47,13 @@ using the segmentation ids that the Gaussians keep from the frame they were made
 - collapse recovery: after each update, a segmentation id whose points lie more than
   ``collapse_error`` off its Gaussians while those sit on the static slot (weight over
   ``collapse_static``) has its codes reset and its Gaussians moved back onto its points
-  (:meth:`WorldModel.recover_collapses`); ``UpdateReport.collapsed`` names the ids and
-  ``model.collapses`` counts them.
+  (:meth:`WorldModel.recover_lost`); ``UpdateReport.collapsed`` names the ids and
+  ``model.collapses`` counts them;
+- relocation (``relocate_error``): after each update, any other id whose points lie more than
+  ``relocate_error`` off its Gaussians (a grasped cube lifted faster than f_vel follows) has its
+  Gaussians moved back onto its points, and that becomes the committed present, so that the
+  history term makes f_vel reproduce the catch-up as motion (:meth:`WorldModel.recover_lost`);
+  ``UpdateReport.relocated`` names the ids and ``model.relocations`` counts them.
 
 ``compile=True`` wraps the fixed-shape part of an iteration (the integration through
 ``f_weight`` and the basis, given the iteration's ``f_code`` weights, computed once per
@@ -123,6 +128,7 @@ class WorldModelConfig:
     forecast_velocity: str = "field"  # "field": f_vel at the future times (the paper); "held": at the present
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
     collapse_error: float = 0.01  # m ... and collapsed while what is seen of it lies this far off its Gaussians
+    relocate_error: float = 0.005  # m; an id whose points lie this far off its Gaussians is moved onto them; 0 = off
     compile: bool = False
     rasterizer: str | None = None  # rasterize()'s backend; None: gsplat on CUDA, native on CPU
     seed: int = 0
@@ -167,8 +173,8 @@ class Forecast(NamedTuple):
 @dataclass
 class UpdateReport:
     """One update: its first and last loss, its time (ms), whether it was rolled back and why,
-    and the segmentation ids whose codes had collapsed onto the static slot and were recovered
-    after it (:meth:`WorldModel.recover_collapses`)."""
+    the segmentation ids whose codes had collapsed onto the static slot and were recovered after
+    it, and those moved back onto their points without a collapse (:meth:`WorldModel.recover_lost`)."""
 
     time: float
     first_loss: float
@@ -177,6 +183,7 @@ class UpdateReport:
     rolled_back: bool = False
     reason: str | None = None
     collapsed: list[int] = field(default_factory=list)
+    relocated: list[int] = field(default_factory=list)
 
 
 class WorldModel:
@@ -199,6 +206,7 @@ class WorldModel:
         self.time = 0.0
         self.rollbacks = 0
         self.collapses = 0  # labels recovered from a collapse onto the static slot, over all updates
+        self.relocations = 0  # labels moved back onto their points without a collapse, over all updates
         self._advance = self._advance_eager
         if cfg.compile:
             mode = "reduce-overhead" if self.device.type == "cuda" else "default"
@@ -260,7 +268,8 @@ class WorldModel:
         self.known_ids = (torch.tensor(sorted(known_poses), dtype=self.gaussians.labels.dtype, device=self.device)
                           if known_poses else torch.zeros(0, dtype=self.gaussians.labels.dtype, device=self.device))
         self.known = torch.isin(self.gaussians.labels, self.known_ids)  # [N] Gaussians that follow known poses
-        self.known_pose_table = self._pose_table(known_poses)
+        self.known_body = torch.searchsorted(self.known_ids, self.gaussians.labels[self.known])  # their rows of known_ids
+        self.known_body_poses = self._pose_table(known_poses)
         self.history = [self.current()]
         self._pose_optimizer = torch.optim.Adam(
             [self.gaussians.means, self.gaussians.quats], lr=cfg.lr_pose_in_velocity_stage)
@@ -355,12 +364,13 @@ class WorldModel:
             raise ValueError(f"update time t={t} must be later than the model's time {self.time}")
         self._check_known(known_poses)
         frame = self.prepare(frame)
-        self._next_pose_table = self._pose_table(known_poses)
+        next_poses = self._pose_table(known_poses)
         start = time.perf_counter()
+        seen = frame.backproject()  # once: the point term's sample and the checks after the update
         snapshot = copy.deepcopy([obj.state_dict() for obj in self._stateful()]), self.time
         losses: list[float] = []
         before = self.gaussians.means.detach().clone()
-        reason = self._optimise(frame, t, losses)
+        reason = self._optimise(frame, t, losses, self._carry_known(next_poses), seen)
         jump = float(torch.linalg.norm(self.gaussians.means.detach() - before, dim=-1).max())
         if reason is None and jump > self.config.max_speed * (t - self.time):
             reason = f"a Gaussian moved {jump:.3g} m in {t - self.time:.3g} s, over max_speed={self.config.max_speed:g} m/s"
@@ -377,9 +387,9 @@ class WorldModel:
             log.warning("world model update at t=%.3f s rolled back: %s", t, reason)
             return UpdateReport(t, first, last, ms, rolled_back=True, reason=reason)
         self._commit(frame, t)
-        self.known_pose_table = self._next_pose_table
-        collapsed = self.recover_collapses(frame)
-        return UpdateReport(t, first, last, 1000 * (time.perf_counter() - start), collapsed=collapsed)
+        self.known_body_poses = next_poses
+        collapsed, relocated = self.recover_lost(seen)
+        return UpdateReport(t, first, last, 1000 * (time.perf_counter() - start), collapsed=collapsed, relocated=relocated)
 
     # ---- bodies of known motion ------------------------------------------------------------
     def _check_known(self, known_poses) -> None:
@@ -390,31 +400,35 @@ class WorldModel:
             raise ValueError("known_poses were given but the config has known_poses=False; allowed: set it True")
 
     def _pose_table(self, known_poses) -> torch.Tensor:
-        """[n, 7] the pose of the body of each Gaussian in :attr:`known` (rows in their order)."""
+        """[len(known_ids), 7] the pose of each body in :attr:`known_ids` (rows in its order)."""
         if not known_poses:
             return torch.zeros(0, 7, device=self.device)
         missing = sorted(set(self.known_ids.tolist()) - set(known_poses))
         if missing:
             raise ValueError(f"known_poses lack segmentation ids {missing}; given: {sorted(known_poses)}")
-        rows = [torch.as_tensor(known_poses[i], dtype=torch.float32) for i in self.gaussians.labels[self.known].tolist()]
-        return torch.stack(rows).to(self.device) if rows else torch.zeros(0, 7, device=self.device)
+        return torch.stack([torch.as_tensor(known_poses[i], dtype=torch.float32) for i in self.known_ids.tolist()]).to(self.device)
 
-    def _with_known(self, means: torch.Tensor, quats: torch.Tensor, start_means: torch.Tensor,
-                    start_quats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``means``/``quats`` [N, 3 / 4] (integrated from ``start_means``/``start_quats`` at the
-        model's time) with the rows of :attr:`known` replaced by the start's rows carried rigidly
-        by their bodies' pose change, from :attr:`known_pose_table` to ``_next_pose_table``:
-        x' = R' R^T (x - p) + p', q' = (q_b' q_b^-1) q."""
+    @torch.no_grad()
+    def _carry_known(self, next_poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The Gaussians of :attr:`known` (means [n, 3], quats [n, 4] wxyz), carried rigidly from
+        where they are by their bodies' pose change from :attr:`known_body_poses` to
+        ``next_poses``: x' = R' R^T (x - p) + p', q' = (q_b' q_b^-1) q. None if there are none."""
         if not bool(self.known.any()):
-            return means, quats
-        then, now = self.known_pose_table, self._next_pose_table
+            return None
+        then, now = self.known_body_poses[self.known_body], next_poses[self.known_body]
         R = quat_wxyz_to_matrix(now[:, 3:]) @ quat_wxyz_to_matrix(then[:, 3:]).transpose(-1, -2)
-        x = start_means.detach()[self.known]  # placed by their poses, not optimised through f_vel
-        carried = torch.einsum("nij,nj->ni", R, x - then[:, :3]) + now[:, :3]
+        g = self.gaussians
+        carried = torch.einsum("nij,nj->ni", R, g.means[self.known] - then[:, :3]) + now[:, :3]
         inverse = then[:, 3:] * torch.tensor([1.0, -1.0, -1.0, -1.0], device=self.device)
-        turned = quat_multiply(quat_multiply(now[:, 3:], inverse), start_quats.detach()[self.known])
+        return carried, quat_multiply(quat_multiply(now[:, 3:], inverse), g.quats[self.known])
+
+    def _with_known(self, means: torch.Tensor, quats: torch.Tensor, carried) -> tuple[torch.Tensor, torch.Tensor]:
+        """``means``/``quats`` [N, 3 / 4] with the rows of :attr:`known` replaced by ``carried``
+        (:meth:`_carry_known`; placed by their poses, not optimised through f_vel)."""
+        if carried is None:
+            return means, quats
         rows = self.known.nonzero()[:, 0]
-        return means.index_put((rows,), carried.to(means)), quats.index_put((rows,), turned.to(quats))
+        return means.index_put((rows,), carried[0].to(means)), quats.index_put((rows,), carried[1].to(quats))
 
     def _commit(self, frame: RGBDFrame, t: float) -> None:
         """A successful update with the (prepared) ``frame`` at ``t`` becomes the model's present."""
@@ -436,20 +450,21 @@ class WorldModel:
             opt.step()
         return None
 
-    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float]) -> str | None:
+    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried, seen) -> str | None:
         """T iterations on f_vel and the pose at t' through the integration t' -> t, the move
-        to t, then T' iterations on every Gaussian property with f_vel frozen."""
+        to t, then T' iterations on every Gaussian property with f_vel frozen; the Gaussians of
+        known poses are placed at ``carried`` (:meth:`_carry_known`) throughout."""
         cfg, g = self.config, self.gaussians
         views = torch.arange(len(frame.viewmats), device=self.device)
-        observed = self._observed_points(frame) if cfg.lambda_points > 0 else None
+        observed = self._observed_points(seen) if cfg.lambda_points > 0 else None
         for it in range(cfg.velocity_iters):
             codes = self.codes()
-            means, quats = self._with_known(*self._integrate(g.means, g.quats, self.time, t, codes), g.means, g.quats)
+            means, quats = self._with_known(*self._integrate(g.means, g.quats, self.time, t, codes), carried)
             loss = self._loss(frame, self._views(views, it), means, quats) + self._geometry_loss(means, observed, codes)
             if reason := self._step(loss, [self._velocity_optimizer, self._pose_optimizer], losses):
                 return reason
         with torch.no_grad():
-            means, quats = self._with_known(*self._integrate(g.means, g.quats, self.time, t), g.means, g.quats)
+            means, quats = self._with_known(*self._integrate(g.means, g.quats, self.time, t), carried)
             g.means.copy_(means)
             g.quats.copy_(quats)
         for it in range(cfg.refine_iters):
@@ -458,9 +473,9 @@ class WorldModel:
                 return reason
         return None
 
-    def _observed_points(self, frame: RGBDFrame) -> tuple[torch.Tensor, torch.Tensor]:
-        """Up to ``points_per_iter`` of the frame's back-projected points [M, 3] and their ids [M]."""
-        points, _, labels = frame.backproject()
+    def _observed_points(self, seen) -> tuple[torch.Tensor, torch.Tensor]:
+        """Up to ``points_per_iter`` of the frame's back-projected points (``seen``) [M, 3] and their ids [M]."""
+        points, _, labels = seen
         pick = torch.randperm(len(points), generator=self.generator)[:self.config.points_per_iter]
         return points[pick.to(points.device)], labels[pick.to(labels.device)]
 
@@ -486,14 +501,16 @@ class WorldModel:
             loss = loss + torch.linalg.norm(means - after.means, dim=-1)[~self.known].mean()
         return loss / (len(self.history) - 1)
 
-    # ---- collapse onto the static slot -----------------------------------------------------
+    # ---- Gaussians off what is seen of their body ------------------------------------------
     @torch.no_grad()
-    def label_offsets(self, frame: RGBDFrame) -> dict[int, torch.Tensor]:
-        """Per segmentation id of the Gaussians: the mean [3] over the frame's points of that id of
-        (point - the nearest Gaussian of that id), each offset capped at 5 cm: the shift that
+    def label_offsets(self, seen, means: torch.Tensor | None = None) -> dict[int, torch.Tensor]:
+        """Per segmentation id of the Gaussians: the mean [3] over the frame's points of that id
+        (``seen``: the frame's ``backproject()``) of (point - the nearest Gaussian of that id, at
+        ``means`` [N, 3], default the current ones), each offset capped at 5 cm: the shift that
         would move the id's Gaussians onto what is seen of it (about zero where they are on it)."""
-        points, _, labels = frame.backproject()
-        means, own = self.gaussians.means.detach(), self.gaussians.labels
+        points, _, labels = seen
+        means = self.gaussians.means.detach() if means is None else means
+        own = self.gaussians.labels
         keep = torch.isin(labels, own.cpu())
         points, labels = points[keep], labels[keep]
         if len(points) == 0:
@@ -503,45 +520,78 @@ class WorldModel:
         offset = offset * (0.05 / norm.clamp_min(0.05))
         return {label: offset[labels == label].mean(0) for label in labels.unique().tolist()}
 
-    def collapsed_labels(self, frame: RGBDFrame) -> list[int]:
-        """Ids that moved away from their Gaussians (:meth:`label_offsets` longer than
-        ``collapse_error``) while those sit on the static slot (mean weight over
-        ``collapse_static``): with :class:`LabelCodes`, the id's own Gaussians; without, every
-        Gaussian, since f_code can then only collapse and recover as a whole."""
+    def collapsed_labels(self, off: dict[int, float]) -> list[int]:
+        """Of the ids ``off`` (id -> length of its :meth:`label_offsets`, m), those that moved
+        away from their Gaussians (over ``collapse_error``) while those sit on the static slot
+        (mean weight over ``collapse_static``): with :class:`LabelCodes`, the id's own Gaussians;
+        without, every Gaussian, since f_code can then only collapse and recover as a whole. A
+        field without a static slot cannot collapse onto it."""
         cfg, labels = self.config, self.gaussians.labels
-        known = set(self.known_ids.tolist())
-        moved = [label for label, o in self.label_offsets(frame).items()
-                 if float(o.norm()) > cfg.collapse_error and label not in known]
+        if not self.field.config.static_slot:
+            return []
+        moved = [label for label, d in off.items() if d > cfg.collapse_error]
         static = self.codes().detach()[:, -1]
         if self.label_codes is None:
             return moved if float(static.mean()) > cfg.collapse_static else []
         return [label for label in moved if float(static[labels == label].mean()) > cfg.collapse_static]
 
     @torch.no_grad()
-    def recover_collapses(self, frame: RGBDFrame) -> list[int]:
-        """Detect collapsed ids (:meth:`collapsed_labels`) and recover each: its code logits are
-        set back to their initial pattern (with :class:`LabelCodes`, the id's row; without, the
-        whole of ``f_code`` is re-initialised), and its Gaussians are translated onto the frame's
-        points of that id (5 steps of :meth:`label_offsets`). Returns the ids; ``collapses``
-        counts them. A field without a static slot cannot collapse onto it."""
-        if not self.field.config.static_slot:
-            return []
-        collapsed = self.collapsed_labels(frame)
-        if not collapsed:
-            return []
-        if self.label_codes is None:
+    def recover_lost(self, seen) -> tuple[list[int], list[int]]:
+        """After an update, with the frame's back-projected points ``seen``: the ids (other than
+        those of known poses) whose Gaussians have lost what is seen of them, each moved back
+        onto its points by 5 translation steps of :meth:`label_offsets` (an ICP in translation).
+        Returns two lists:
+
+        - collapsed (:meth:`collapsed_labels`, on the first step's offsets): their code logits are
+          also set back to their initial pattern (with :class:`LabelCodes`, the id's row;
+          without, the whole of ``f_code`` is re-initialised), and the history starts again,
+          since f_vel's track up to the collapse is wrong; ``collapses`` counts them;
+        - relocated, the others whose 5 steps add up to more than ``relocate_error`` (0: none;
+          one step's offset underestimates a shift, since most of a body's points still lie near
+          some of its Gaussians): the committed present becomes the moved state, so that the
+          history term has f_vel reproduce the catch-up as motion; ``relocations`` counts them.
+          The others are left where they were."""
+        cfg, g = self.config, self.gaussians
+        known = set(self.known_ids.tolist())
+        offsets = {label: o for label, o in self.label_offsets(seen).items() if label not in known}
+        collapsed = self.collapsed_labels({label: float(o.norm()) for label, o in offsets.items()})
+        moving = [label for label in offsets if label in collapsed or cfg.relocate_error > 0]
+        if not moving:
+            return [], []
+        means, shift = g.means.detach().clone(), {label: torch.zeros(3) for label in moving}
+        for step in range(5):
+            offsets = offsets if step == 0 else self.label_offsets(seen, means)
+            for label in moving:
+                means[g.labels == label] += offsets[label].to(means)
+                shift[label] += offsets[label]
+        relocated = [label for label in moving if label not in collapsed and float(shift[label].norm()) > cfg.relocate_error]
+        for label in collapsed + relocated:
+            g.means[g.labels == label] = means[g.labels == label]
+        if collapsed and self.label_codes is None:
             self._reinit_code_net()
-        else:
+        elif collapsed:
             self._reset_label_codes(collapsed)
-        g = self.gaussians
-        for _ in range(5):
-            offsets = self.label_offsets(frame)
-            for label in collapsed:
-                g.means[g.labels == label] += offsets[label].to(g.means)
-        self.history = [self.current()]  # the jump is no motion for f_vel to reproduce
+        if collapsed:
+            self.history = [self.current()]
+            log.warning("world model at t=%.3f s: ids %s had collapsed onto the static slot; recovered", self.time, collapsed)
+        elif relocated:
+            self.history[-1] = self.current()
+            self._fit_history()
         self.collapses += len(collapsed)
-        log.warning("world model at t=%.3f s: ids %s had collapsed onto the static slot; recovered", self.time, collapsed)
-        return collapsed
+        self.relocations += len(relocated)
+        return collapsed, relocated
+
+    @torch.enable_grad()
+    def _fit_history(self) -> None:
+        """``velocity_iters`` steps of f_vel on the history term alone (no rendering), so that the
+        velocity it holds now is that of the track with the relocation's catch-up in it."""
+        if self.config.velocity_window == 0 or len(self.history) < 2:
+            return
+        for _ in range(self.config.velocity_iters):
+            loss = self._history_loss(self.codes())
+            self._velocity_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self._velocity_optimizer.step()
 
     def _reset_label_codes(self, labels: list[int]) -> None:
         """Give each id's Gaussians the mean code logits of a fresh field (zeros and the static

@@ -48,14 +48,14 @@ def markdown_table(combined: dict) -> str:
                 lines.append(f"| {env_id} | {summary['seeds']} | {name} | +{key[1:]} ({int(key[1:]) * summary['dt'] * 1000:.0f} ms) | "
                              + " | ".join(cells) + f" | {ms} |")
     lines += ["", "Tracking: each method's current target estimate after every update, against the simulator's truth.", "",
-              "| task | method | traj. err. mean (m) | traj. err. max (m) | track. err. mean (m) | collapses recovered |",
-              "|---|---|---|---|---|---|"]
+              "| task | method | traj. err. mean (m) | traj. err. max (m) | track. err. mean (m) | collapses recovered | relocations |",
+              "|---|---|---|---|---|---|---|"]
     for env_id, summary in tasks.items():
         for name, entry in summary["methods"].items():
             if "h0" in entry:
                 now = entry["h0"]
                 lines.append(f"| {env_id} | {name} | {_fmt(now.get('traj_err'), '{:.4f}')} | {_fmt(now.get('traj_err_max'), '{:.4f}')} | "
-                             f"{_fmt(now.get('track_err'), '{:.4f}')} | {entry.get('collapses', '–')} |")
+                             f"{_fmt(now.get('track_err'), '{:.4f}')} | {entry.get('collapses', '–')} | {entry.get('relocations', '–')} |")
     return "\n".join(lines) + "\n"
 
 

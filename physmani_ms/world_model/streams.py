@@ -70,6 +70,11 @@ class Stream:
             raise ValueError(f"stream {self.env_id} seed {self.seed} has no recorded robot link ids")
         return dict(zip(self.robot_ids.tolist(), self.body_poses(k, self.robot_ids)))
 
+    def known_poses(self, k: int, config) -> dict[int, torch.Tensor] | None:
+        """What a world model with ``config`` takes as ``known_poses`` at frame k: the robot's
+        link poses (:meth:`robot_poses`) if ``config.known_poses``, else None."""
+        return self.robot_poses(k) if config.known_poses else None
+
 
 def body_poses(task) -> tuple[torch.Tensor, torch.Tensor]:
     """Env 0's segmentation ids [B] (sorted) and their bodies' world poses [B, 7] now."""
