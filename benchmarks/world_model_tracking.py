@@ -3,7 +3,7 @@ their centroid against the simulator's, its error, the spread of the Gaussians, 
 static-slot weight (and every Gaussian's), for ``small`` with any settings over it.
 
     .venv/bin/python benchmarks/world_model_tracking.py --env-id PhysManiPickCube-v1 --seed 0 \\
-        --frames 16 --set label_codes=false lambda_points=0 lambda_rigidity=0 velocity_window=0
+        --frames 16 --set label_codes=false lambda_points=0 lambda_rigidity=0 velocity_window=0 relocate_error=0
 
 This is how the issue's diagnosis was made (README, world-model section): with the paper's
 update alone, Pick Cube's cube Gaussians sink into the table (their centroid goes 5.6 cm down

@@ -1,7 +1,8 @@
 """A collapse of f_code onto the static slot, forced on the synthetic rigid scene, is detected
 within the few updates it takes for the block to move off its Gaussians, counted, and recovered from: the block's
 Gaussians are back on it and follow it afterwards, where a model that does not recover stays
-behind by the whole motion. Truth: the scene's closed-form block pose (tests/synthetic_scene.py)."""
+behind by the whole motion. Relocation is on (the default): it never moves an id on the static slot, so it does
+not hide the collapse. Truth: the scene's closed-form block pose (tests/synthetic_scene.py)."""
 
 import pytest
 import torch
@@ -11,8 +12,7 @@ from physmani_ms.world_model.online import WorldModel, preset
 from synthetic_scene import TARGET_ID, RigidScene
 
 DT = 0.05
-# Relocation off: it would move the collapsed block back onto its points without a recovery.
-SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80, relocate_error=0.0)
+SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
 UPDATES = 8
 
 
@@ -32,7 +32,8 @@ def force_collapse(model: WorldModel) -> None:
 
 
 def run(scene, recover: bool, **settings):
-    cfg = preset("small", **SYNTHETIC, **settings, **({} if recover else {"collapse_static": 2.0}))
+    # Held: no recovery, and no relocation, which would move the block back onto its points.
+    cfg = preset("small", **SYNTHETIC, **settings, **({} if recover else {"collapse_static": 2.0, "relocate_error": 0.0}))
     model = WorldModel(cfg)
     model.fit_canonical(scene.frame(0.0))
     force_collapse(model)

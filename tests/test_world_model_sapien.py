@@ -101,7 +101,7 @@ def test_the_small_world_model_tracks_the_cube(stream, known_poses):
     the links' recorded poses. Measured on this stream before the history term (2 CPU threads,
     runs are not bit-reproducible): 0.7-0.8 cm mean and 0.9-1.3 cm worst over two runs; the
     paper's update alone (``--set label_codes=false lambda_points=0 lambda_rigidity=0
-    velocity_window=0``) 2.4 cm mean and 3.7 cm worst, which this test fails."""
+    velocity_window=0 relocate_error=0``) 2.4 cm mean and 3.7 cm worst, which this test fails."""
     model = WorldModel(preset("small", known_poses=known_poses))
     known = (lambda k: {"known_poses": stream.robot_poses(k)}) if known_poses else (lambda k: {})  # noqa: E731
     model.fit_canonical(stream.frames[0], **known(0))

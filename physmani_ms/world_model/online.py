@@ -520,20 +520,18 @@ class WorldModel:
         offset = offset * (0.05 / norm.clamp_min(0.05))
         return {label: offset[labels == label].mean(0) for label in labels.unique().tolist()}
 
-    def collapsed_labels(self, off: dict[int, float]) -> list[int]:
-        """Of the ids ``off`` (id -> length of its :meth:`label_offsets`, m), those that moved
-        away from their Gaussians (over ``collapse_error``) while those sit on the static slot
-        (mean weight over ``collapse_static``): with :class:`LabelCodes`, the id's own Gaussians;
-        without, every Gaussian, since f_code can then only collapse and recover as a whole. A
-        field without a static slot cannot collapse onto it."""
-        cfg, labels = self.config, self.gaussians.labels
+    def on_static_slot(self, labels) -> set[int]:
+        """Of the ids ``labels``, those whose Gaussians sit on the static slot (mean weight over
+        ``collapse_static``): with :class:`LabelCodes`, the id's own Gaussians; without, every
+        Gaussian, since f_code can then only collapse and recover as a whole. None with a field
+        that has no static slot."""
+        cfg = self.config
         if not self.field.config.static_slot:
-            return []
-        moved = [label for label, d in off.items() if d > cfg.collapse_error]
+            return set()
         static = self.codes().detach()[:, -1]
         if self.label_codes is None:
-            return moved if float(static.mean()) > cfg.collapse_static else []
-        return [label for label in moved if float(static[labels == label].mean()) > cfg.collapse_static]
+            return set(labels) if float(static.mean()) > cfg.collapse_static else set()
+        return {label for label in labels if float(static[self.gaussians.labels == label].mean()) > cfg.collapse_static}
 
     @torch.no_grad()
     def recover_lost(self, seen) -> tuple[list[int], list[int]]:
@@ -542,20 +540,26 @@ class WorldModel:
         onto its points by 5 translation steps of :meth:`label_offsets` (an ICP in translation).
         Returns two lists:
 
-        - collapsed (:meth:`collapsed_labels`, on the first step's offsets): their code logits are
+        - collapsed: ids on the static slot (:meth:`on_static_slot`) whose points lie more than
+          ``collapse_error`` off their Gaussians (the first step's offset). Their code logits are
           also set back to their initial pattern (with :class:`LabelCodes`, the id's row;
           without, the whole of ``f_code`` is re-initialised), and the history starts again,
           since f_vel's track up to the collapse is wrong; ``collapses`` counts them;
-        - relocated, the others whose 5 steps add up to more than ``relocate_error`` (0: none;
-          one step's offset underestimates a shift, since most of a body's points still lie near
-          some of its Gaussians): the committed present becomes the moved state, so that the
-          history term has f_vel reproduce the catch-up as motion; ``relocations`` counts them.
-          The others are left where they were."""
+        - relocated (with ``relocate_error`` > 0): ids not on the static slot whose 5 steps add
+          up to more than ``relocate_error`` (one step's offset underestimates a shift, since
+          most of a body's points still lie near some of its Gaussians). The committed present
+          becomes the moved state and f_vel is refitted to that track (:meth:`_fit_history`);
+          ``relocations`` counts them. An id on the static slot is never relocated: if it has
+          moved, that is a collapse, which relocation would hide, and if it has not, its shift
+          is the nearest-point offsets' bias where the view of it changes.
+
+        The other ids are left where they were."""
         cfg, g = self.config, self.gaussians
         known = set(self.known_ids.tolist())
         offsets = {label: o for label, o in self.label_offsets(seen).items() if label not in known}
-        collapsed = self.collapsed_labels({label: float(o.norm()) for label, o in offsets.items()})
-        moving = [label for label in offsets if label in collapsed or cfg.relocate_error > 0]
+        static = self.on_static_slot(offsets)
+        collapsed = [label for label, o in offsets.items() if label in static and float(o.norm()) > cfg.collapse_error]
+        moving = collapsed + [label for label in offsets if label not in static and cfg.relocate_error > 0]
         if not moving:
             return [], []
         means, shift = g.means.detach().clone(), {label: torch.zeros(3) for label in moving}
