@@ -49,11 +49,12 @@ using the segmentation ids that the Gaussians keep from the frame they were made
   ``collapse_static``) has its codes reset and its Gaussians moved back onto its points
   (:meth:`WorldModel.recover_lost`); ``UpdateReport.collapsed`` names the ids and
   ``model.collapses`` counts them;
-- relocation (``relocate_error``): after each update, any other id whose points lie more than
-  ``relocate_error`` off its Gaussians (a grasped cube lifted faster than f_vel follows) has its
-  Gaussians moved back onto its points, and that becomes the committed present, so that the
-  history term makes f_vel reproduce the catch-up as motion (:meth:`WorldModel.recover_lost`);
-  ``UpdateReport.relocated`` names the ids and ``model.relocations`` counts them.
+- relocation (``relocate_error``): after each update, any other id not on the static slot whose
+  points lie more than ``relocate_error`` off its Gaussians (a grasped cube lifted faster than
+  f_vel follows) has its Gaussians moved back onto its points; that becomes the committed
+  present, and f_vel is refitted to the history with the catch-up in it, so that it holds the
+  track's velocity (:meth:`WorldModel.recover_lost`); ``UpdateReport.relocated`` names the ids
+  and ``model.relocations`` counts them.
 
 ``compile=True`` wraps the fixed-shape part of an iteration (the integration through
 ``f_weight`` and the basis, given the iteration's ``f_code`` weights, computed once per
@@ -523,8 +524,8 @@ class WorldModel:
     def on_static_slot(self, labels) -> set[int]:
         """Of the ids ``labels``, those whose Gaussians sit on the static slot (mean weight over
         ``collapse_static``): with :class:`LabelCodes`, the id's own Gaussians; without, every
-        Gaussian, since f_code can then only collapse and recover as a whole. None with a field
-        that has no static slot."""
+        Gaussian, since f_code can then only collapse and recover as a whole. None of them with a
+        field that has no static slot."""
         cfg = self.config
         if not self.field.config.static_slot:
             return set()
