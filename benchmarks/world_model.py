@@ -32,11 +32,10 @@ from tqdm import tqdm
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.world_model import report
 from physmani_ms.world_model.evaluation import METHODS, EvalSettings, aggregate, cached_episodes, forecasters
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.online import PAPER_UPDATE, WorldModel, preset
 from physmani_ms.world_model.streams import record_stream
 
 TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
-PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, relocate_error=0.0)
 ABLATIONS = {
     "paper's update (T=8, T'=2)": PAPER_UPDATE,
     "+ label codes": dict(PAPER_UPDATE, label_codes=True),

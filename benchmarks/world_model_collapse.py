@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.online import PAPER_UPDATE, WorldModel, preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the synthetic scene lives with the tests
 from synthetic_scene import TARGET_ID, RigidScene  # noqa: E402
@@ -35,8 +35,7 @@ from synthetic_scene import TARGET_ID, RigidScene  # noqa: E402
 DT = 0.05
 SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
 CONFIGS = {"small": {}, "small, f_code alone (no label codes)": {"label_codes": False},
-           "the paper's update (no label codes, point or rigidity term)": {"label_codes": False, "lambda_points": 0.0,
-                                                                            "lambda_rigidity": 0.0}}
+           "the paper's update (none of ours' additions)": PAPER_UPDATE}
 
 
 def episode(scene: RigidScene, seed: int, updates: int, overrides: dict) -> dict:

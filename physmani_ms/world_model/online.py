@@ -147,6 +147,11 @@ PRESETS: dict[str, WorldModelConfig] = {
 }
 
 
+# Settings over a preset that turn every one of ours' additions off, leaving the paper's update
+# (known poses are off by default): preset("small", **PAPER_UPDATE).
+PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, relocate_error=0.0)
+
+
 def preset(name: str, **overrides) -> WorldModelConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown world-model preset {name!r}; allowed: {', '.join(PRESETS)}")
