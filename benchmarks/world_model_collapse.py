@@ -30,10 +30,8 @@ from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
 from physmani_ms.world_model.online import PAPER_UPDATE, WorldModel, preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the synthetic scene lives with the tests
-from synthetic_scene import TARGET_ID, RigidScene  # noqa: E402
+from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene  # noqa: E402
 
-DT = 0.05
-SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
 CONFIGS = {"small": {}, "small, f_code alone (no label codes)": {"label_codes": False},
            "the paper's update (none of ours' additions)": PAPER_UPDATE}
 

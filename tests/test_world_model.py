@@ -10,11 +10,7 @@ from physmani_ms.world_model import metrics
 from physmani_ms.world_model.freegave import FreeGaveOnline
 from physmani_ms.world_model.online import WorldModel, preset
 from physmani_ms.world_model.velocity_field import VelocityField, velocity
-from synthetic_scene import TARGET_ID, RigidScene
-
-DT = 0.05
-# The small preset, with fewer Gaussians for the 3-camera 48x48 synthetic scene.
-SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
+from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
 
 
 @pytest.fixture(scope="module")

@@ -11,10 +11,8 @@ import torch
 from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
 from physmani_ms.world_model.online import WorldModel, preset
 from physmani_ms.world_model.velocity_field import velocity
-from synthetic_scene import TARGET_ID, RigidScene
+from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
 
-DT = 0.05
-SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
 UPDATES = 8
 
 
