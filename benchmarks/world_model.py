@@ -32,21 +32,30 @@ from tqdm import tqdm
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.world_model import report
 from physmani_ms.world_model.evaluation import METHODS, EvalSettings, aggregate, cached_episodes, forecasters
-from physmani_ms.world_model.online import PAPER_UPDATE, WorldModel, preset
+from physmani_ms.world_model.online import PAPER_UPDATE, PRESETS, WorldModel, preset
 from physmani_ms.world_model.streams import record_stream
 
 TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
+
+
+def paper_update_with(*names: str) -> dict:
+    """The paper's update with ``names`` (of ours' additions) set as ``small`` has them."""
+    return dict(PAPER_UPDATE, **{name: getattr(PRESETS["small"], name) for name in names})
+
+
 ABLATIONS = {
     "paper's update (T=8, T'=2)": PAPER_UPDATE,
-    "+ label codes": dict(PAPER_UPDATE, label_codes=True),
-    "+ rigidity": dict(PAPER_UPDATE, lambda_rigidity=10.0),
-    "+ point term": dict(PAPER_UPDATE, lambda_points=3.0),
-    "+ history term": dict(PAPER_UPDATE, velocity_window=5),
-    "+ relocation": dict(PAPER_UPDATE, relocate_error=0.005),
+    "+ label codes": paper_update_with("label_codes"),
+    "+ rigidity": paper_update_with("lambda_rigidity"),
+    "+ point term": paper_update_with("lambda_points"),
+    "+ history term": paper_update_with("velocity_window"),
+    "+ relocation": paper_update_with("relocate_error"),
     "all but the history term": dict(velocity_window=0),
     "all but relocation": dict(relocate_error=0.0),
     "small (all five)": {},
+    "small, relocation by translation only": dict(relocate_rotation=False),
     "small + known robot poses": dict(known_poses=True),
+    "small + known robot poses, relocation by translation only": dict(known_poses=True, relocate_rotation=False),
     "small + known robot poses, no relocation": dict(known_poses=True, relocate_error=0.0),
     "small at 128 px": dict(image_size=128),
     "small, forecasts with the velocity held": dict(forecast_velocity="held"),

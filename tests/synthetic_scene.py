@@ -1,7 +1,7 @@
 """A known rigid motion rendered as posed RGB-D frames: a chequered table of Gaussians and a
-10 cm block of Gaussians translating (and optionally turning about z) at a constant rate. Ground
-truth comes from the closed-form motion; frames are rendered with the project's rasteriser, and
-the block's pixels carry segmentation id 1 (table 0)."""
+block of Gaussians (centres 8 cm a side by default; ``half_size`` m) translating (and optionally
+turning about z) at a constant rate. Ground truth comes from the closed-form motion; frames are
+rendered with the project's rasteriser, and the block's pixels carry segmentation id 1 (table 0)."""
 
 from __future__ import annotations
 
@@ -33,15 +33,15 @@ def look_at(eye, target=(0.0, 0.0, 0.05)) -> torch.Tensor:
 
 
 class RigidScene:
-    def __init__(self, velocity=(0.3, 0.0, 0.0), yaw_rate: float = 0.0, size: int = 48):
+    def __init__(self, velocity=(0.3, 0.0, 0.0), yaw_rate: float = 0.0, size: int = 48, half_size=(0.04, 0.04, 0.04)):
         self.velocity, self.yaw_rate, self.size = torch.tensor(velocity), yaw_rate, size
         u = torch.linspace(-0.4, 0.4, 28)
         gx, gy = torch.meshgrid(u, u, indexing="ij")
         self.table = torch.stack([gx.flatten(), gy.flatten(), torch.zeros(gx.numel())], -1)
         chequer = ((gx.flatten() / 0.1).floor() + (gy.flatten() / 0.1).floor()) % 2
         self.table_colors = torch.stack([0.3 + 0.5 * chequer, 0.4 + 0.2 * chequer, 0.5 - 0.3 * chequer], -1)
-        b = torch.linspace(-0.04, 0.04, 5)
-        bx, by, bz = torch.meshgrid(b, b, b + 0.05, indexing="ij")
+        bx, by, bz = torch.meshgrid(*(torch.linspace(-h, h, 1 + round(h / 0.01)) for h in half_size), indexing="ij")
+        bz = bz + 0.05
         self.block = torch.stack([bx.flatten(), by.flatten(), bz.flatten()], -1) + torch.tensor([-0.1, 0.0, 0.0])
         self.block_colors = torch.stack([0.9 + 0 * bx.flatten(), 0.2 + 3 * (bx.flatten() + 0.04), 0.1 + 3 * (bz.flatten() - 0.01)], -1).clamp(0, 1)
         self.viewmats = torch.stack([look_at((0.6, 0.0, 0.6)), look_at((0.0, 0.6, 0.6)), look_at((-0.4, -0.5, 0.7))])

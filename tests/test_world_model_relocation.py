@@ -2,13 +2,19 @@
 than one update's f_vel follows, has its Gaussians moved back onto its points after every update
 where they have fallen more than ``relocate_error`` behind; the moved state is what the model
 commits as its present (the history term's track), and f_vel, refitted to that track, holds the
-block's velocity. Truth: the scene's closed-form block pose
-(tests/synthetic_scene.py), against a model with relocation off on the same frames."""
+block's velocity; a turning bar is turned back onto its points (``relocate_rotation``). Truth: the
+scene's closed-form block pose (tests/synthetic_scene.py), against a model with relocation off,
+or in translation only, on the same frames."""
 
+import copy
+from dataclasses import replace
+
+import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
+from physmani_ms.world_model.ground_truth import BodyAttachment, track_err, traj_err
 from physmani_ms.world_model.online import WorldModel, preset
 from physmani_ms.world_model.velocity_field import velocity
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
@@ -46,3 +52,37 @@ def test_relocation_keeps_a_fast_block_on_its_points(scene):
     assert max(errors) < 0.01, errors
     assert sum(errors) < 0.5 * sum(held_errors), (errors, held_errors)
     assert abs(float(v[0]) - 0.6) < 0.15 and float(v[1:].norm()) < 0.15, v  # measured 0.59 m/s along x
+
+
+def test_relocation_turns_a_turning_bar_back_onto_its_points():
+    """A 20 cm bar turned 0.4 rad about its vertical axis in one frame interval: the rigid ICP
+    (relocate_rotation) carries its Gaussians most of the way to their true positions (per-point
+    truth from the closed-form turn), turning their rotations with them; relocation in translation
+    only cannot, since the bar's centre has not moved. Measured at 96 px: 3.2 cm before, 1.5 cm after
+    the rigid ICP, 3.2 cm after the translation-only one."""
+    turn = 0.4
+    scene = RigidScene(velocity=(0.0, 0.0, 0.0), yaw_rate=turn / DT, half_size=(0.1, 0.02, 0.02), size=96)
+    model = WorldModel(preset("small", **SYNTHETIC))
+    model.fit_canonical(scene.frame(0.0))
+    bar = model.gaussians.labels == TARGET_ID
+    n = int(bar.sum())
+    truth = BodyAttachment(model.gaussians.means[bar], scene.pose(0.0).expand(n, 7)).at(scene.pose(DT).expand(n, 7))
+    seen = model.prepare(scene.frame(DT)).backproject()
+    before = model.gaussians.means[bar].detach().clone(), model.gaussians.quats[bar].detach().clone()
+    error = {}
+    for rotation in (True, False):
+        moved = copy.deepcopy(model)
+        moved.config = replace(model.config, relocate_rotation=rotation)
+        _, relocated = moved.recover_lost(seen)
+        error[rotation] = track_err(moved.gaussians.means[bar], truth)
+        if rotation:
+            assert relocated == [TARGET_ID]
+            means, quats = moved.gaussians.means[bar].detach(), moved.gaussians.quats[bar].detach()
+    initial = track_err(before[0], truth)
+    assert error[True] < 0.6 * initial and error[False] > 0.9 * initial, (initial, error)
+    # Each Gaussian's rotation has turned by the one rotation that carried the means (scipy's
+    # least-squares fit of the moved means onto the old, about their centroids).
+    carried, _ = Rotation.align_vectors((means - means.mean(0)).double().numpy(), (before[0] - before[0].mean(0)).double().numpy())
+    turned = Rotation.from_quat(quats[:, [1, 2, 3, 0]].double().numpy()) * Rotation.from_quat(before[1][:, [1, 2, 3, 0]].double().numpy()).inv()
+    assert np.all((turned * carried.inv()).magnitude() < 1e-3)
+    assert 0.3 * turn < carried.magnitude() < 1.2 * turn

@@ -51,7 +51,8 @@ using the segmentation ids that the Gaussians keep from the frame they were made
   ``model.collapses`` counts them;
 - relocation (``relocate_error``): after each update, any other id not on the static slot whose
   points lie more than ``relocate_error`` off its Gaussians (a grasped cube lifted faster than
-  f_vel follows) has its Gaussians moved back onto its points; that becomes the committed
+  f_vel follows, a turning branch whose turn f_vel misses) has its Gaussians moved back onto
+  its points by a rigid ICP (``relocate_rotation``; off: in translation only); that becomes the committed
   present, and f_vel is refitted to the history with the catch-up in it, so that it holds the
   track's velocity (:meth:`WorldModel.recover_lost`); ``UpdateReport.relocated`` names the ids
   and ``model.relocations`` counts them.
@@ -79,6 +80,7 @@ from physmani_ms.world_model.integrator import integrate, quat_multiply
 from physmani_ms.world_model.losses import (nearest_same_label, point_loss, render_loss, rigidity_loss,
                                             rigidity_neighbours)
 from physmani_ms.world_model.rasterizer import Render, render
+from physmani_ms.world_model.rigid_fit import rigid_fit
 from physmani_ms.world_model.velocity_field import LabelCodes, VelocityField, VelocityFieldConfig
 
 log = logging.getLogger(__name__)
@@ -129,7 +131,9 @@ class WorldModelConfig:
     forecast_velocity: str = "field"  # "field": f_vel at the future times (the paper); "held": at the present
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
     collapse_error: float = 0.01  # m ... and collapsed while what is seen of it lies this far off its Gaussians
-    relocate_error: float = 0.005  # m; an id whose points lie this far off its Gaussians is moved onto them; 0 = off
+    relocate_error: float = 0.005  # m; an id whose Gaussians the ICP moves this far (mean) onto its points is moved; 0 = off
+    relocate_rotation: bool = True  # relocation fits a rigid motion (False: a translation)
+    relocate_steps: int = 5  # ICP steps of relocation and of collapse recovery
     compile: bool = False
     rasterizer: str | None = None  # rasterize()'s backend; None: gsplat on CUDA, native on CPU
     seed: int = 0
@@ -509,22 +513,23 @@ class WorldModel:
 
     # ---- Gaussians off what is seen of their body ------------------------------------------
     @torch.no_grad()
-    def label_offsets(self, seen, means: torch.Tensor | None = None) -> dict[int, torch.Tensor]:
-        """Per segmentation id of the Gaussians: the mean [3] over the frame's points of that id
-        (``seen``: the frame's ``backproject()``) of (point - the nearest Gaussian of that id, at
-        ``means`` [N, 3], default the current ones), each offset capped at 5 cm: the shift that
-        would move the id's Gaussians onto what is seen of it (about zero where they are on it)."""
+    def label_matches(self, seen, means: torch.Tensor | None = None) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+        """Per segmentation id of the Gaussians, over the frame's points of that id (``seen``: the
+        frame's ``backproject()``): the rows [m] of ``means`` [N, 3] (default: the current ones) of
+        the nearest Gaussian of that id to each point, and the points [m, 3] (on the CPU), each
+        pulled to within 5 cm of its Gaussian, so that a few stray points cannot drag a body."""
         points, _, labels = seen
-        means = self.gaussians.means.detach() if means is None else means
+        means = (self.gaussians.means.detach() if means is None else means).cpu()
         own = self.gaussians.labels
         keep = torch.isin(labels, own.cpu())
         points, labels = points[keep], labels[keep]
         if len(points) == 0:
             return {}
-        offset = points - means[nearest_same_label(points, labels, means, own)].cpu()
+        rows = nearest_same_label(points, labels, means, own.cpu()).cpu()
+        offset = points - means[rows]
         norm = torch.linalg.norm(offset, dim=-1, keepdim=True)
-        offset = offset * (0.05 / norm.clamp_min(0.05))
-        return {label: offset[labels == label].mean(0) for label in labels.unique().tolist()}
+        targets = means[rows] + offset * (0.05 / norm.clamp_min(0.05))
+        return {label: (rows[labels == label], targets[labels == label]) for label in labels.unique().tolist()}
 
     def on_static_slot(self, labels) -> set[int]:
         """Of the ids ``labels``, those whose Gaussians sit on the static slot (mean weight over
@@ -543,40 +548,53 @@ class WorldModel:
     def recover_lost(self, seen) -> tuple[list[int], list[int]]:
         """After an update, with the frame's back-projected points ``seen``: the ids (other than
         those of known poses) whose Gaussians have lost what is seen of them, each moved back
-        onto its points by 5 translation steps of :meth:`label_offsets` (an ICP in translation).
-        Returns two lists:
+        onto its points by ``relocate_steps`` ICP steps on :meth:`label_matches`: each step the rigid motion
+        (:func:`rigid_fit`) that carries the matched Gaussians onto their points, or with
+        ``relocate_rotation=False`` its translation alone, the mean offset. Returns two lists:
 
         - collapsed: ids on the static slot (:meth:`on_static_slot`) whose points lie more than
-          ``collapse_error`` off their Gaussians (the first step's offset). Their code logits are
-          also set back to their initial pattern (with :class:`LabelCodes`, the id's row;
+          ``collapse_error`` off their Gaussians (the first step's mean offset). Their code logits
+          are also set back to their initial pattern (with :class:`LabelCodes`, the id's row;
           without, the whole of ``f_code`` is re-initialised), and the history starts again,
           since f_vel's track up to the collapse is wrong; ``collapses`` counts them;
-        - relocated (with ``relocate_error`` > 0): ids not on the static slot whose 5 steps add
-          up to more than ``relocate_error`` (one step's offset underestimates a shift, since
-          most of a body's points still lie near some of its Gaussians). The committed present
-          becomes the moved state and f_vel is refitted to that track (:meth:`_fit_history`);
-          ``relocations`` counts them. An id on the static slot is never relocated: if it has
-          moved, that is a collapse, which relocation would hide, and if it has not, its shift
-          is the nearest-point offsets' bias where the view of it changes.
+        - relocated (with ``relocate_error`` > 0): ids not on the static slot whose Gaussians the
+          steps move more than ``relocate_error`` in the mean (one step underestimates a
+          motion, since most of a body's points still lie near some of its Gaussians). The
+          committed present becomes the moved state and f_vel is refitted to that track
+          (:meth:`_fit_history`); ``relocations`` counts them. An id on the static slot is never
+          relocated: if it has moved, that is a collapse, which relocation would hide, and if it
+          has not, its shift is the nearest-point offsets' bias where the view of it changes.
 
         The other ids are left where they were."""
         cfg, g = self.config, self.gaussians
         known = set(self.known_ids.tolist())
-        offsets = {label: o for label, o in self.label_offsets(seen).items() if label not in known}
-        static = self.on_static_slot(offsets)
-        collapsed = [label for label, o in offsets.items() if label in static and float(o.norm()) > cfg.collapse_error]
-        moving = collapsed + [label for label in offsets if label not in static and cfg.relocate_error > 0]
+        matches = {label: m for label, m in self.label_matches(seen).items() if label not in known}
+        static = self.on_static_slot(matches)
+        means = g.means.detach()
+        collapsed = [label for label, (rows, targets) in matches.items()
+                     if label in static and float((targets - means.cpu()[rows]).mean(0).norm()) > cfg.collapse_error]
+        moving = collapsed + [label for label in matches if label not in static and cfg.relocate_error > 0]
         if not moving:
             return [], []
-        means, shift = g.means.detach().clone(), {label: torch.zeros(3) for label in moving}
-        for step in range(5):
-            offsets = offsets if step == 0 else self.label_offsets(seen, means)
+        means, quats = means.clone(), g.quats.detach().clone()
+        for step in range(cfg.relocate_steps):
+            matches = matches if step == 0 else self.label_matches(seen, means)
             for label in moving:
-                means[g.labels == label] += offsets[label].to(means)
-                shift[label] += offsets[label]
-        relocated = [label for label in moving if label not in collapsed and float(shift[label].norm()) > cfg.relocate_error]
+                rows, targets = matches[label]
+                mine = g.labels == label
+                if cfg.relocate_rotation:
+                    q, t = rigid_fit(means.cpu()[rows], targets)
+                else:
+                    q, t = torch.tensor([1.0, 0.0, 0.0, 0.0]), (targets - means.cpu()[rows]).mean(0)
+                q, t = q.to(means), t.to(means)
+                means[mine] = means[mine] @ quat_wxyz_to_matrix(q).T + t
+                quats[mine] = quat_multiply(q.expand(int(mine.sum()), 4), quats[mine])
+        moved = {label: float(torch.linalg.norm(means[g.labels == label] - g.means[g.labels == label], dim=-1).mean())
+                 for label in moving}
+        relocated = [label for label in moving if label not in collapsed and moved[label] > cfg.relocate_error]
         for label in collapsed + relocated:
             g.means[g.labels == label] = means[g.labels == label]
+            g.quats[g.labels == label] = quats[g.labels == label]
         if collapsed and self.label_codes is None:
             self._reinit_code_net()
         elif collapsed:
