@@ -1,5 +1,5 @@
 """A collapse of f_code onto the static slot, forced on the synthetic rigid scene, is detected
-within the few updates it takes for the block to move off its Gaussians, counted, and recovered from: the block's
+once the block has moved collapse_error off its Gaussians, counted, and recovered from: the block's
 Gaussians are back on it and follow it afterwards, where a model that does not recover stays
 behind by the whole motion. Relocation is on (the default): it never moves an id on the static slot, so it does
 not hide the collapse. Truth: the scene's closed-form block pose (tests/synthetic_scene.py)."""
@@ -46,9 +46,10 @@ def run(scene, recover: bool, **settings):
 @pytest.mark.parametrize("label_codes", [True, False], ids=["label codes", "f_code alone"])
 def test_a_forced_collapse_is_detected_counted_and_recovered(scene, label_codes):
     model, reports, static, error = run(scene, recover=True, label_codes=label_codes)
-    # Nearest-point offsets see a shift of the 10 cm block once it is a few cm (1.5 cm a frame).
+    # The ICP's move sees the block's shift once it is over collapse_error (1 cm; the block moves
+    # 1.5 cm a frame): measured at the first update.
     detected = [k for k, r in enumerate(reports, start=1) if r.collapsed]
-    assert detected and detected[0] <= 3, detected
+    assert detected and detected[0] <= 2, detected
     assert all(r.collapsed in ([], [TARGET_ID]) for r in reports)
     assert model.collapses == sum(len(r.collapsed) for r in reports) >= 1
     assert static < 0.9  # the static slot no longer holds the block

@@ -93,7 +93,8 @@ class FreeGaveOnline(WorldModel):
         super()._commit(frame, t)
         self.frames.append((t, frame))
 
-    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried=None, seen=None) -> str | None:
+    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried, seen) -> str | None:
+        """FreeGave's joint step over the window; it has no known poses (``carried``) and no point term (``seen``)."""
         cfg = self.config
         window = [*self.frames, (t, frame)]
         views = torch.arange(len(frame.viewmats), device=self.device)

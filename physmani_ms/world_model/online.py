@@ -44,18 +44,18 @@ using the segmentation ids that the Gaussians keep from the frame they were made
 - ``known_poses`` (off by default; the caller must then give poses): the Gaussians of bodies whose
   poses are known, a robot's links, move rigidly with them instead of through f_vel, and
   forecasts hold them (:meth:`WorldModel.update`);
-- collapse recovery: after each update, a segmentation id whose points lie more than
-  ``collapse_error`` off its Gaussians while those sit on the static slot (weight over
-  ``collapse_static``) has its codes reset and its Gaussians moved back onto its points
+- collapse recovery: after each update, a segmentation id whose Gaussians sit on the static
+  slot (weight over ``collapse_static``) while an ICP onto its points (below) moves them more
+  than ``collapse_error`` has its codes reset and its Gaussians moved onto its points
   (:meth:`WorldModel.recover_lost`); ``UpdateReport.collapsed`` names the ids and
   ``model.collapses`` counts them;
 - relocation (``relocate_error``): after each update, any other id not on the static slot whose
-  points lie more than ``relocate_error`` off its Gaussians (a grasped cube lifted faster than
-  f_vel follows, a turning branch whose turn f_vel misses) has its Gaussians moved back onto
-  its points by a rigid ICP (``relocate_rotation``; off: in translation only); that becomes the committed
-  present, and f_vel is refitted to the history with the catch-up in it, so that it holds the
-  track's velocity (:meth:`WorldModel.recover_lost`); ``UpdateReport.relocated`` names the ids
-  and ``model.relocations`` counts them.
+  Gaussians a rigid ICP onto its points (``relocate_steps`` steps of :func:`rigid_fit`; with
+  ``relocate_rotation=False`` in translation only) moves more than ``relocate_error`` (a grasped
+  cube lifted faster than f_vel follows, a turning branch whose turn f_vel misses) is left where
+  the ICP moved it; that becomes the committed present, and f_vel is refitted to the history
+  with the catch-up in it, so that it holds the track's velocity (:meth:`WorldModel.recover_lost`);
+  ``UpdateReport.relocated`` names the ids and ``model.relocations`` counts them.
 
 ``compile=True`` wraps the fixed-shape part of an iteration (the integration through
 ``f_weight`` and the basis, given the iteration's ``f_code`` weights, computed once per
@@ -548,35 +548,32 @@ class WorldModel:
     def recover_lost(self, seen) -> tuple[list[int], list[int]]:
         """After an update, with the frame's back-projected points ``seen``: the ids (other than
         those of known poses) whose Gaussians have lost what is seen of them, each moved back
-        onto its points by ``relocate_steps`` ICP steps on :meth:`label_matches`: each step the rigid motion
-        (:func:`rigid_fit`) that carries the matched Gaussians onto their points, or with
-        ``relocate_rotation=False`` its translation alone, the mean offset. Returns two lists:
+        onto its points by ``relocate_steps`` ICP steps on :meth:`label_matches`: each step the
+        rigid motion (:func:`rigid_fit`) that carries the matched Gaussians onto their points, or
+        with ``relocate_rotation=False`` its translation alone, the mean offset. Returns two lists:
 
-        - collapsed: ids on the static slot (:meth:`on_static_slot`) whose points lie more than
-          ``collapse_error`` off their Gaussians (the first step's mean offset). Their code logits
-          are also set back to their initial pattern (with :class:`LabelCodes`, the id's row;
-          without, the whole of ``f_code`` is re-initialised), and the history starts again,
-          since f_vel's track up to the collapse is wrong; ``collapses`` counts them;
+        - collapsed: ids on the static slot (:meth:`on_static_slot`) whose Gaussians the steps
+          move more than ``collapse_error`` in the mean. Their code logits are also set back to
+          their initial pattern (with :class:`LabelCodes`, the id's row; without, the whole of
+          ``f_code`` is re-initialised), and the history starts again, since f_vel's track up
+          to the collapse is wrong; ``collapses`` counts them;
         - relocated (with ``relocate_error`` > 0): ids not on the static slot whose Gaussians the
-          steps move more than ``relocate_error`` in the mean (one step underestimates a
-          motion, since most of a body's points still lie near some of its Gaussians). The
-          committed present becomes the moved state and f_vel is refitted to that track
-          (:meth:`_fit_history`); ``relocations`` counts them. An id on the static slot is never
-          relocated: if it has moved, that is a collapse, which relocation would hide, and if it
-          has not, its shift is the nearest-point offsets' bias where the view of it changes.
+          steps move more than ``relocate_error`` in the mean. The committed present becomes the
+          moved state and f_vel is refitted to that track (:meth:`_fit_history`);
+          ``relocations`` counts them. An id on the static slot is never relocated: if it has
+          moved, that is a collapse, which relocation would hide, and if it has not, its shift
+          is the nearest-point offsets' bias where the view of it changes.
 
-        The other ids are left where they were."""
+        Both take the whole ICP's move, since one step underestimates a motion: most of a body's
+        points still lie near some of its Gaussians. The other ids are left where they were."""
         cfg, g = self.config, self.gaussians
         known = set(self.known_ids.tolist())
         matches = {label: m for label, m in self.label_matches(seen).items() if label not in known}
         static = self.on_static_slot(matches)
-        means = g.means.detach()
-        collapsed = [label for label, (rows, targets) in matches.items()
-                     if label in static and float((targets - means.cpu()[rows]).mean(0).norm()) > cfg.collapse_error]
-        moving = collapsed + [label for label in matches if label not in static and cfg.relocate_error > 0]
+        moving = [label for label in matches if label in static or cfg.relocate_error > 0]
         if not moving:
             return [], []
-        means, quats = means.clone(), g.quats.detach().clone()
+        means, quats = g.means.detach().clone(), g.quats.detach().clone()
         for step in range(cfg.relocate_steps):
             matches = matches if step == 0 else self.label_matches(seen, means)
             for label in moving:
@@ -591,7 +588,8 @@ class WorldModel:
                 quats[mine] = quat_multiply(q.expand(int(mine.sum()), 4), quats[mine])
         moved = {label: float(torch.linalg.norm(means[g.labels == label] - g.means[g.labels == label], dim=-1).mean())
                  for label in moving}
-        relocated = [label for label in moving if label not in collapsed and moved[label] > cfg.relocate_error]
+        collapsed = [label for label in moving if label in static and moved[label] > cfg.collapse_error]
+        relocated = [label for label in moving if label not in static and moved[label] > cfg.relocate_error]
         for label in collapsed + relocated:
             g.means[g.labels == label] = means[g.labels == label]
             g.quats[g.labels == label] = quats[g.labels == label]
