@@ -130,7 +130,7 @@ class WorldModelConfig:
     max_speed: float = 10.0  # m/s; an update that moves a Gaussian faster than this diverged
     forecast_velocity: str = "field"  # "field": f_vel at the future times (the paper); "held": at the present
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
-    collapse_error: float = 0.01  # m ... and collapsed while what is seen of it lies this far off its Gaussians
+    collapse_error: float = 0.01  # m ... and collapsed if the ICP onto its points moves its Gaussians this far (mean)
     relocate_error: float = 0.005  # m; an id whose Gaussians the ICP moves this far (mean) onto its points is moved; 0 = off
     relocate_rotation: bool = True  # relocation fits a rigid motion (False: a translation)
     relocate_steps: int = 5  # ICP steps of relocation and of collapse recovery
@@ -573,26 +573,26 @@ class WorldModel:
         moving = [label for label in matches if label in static or cfg.relocate_error > 0]
         if not moving:
             return [], []
+        mine = {label: g.labels == label for label in moving}
         means, quats = g.means.detach().clone(), g.quats.detach().clone()
         for step in range(cfg.relocate_steps):
             matches = matches if step == 0 else self.label_matches(seen, means)
             for label in moving:
                 rows, targets = matches[label]
-                mine = g.labels == label
+                matched = means.cpu()[rows]
                 if cfg.relocate_rotation:
-                    q, t = rigid_fit(means.cpu()[rows], targets)
+                    q, t = rigid_fit(matched, targets)
                 else:
-                    q, t = torch.tensor([1.0, 0.0, 0.0, 0.0]), (targets - means.cpu()[rows]).mean(0)
+                    q, t = torch.tensor([1.0, 0.0, 0.0, 0.0]), (targets - matched).mean(0)
                 q, t = q.to(means), t.to(means)
-                means[mine] = means[mine] @ quat_wxyz_to_matrix(q).T + t
-                quats[mine] = quat_multiply(q.expand(int(mine.sum()), 4), quats[mine])
-        moved = {label: float(torch.linalg.norm(means[g.labels == label] - g.means[g.labels == label], dim=-1).mean())
-                 for label in moving}
+                means[mine[label]] = means[mine[label]] @ quat_wxyz_to_matrix(q).T + t
+                quats[mine[label]] = quat_multiply(q.expand(int(mine[label].sum()), 4), quats[mine[label]])
+        moved = {label: float(torch.linalg.norm(means[m] - g.means[m], dim=-1).mean()) for label, m in mine.items()}
         collapsed = [label for label in moving if label in static and moved[label] > cfg.collapse_error]
         relocated = [label for label in moving if label not in static and moved[label] > cfg.relocate_error]
         for label in collapsed + relocated:
-            g.means[g.labels == label] = means[g.labels == label]
-            g.quats[g.labels == label] = quats[g.labels == label]
+            g.means[mine[label]] = means[mine[label]]
+            g.quats[mine[label]] = quats[mine[label]]
         if collapsed and self.label_codes is None:
             self._reinit_code_net()
         elif collapsed:
