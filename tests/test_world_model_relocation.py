@@ -28,7 +28,9 @@ def scene():
 
 
 def track(scene, relocate_error: float):
-    model = WorldModel(preset("small", **SYNTHETIC, relocate_error=relocate_error))
+    # Relocation alone: the canonical registration, which moves this blurred block's Gaussians
+    # off their photometric fit onto the ICP's, raised the errors below to 0.7-1.3 cm (README).
+    model = WorldModel(preset("small", **SYNTHETIC, relocate_error=relocate_error, register_canonical=False))
     model.fit_canonical(scene.frame(0.0))
     target = model.gaussians.labels == TARGET_ID
     n = int(target.sum())
@@ -54,35 +56,59 @@ def test_relocation_keeps_a_fast_block_on_its_points(scene):
     assert abs(float(v[0]) - 0.6) < 0.15 and float(v[1:].norm()) < 0.15, v  # measured 0.59 m/s along x
 
 
-def test_relocation_turns_a_turning_bar_back_onto_its_points():
-    """A 20 cm bar turned 0.4 rad about its vertical axis in one frame interval: the rigid ICP
-    (relocate_rotation) carries its Gaussians most of the way to their true positions (per-point
-    truth from the closed-form turn), turning their rotations with them; relocation in translation
-    only cannot, since the bar's centre has not moved. Measured at 96 px: 3.2 cm before, 1.5 cm after
-    the rigid ICP, 3.2 cm after the translation-only one."""
-    turn = 0.4
-    scene = RigidScene(velocity=(0.0, 0.0, 0.0), yaw_rate=turn / DT, half_size=(0.1, 0.02, 0.02), size=96)
+TURN = 0.4  # rad in one frame interval: 8 rad/s
+
+
+@pytest.fixture(scope="module")
+def bar():
+    """A 20 cm bar turned by TURN about its vertical axis in one frame interval, at 96 px: the
+    model fitted to its first frame, the per-point closed-form truth of its Gaussians after the
+    turn, and the points seen then."""
+    scene = RigidScene(velocity=(0.0, 0.0, 0.0), yaw_rate=TURN / DT, half_size=(0.1, 0.02, 0.02), size=96)
     model = WorldModel(preset("small", **SYNTHETIC))
     model.fit_canonical(scene.frame(0.0))
-    bar = model.gaussians.labels == TARGET_ID
-    n = int(bar.sum())
-    truth = BodyAttachment(model.gaussians.means[bar], scene.pose(0.0).expand(n, 7)).at(scene.pose(DT).expand(n, 7))
-    seen = model.prepare(scene.frame(DT)).backproject()
-    before = model.gaussians.means[bar].detach().clone(), model.gaussians.quats[bar].detach().clone()
-    error = {}
-    for rotation in (True, False):
-        moved = copy.deepcopy(model)
-        moved.config = replace(model.config, relocate_rotation=rotation)
-        _, relocated = moved.recover_lost(seen)
-        error[rotation] = track_err(moved.gaussians.means[bar], truth)
-        if rotation:
-            assert relocated == [TARGET_ID]
-            means, quats = moved.gaussians.means[bar].detach(), moved.gaussians.quats[bar].detach()
-    initial = track_err(before[0], truth)
-    assert error[True] < 0.6 * initial and error[False] > 0.9 * initial, (initial, error)
-    # Each Gaussian's rotation has turned by the one rotation that carried the means (scipy's
-    # least-squares fit of the moved means onto the old, about their centroids).
-    carried, _ = Rotation.align_vectors((means - means.mean(0)).double().numpy(), (before[0] - before[0].mean(0)).double().numpy())
-    turned = Rotation.from_quat(quats[:, [1, 2, 3, 0]].double().numpy()) * Rotation.from_quat(before[1][:, [1, 2, 3, 0]].double().numpy()).inv()
+    rows = model.gaussians.labels == TARGET_ID
+    n = int(rows.sum())
+    truth = BodyAttachment(model.gaussians.means[rows], scene.pose(0.0).expand(n, 7)).at(scene.pose(DT).expand(n, 7))
+    return model, rows, truth, model.seen_points(scene.frame(DT))
+
+
+def relocate(bar, **settings):
+    """The bar's Gaussians before and after recover_lost with ``settings`` over the model's, the
+    ids relocated, and the rotation (scipy's least-squares fit) that carried its means."""
+    model, rows, _, seen = bar
+    moved = copy.deepcopy(model)
+    moved.config = replace(model.config, **settings)
+    _, relocated = moved.recover_lost(seen)
+    before = model.gaussians.means[rows].detach(), model.gaussians.quats[rows].detach()
+    after = moved.gaussians.means[rows].detach(), moved.gaussians.quats[rows].detach()
+    carried, _ = Rotation.align_vectors((after[0] - after[0].mean(0)).double().numpy(),
+                                        (before[0] - before[0].mean(0)).double().numpy())
+    return before, after, relocated, carried
+
+
+def test_relocation_turns_a_turning_bar_back_onto_its_points(bar):
+    """With a turn cap above the bar's 8 rad/s, the rigid ICP (relocate_rotation) carries its
+    Gaussians most of the way to their true positions, turning their rotations with them;
+    relocation in translation only cannot, since the bar's centre has not moved. Measured at
+    96 px: 3.2 cm before, 1.5 cm after the rigid ICP, 3.2 cm after the translation-only one."""
+    truth = bar[2]
+    before, after, relocated, carried = relocate(bar, relocate_rotation=True, max_spin=20.0)
+    _, slid, _, _ = relocate(bar, relocate_rotation=False, max_spin=20.0)
+    initial, error, slid_error = track_err(before[0], truth), track_err(after[0], truth), track_err(slid[0], truth)
+    assert relocated == [TARGET_ID]
+    assert error < 0.6 * initial and slid_error > 0.9 * initial, (initial, error, slid_error)
+    # Each Gaussian's rotation has turned by the one rotation that carried the means.
+    turned = Rotation.from_quat(after[1][:, [1, 2, 3, 0]].double().numpy()) * Rotation.from_quat(before[1][:, [1, 2, 3, 0]].double().numpy()).inv()
     assert np.all((turned * carried.inv()).magnitude() < 1e-3)
-    assert 0.3 * turn < carried.magnitude() < 1.2 * turn
+    assert 0.3 * TURN < carried.magnitude() < 1.2 * TURN
+
+
+def test_the_icp_turns_a_body_at_most_max_spin_per_frame_interval(bar):
+    """The default cap, 2 rad/s, allows 0.1 rad per 50 ms update: the ICP, which turns the bar by
+    more than that without it (above), turns it by exactly the cap with it."""
+    model = bar[0]
+    cap = model.config.max_spin * model.config.frame_dt
+    assert cap < 0.3 * TURN
+    _, _, _, carried = relocate(bar)
+    assert carried.magnitude() == pytest.approx(cap, abs=2e-3)

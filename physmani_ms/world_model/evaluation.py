@@ -9,8 +9,9 @@ k+h at the model's resolution. The parts, each in one place:
 - **methods** (``FORECASTERS``, each a :class:`Forecaster`):
   ``ours`` (:class:`WorldModel`), ``static`` (ours' current reconstruction held still, no
   fitting of its own), ``const_vel`` (the target's observed, segmented centroid extrapolated at
-  its finite-difference velocity between frames k-1 and k) and ``freegave_online``
-  (:class:`FreeGaveOnline`);
+  its finite-difference velocity between frames k-1 and k), ``freegave_online``
+  (:class:`FreeGaveOnline`) and ``ours_track`` (ours' reconstruction, each body moved on at the
+  rigid velocity of its own recent track, no f_vel);
 - **truth** (:class:`EpisodeTruth`): the points a method predicts (a model's target Gaussians;
   for ``const_vel`` the target's pixels of frame 0) are attached to the target's body at frame 0
   (:mod:`ground_truth`), so their true positions at any frame are known;
@@ -45,7 +46,7 @@ from physmani_ms.world_model.online import WorldModel, WorldModelConfig, preset,
 from physmani_ms.world_model.rasterizer import Render
 from physmani_ms.world_model.streams import STREAM_KINDS, Stream, record_stream
 
-METHODS = ("ours", "static", "const_vel", "freegave_online")
+METHODS = ("ours", "static", "const_vel", "freegave_online", "ours_track")
 REPORT_HORIZONS = (1, 5, 10)
 IMAGE_METRICS = ("psnr", "ssim", "logrmse", "target_psnr")
 LPIPS_NOTE = "skipped: no --lpips-weights file given (its backbone weights cannot be fetched offline, NOTES.md Sec. 3)"
@@ -215,9 +216,10 @@ class ModelForecaster(Forecaster):
     def now(self, k: int) -> Prediction:
         return Prediction(self.model.current().means[self.target].cpu(), self.attached.at(k))
 
-    def forecast(self, k: int, horizons: int) -> list[Prediction]:
+    def forecast(self, k: int, horizons: int, velocity: str | None = None) -> list[Prediction]:
+        """Its forecasts, by ``velocity`` (:meth:`WorldModel.predict`; default: the config's)."""
         return [Prediction(f.means[self.target].cpu(), self.attached.at(k + h), self.model.render(f))
-                for h, f in enumerate(self.model.predict(horizons, self.truth.stream.dt), start=1)]
+                for h, f in enumerate(self.model.predict(horizons, self.truth.stream.dt, velocity), start=1)]
 
 
 class StaticForecaster(Forecaster):
@@ -230,6 +232,19 @@ class StaticForecaster(Forecaster):
     def forecast(self, k: int, horizons: int) -> list[Prediction]:
         still, now = self.ours.model.render(), self.ours.now(k).points
         return [Prediction(now, self.ours.attached.at(k + h), still) for h in range(1, horizons + 1)]
+
+
+class TrackForecaster(Forecaster):
+    """``ours``' reconstruction, each body moved on at the constant rigid velocity of its own
+    recent track (``predict(velocity="track")``, no f_vel): what ours' forecasts would be from its
+    tracking alone, so that the table says what f_vel adds over that."""
+
+    def __init__(self, name: str, ours: ModelForecaster):
+        super().__init__(name)
+        self.ours = ours
+
+    def forecast(self, k: int, horizons: int) -> list[Prediction]:
+        return self.ours.forecast(k, horizons, velocity="track")
 
 
 class ConstVelForecaster(Forecaster):
@@ -255,14 +270,16 @@ class ConstVelForecaster(Forecaster):
 
 
 def forecasters(methods) -> list[Forecaster]:
-    """The methods of a run, in the order they must step (``static`` reads ``ours``' model, which
-    runs, unscored, when only ``static`` is asked for)."""
+    """The methods of a run, in the order they must step (``static`` and ``ours_track`` read
+    ``ours``' model, which runs, unscored, when only they are asked for)."""
     out: list[Forecaster] = []
-    if "ours" in methods or "static" in methods:
+    if {"ours", "static", "ours_track"} & set(methods):
         ours = ModelForecaster("ours", WorldModel)
         out.append(ours)
         if "static" in methods:
             out.append(StaticForecaster("static", ours))
+        if "ours_track" in methods:
+            out.append(TrackForecaster("ours_track", ours))
     if "const_vel" in methods:
         out.append(ConstVelForecaster("const_vel"))
     if "freegave_online" in methods:

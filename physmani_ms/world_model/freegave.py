@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from physmani_ms.world_model.gaussians import RGBDFrame
-from physmani_ms.world_model.online import Forecast, WorldModel, WorldModelConfig
+from physmani_ms.world_model.online import PAPER_UPDATE, Forecast, WorldModel, WorldModelConfig
 from physmani_ms.world_model.velocity_field import positional_encoding
 
 
@@ -62,11 +62,9 @@ class FreeGaveOnline(WorldModel):
     def __init__(self, config: WorldModelConfig | None = None, window: int = 4, velocity_weight: float = 100.0,
                  lr_deformation: float = 5e-3, device: str | torch.device | None = None):
         config = config or WorldModelConfig()
-        # FreeGave as published: none of ours' additions (label codes, point, rigidity and history
-        # terms, known poses, relocation).
-        super().__init__(replace(config, velocity=replace(config.velocity, static_slot=False), label_codes=False,
-                                 lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, known_poses=False,
-                                 relocate_error=0.0, forecast_velocity="field"), device)
+        # FreeGave as published: none of ours' additions (PAPER_UPDATE), and no known poses.
+        super().__init__(replace(config, velocity=replace(config.velocity, static_slot=False), known_poses=False,
+                                 forecast_velocity="field", **PAPER_UPDATE), device)
         self.window, self.velocity_weight = window, velocity_weight
         self.deformation = DeformationField(self.config.velocity.position_freqs, self.config.velocity.time_freqs,
                                             self.config.velocity.width).to(self.device)

@@ -12,7 +12,8 @@ RGB-D frames (:class:`RGBDFrame`) for those who render images only:
 
 Times are seconds of sim time since the canonical frame. Frames are resampled to the preset's
 ``image_size`` (side, px) before fitting, so that the model's cameras are the frame's cameras
-at that resolution (:meth:`WorldModel.prepare`).
+at that resolution (:meth:`WorldModel.prepare`); the point term and the ICP below take the
+frame's points at its own resolution (``native_points``, :meth:`WorldModel.seen_points`).
 
 Canonical stage: N Gaussians from the frame's depth (Appendix A.1), ``canonical_iters``
 iterations of Eq. 4 on ``canonical_views`` random views each, and at ``densify_at`` one split
@@ -55,7 +56,16 @@ using the segmentation ids that the Gaussians keep from the frame they were made
   cube lifted faster than f_vel follows, a turning branch whose turn f_vel misses) is left where
   the ICP moved it; that becomes the committed present, and f_vel is refitted to the history
   with the catch-up in it, so that it holds the track's velocity (:meth:`WorldModel.recover_lost`);
-  ``UpdateReport.relocated`` names the ids and ``model.relocations`` counts them.
+  ``UpdateReport.relocated`` names the ids and ``model.relocations`` counts them;
+- the ICP of both (:meth:`WorldModel._icp`) turns an id by at most ``max_spin`` x ``frame_dt``
+  per update: a thin or symmetric body's few points leave big turns about its axes open, and
+  unbounded fits turned Place Cup's branch by 1-3 rad within 20 updates;
+- ``register_canonical``: the canonical Gaussians of each id are moved by the same ICP onto frame
+  0's points, so that the photometric fit's few-mm offset of a small body from its points is not
+  taken out, later, as a motion;
+- ``forecast_velocity="track"`` (off: ``"field"``): forecasts move each id at the constant rigid
+  velocity of its own committed track over the history (:meth:`WorldModel.track_twists`), not
+  through f_vel.
 
 ``compile=True`` wraps the fixed-shape part of an iteration (the integration through
 ``f_weight`` and the basis, given the iteration's ``f_code`` weights, computed once per
@@ -86,7 +96,7 @@ from physmani_ms.world_model.velocity_field import LabelCodes, VelocityField, Ve
 log = logging.getLogger(__name__)
 
 
-FORECAST_VELOCITIES = ("field", "held")
+FORECAST_VELOCITIES = ("field", "held", "track")
 
 
 @dataclass(frozen=True)
@@ -128,12 +138,15 @@ class WorldModelConfig:
     lambda_history: float = 3.0  # weight of the history term (m), with velocity_window > 0
     divergence_factor: float = 20.0
     max_speed: float = 10.0  # m/s; an update that moves a Gaussian faster than this diverged
-    forecast_velocity: str = "field"  # "field": f_vel at the future times (the paper); "held": at the present
+    forecast_velocity: str = "field"  # "field": f_vel at the future times (the paper); "held": at the present; "track": each body's tracked motion (WorldModel.track_twists)
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
     collapse_error: float = 0.01  # m ... and collapsed if the ICP onto its points moves its Gaussians this far (mean)
     relocate_error: float = 0.005  # m; an id whose Gaussians the ICP moves this far (mean) onto its points is moved; 0 = off
     relocate_rotation: bool = True  # relocation fits a rigid motion (False: a translation)
-    relocate_steps: int = 5  # ICP steps of relocation and of collapse recovery
+    max_spin: float = 2.0  # rad/s; the ICP turns an id by at most this times frame_dt per update (a thin or symmetric body's points leave big turns open)
+    relocate_steps: int = 5  # ICP steps of relocation, of collapse recovery and of register_canonical
+    native_points: bool = True  # the point term and the ICP take the frame's points at its own resolution (False: at image_size)
+    register_canonical: bool = True  # the canonical Gaussians are moved by the ICP onto frame 0's points
     compile: bool = False
     rasterizer: str | None = None  # rasterize()'s backend; None: gsplat on CUDA, native on CPU
     seed: int = 0
@@ -153,7 +166,8 @@ PRESETS: dict[str, WorldModelConfig] = {
 
 # Settings over a preset that turn every one of ours' additions off, leaving the paper's update
 # (known poses are off by default): preset("small", **PAPER_UPDATE).
-PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, relocate_error=0.0)
+PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, relocate_error=0.0,
+                    register_canonical=False)
 
 
 def preset(name: str, **overrides) -> WorldModelConfig:
@@ -170,6 +184,39 @@ def resample(frame: RGBDFrame, image_size: int | None) -> RGBDFrame:
     if width != height or width % image_size:
         raise ValueError(f"image_size={image_size} must divide the square frame side; the frame is {width}x{height}")
     return frame.downsample(width // image_size)
+
+
+def _as_frame(frame: RGBDFrame | dict) -> RGBDFrame:
+    """``frame`` as an :class:`RGBDFrame`: as it is, or built from ManiSkill's
+    ``obs_mode="pointcloud"`` observation dict of one env."""
+    return RGBDFrame.from_maniskill_pointcloud(frame) if isinstance(frame, dict) else frame
+
+
+def _clamp_turn(q: torch.Tensor, budget: float) -> tuple[torch.Tensor, float]:
+    """The rotation q [4] (wxyz, w >= 0) shortened about its own axis to at most ``budget`` rad,
+    and the budget left after it."""
+    angle = 2 * math.acos(min(1.0, float(q[0])))
+    if angle <= budget:
+        return q, budget - angle
+    axis = q[1:] / q[1:].norm()
+    return torch.cat([q.new_tensor([math.cos(budget / 2)]), axis * math.sin(budget / 2)]), 0.0
+
+
+def _apply_twists(twists: dict[int, tuple[torch.Tensor, torch.Tensor]], labels: torch.Tensor, means: torch.Tensor,
+                  quats: torch.Tensor, dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``means`` [N, 3] / ``quats`` [N, 4] (wxyz) of the ids (``labels`` [N]) in ``twists``
+    (:meth:`WorldModel.track_twists`) moved ``dt`` s at their twists: turned about the id's
+    centroid by angular velocity x dt, and carried by its centroid's velocity x dt."""
+    means, quats = means.clone(), quats.clone()
+    for label, (omega, velocity) in twists.items():
+        mine = labels == label
+        angle = float(omega.norm()) * dt
+        axis = omega / omega.norm() if angle > 0 else omega
+        q = torch.cat([omega.new_tensor([math.cos(angle / 2)]), axis * math.sin(angle / 2)]).to(means)
+        centre = means[mine].mean(0)
+        means[mine] = (means[mine] - centre) @ quat_wxyz_to_matrix(q).T + centre + velocity.to(means) * dt
+        quats[mine] = quat_multiply(q.expand(int(mine.sum()), 4), quats[mine])
+    return means, quats
 
 
 class Forecast(NamedTuple):
@@ -239,17 +286,27 @@ class WorldModel:
         """The frame at the model's resolution (``image_size``), on the model's device. ``frame``
         is an :class:`RGBDFrame` or, as the closed loop gives it, ManiSkill's
         ``obs_mode="pointcloud"`` observation dict of one env (env 0 of the batch)."""
-        if isinstance(frame, dict):
-            frame = RGBDFrame.from_maniskill_pointcloud(frame)
-        return resample(frame, self.config.image_size).to(self.device)
+        return resample(_as_frame(frame), self.config.image_size).to(self.device)
+
+    def seen_points(self, frame: RGBDFrame | dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The frame's back-projected points (world [M, 3] m, colours [M, 3], ids [M]; on the CPU)
+        that the point term and the ICP take: at the frame's own resolution with
+        ``native_points``, else at the model's ``image_size``, whose few pixels of a small target
+        (about 12 of Place Cup's branch at 64 px) leave its fit a few mm off."""
+        frame = _as_frame(frame)
+        return (frame if self.config.native_points else resample(frame, self.config.image_size)).to("cpu").backproject()
 
     # ---- canonical stage ------------------------------------------------------------------
     def fit_canonical(self, frame: RGBDFrame | dict, known_poses: dict[int, torch.Tensor] | None = None) -> float:
         """Fit the canonical Gaussians to the frame (or point-cloud observation, :meth:`prepare`)
         at t = 0; returns the final loss. ``known_poses`` (with ``known_poses=True`` in the config):
-        see :meth:`update`."""
+        see :meth:`update`. With ``register_canonical``, the fitted Gaussians of each id are then
+        moved by the ICP (:meth:`_icp`) onto the frame's points of it (:meth:`seen_points`): the
+        photometric fit leaves a small body's Gaussians a few mm off its points, and every later
+        ICP would take that offset out as if the body had moved."""
         cfg = self.config
-        frame = self.prepare(frame)
+        raw = _as_frame(frame)
+        frame = self.prepare(raw)
         self._check_known(known_poses)
         self.gaussians = Gaussians.from_frame(frame.to("cpu"), cfg.num_gaussians, generator=self.generator,
                                               init_scale=cfg.init_scale, min_per_label=cfg.min_per_label).to(self.device)
@@ -271,6 +328,12 @@ class WorldModel:
                 optimizer = self._property_optimizer()
         if len(self.gaussians) < cfg.densify_to:  # densify_at at or past the last iteration
             self._split(grad_accum, cfg.densify_to - len(self.gaussians))
+        if cfg.register_canonical:
+            labels = self.gaussians.labels
+            means, quats = self._icp(self.seen_points(raw), {label: labels == label for label in labels.unique().tolist()})
+            with torch.no_grad():
+                self.gaussians.means.copy_(means)
+                self.gaussians.quats.copy_(quats)
         self.canonical_means = self.gaussians.means.detach().clone()
         self.neighbours = (rigidity_neighbours(self.canonical_means, self.gaussians.labels, cfg.rigidity_neighbours)
                            if cfg.lambda_rigidity > 0 else None)
@@ -373,10 +436,11 @@ class WorldModel:
         if not t > self.time:
             raise ValueError(f"update time t={t} must be later than the model's time {self.time}")
         self._check_known(known_poses)
-        frame = self.prepare(frame)
         next_poses = self._pose_table(known_poses)
         start = time.perf_counter()
-        seen = frame.backproject()  # once: the point term's sample and the checks after the update
+        frame = _as_frame(frame)
+        seen = self.seen_points(frame)  # once: the point term's sample and the checks after the update
+        frame = self.prepare(frame)
         snapshot = copy.deepcopy([obj.state_dict() for obj in self._stateful()]), self.time
         losses: list[float] = []
         before = self.gaussians.means.detach().clone()
@@ -514,8 +578,8 @@ class WorldModel:
     # ---- Gaussians off what is seen of their body ------------------------------------------
     @torch.no_grad()
     def label_matches(self, seen, means: torch.Tensor | None = None) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
-        """Per segmentation id of the Gaussians, over the frame's points of that id (``seen``: the
-        frame's ``backproject()``): the rows [m] of ``means`` [N, 3] (default: the current ones) of
+        """Per segmentation id of the Gaussians, over the frame's points of that id (``seen``:
+        :meth:`seen_points`): the rows [m] of ``means`` [N, 3] (default: the current ones) of
         the nearest Gaussian of that id to each point, and the points [m, 3] (on the CPU), each
         pulled to within 5 cm of its Gaussian, so that a few stray points cannot drag a body."""
         points, _, labels = seen
@@ -548,9 +612,7 @@ class WorldModel:
     def recover_lost(self, seen) -> tuple[list[int], list[int]]:
         """After an update, with the frame's back-projected points ``seen``: the ids (other than
         those of known poses) whose Gaussians have lost what is seen of them, each moved back
-        onto its points by ``relocate_steps`` ICP steps on :meth:`label_matches`: each step the
-        rigid motion (:func:`rigid_fit`) that carries the matched Gaussians onto their points, or
-        with ``relocate_rotation=False`` its translation alone, the mean offset. Returns two lists:
+        onto its points by the ICP (:meth:`_icp`). Returns two lists:
 
         - collapsed: ids on the static slot (:meth:`on_static_slot`) whose Gaussians the steps
           move more than ``collapse_error`` in the mean. Their code logits are also set back to
@@ -574,19 +636,7 @@ class WorldModel:
         if not moving:
             return [], []
         mine = {label: g.labels == label for label in moving}
-        means, quats = g.means.detach().clone(), g.quats.detach().clone()
-        for step in range(cfg.relocate_steps):
-            matches = matches if step == 0 else self.label_matches(seen, means)
-            for label in moving:
-                rows, targets = matches[label]
-                matched = means.cpu()[rows]
-                if cfg.relocate_rotation:
-                    q, t = rigid_fit(matched, targets)
-                else:
-                    q, t = torch.tensor([1.0, 0.0, 0.0, 0.0]), (targets - matched).mean(0)
-                q, t = q.to(means), t.to(means)
-                means[mine[label]] = means[mine[label]] @ quat_wxyz_to_matrix(q).T + t
-                quats[mine[label]] = quat_multiply(q.expand(int(mine[label].sum()), 4), quats[mine[label]])
+        means, quats = self._icp(seen, mine, matches)
         moved = {label: float(torch.linalg.norm(means[m] - g.means[m], dim=-1).mean()) for label, m in mine.items()}
         collapsed = [label for label in moving if label in static and moved[label] > cfg.collapse_error]
         relocated = [label for label in moving if label not in static and moved[label] > cfg.relocate_error]
@@ -606,6 +656,33 @@ class WorldModel:
         self.collapses += len(collapsed)
         self.relocations += len(relocated)
         return collapsed, relocated
+
+    @torch.no_grad()
+    def _icp(self, seen, mine: dict[int, torch.Tensor], matches=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``relocate_steps`` ICP steps of each id's Gaussians (``mine``: id -> [N] bool mask)
+        onto the frame's points of it (``seen``; ``matches``: its :meth:`label_matches` for the
+        current Gaussians, if already made): each step matches every point to the id's nearest
+        Gaussian and applies the rigid motion (:func:`rigid_fit`; with ``relocate_rotation=False``
+        its translation alone, the mean offset) that carries the matched Gaussians onto their
+        points. Returns all the Gaussians' moved means [N, 3] and quats [N, 4] (wxyz); the
+        Gaussians themselves are left as they are."""
+        cfg, g = self.config, self.gaussians
+        means, quats = g.means.detach().clone(), g.quats.detach().clone()
+        budget = dict.fromkeys(mine, cfg.max_spin * cfg.frame_dt)  # rad each id may still turn
+        for step in range(cfg.relocate_steps):
+            matches = matches if step == 0 and matches is not None else self.label_matches(seen, means)
+            for label, rows_of_label in mine.items():
+                if label not in matches:
+                    continue
+                rows, targets = matches[label]
+                matched = means.cpu()[rows]
+                q = rigid_fit(matched, targets)[0] if cfg.relocate_rotation else torch.tensor([1.0, 0.0, 0.0, 0.0])
+                q, budget[label] = _clamp_turn(q, budget[label])
+                t = targets.mean(0) - quat_wxyz_to_matrix(q) @ matched.mean(0)
+                q, t = q.to(means), t.to(means)
+                means[rows_of_label] = means[rows_of_label] @ quat_wxyz_to_matrix(q).T + t
+                quats[rows_of_label] = quat_multiply(q.expand(int(rows_of_label.sum()), 4), quats[rows_of_label])
+        return means, quats
 
     @torch.enable_grad()
     def _fit_history(self) -> None:
@@ -661,25 +738,53 @@ class WorldModel:
         return Forecast(self.time, self.gaussians.means.detach().clone(), self.gaussians.quats.detach().clone())
 
     @torch.no_grad()
-    def predict(self, horizon_steps: int, dt: float | None = None) -> list[Forecast]:
+    def predict(self, horizon_steps: int, dt: float | None = None, velocity: str | None = None) -> list[Forecast]:
         """The Gaussians 1 ... ``horizon_steps`` intervals of ``dt`` (default ``frame_dt``) ahead,
-        integrated through ``f_vel`` at the future times (``forecast_velocity="field"``), or
-        through its components at the present time held constant (``"held"``); the Gaussians of
-        known poses are held where they are."""
+        by ``velocity`` (default ``forecast_velocity``): integrated through ``f_vel`` at the
+        future times (``"field"``), through its components at the present time held constant
+        (``"held"``), or each id moved at the constant rigid velocity of its own recent track
+        (``"track"``, :meth:`track_twists`); the Gaussians of known poses are held where they are."""
         dt = self.config.frame_dt if dt is None else dt
+        mode = self.config.forecast_velocity if velocity is None else velocity
+        if mode not in FORECAST_VELOCITIES:
+            raise ValueError(f"unknown forecast velocity {mode!r}; allowed: {', '.join(FORECAST_VELOCITIES)}")
         state = self.current()
-        held = self.field.from_codes(self.codes(), self.time) if self.config.forecast_velocity == "held" else None
+        held = self.field.from_codes(self.codes(), self.time) if mode == "held" else None
+        twists = self.track_twists() if mode == "track" else None
         out = []
         for _ in range(horizon_steps):
-            if held is None:
-                means, quats = self._integrate(state.means, state.quats, state.time, state.time + dt)
-            else:
+            if mode == "track":
+                means, quats = _apply_twists(twists, self.gaussians.labels, state.means, state.quats, dt)
+            elif mode == "held":
                 means, quats = integrate(lambda t: held, state.means, state.quats, state.time, state.time + dt,
                                          self._steps(state.time, state.time + dt))
+            else:
+                means, quats = self._integrate(state.means, state.quats, state.time, state.time + dt)
             known = self.known[:, None]
             state = Forecast(state.time + dt, torch.where(known, state.means, means), torch.where(known, state.quats, quats))
             out.append(state)
         return out
+
+    @torch.no_grad()
+    def track_twists(self) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+        """Per segmentation id, the constant rigid velocity that carries its Gaussians from the
+        oldest committed state of :attr:`history` to the newest (:func:`rigid_fit` of one onto the
+        other, over the time between them): (angular velocity [3] rad/s, world-frame rotation
+        vector per second, about the id's centroid; the centroid's velocity [3] m/s). Empty while
+        the history holds one state."""
+        first, last = self.history[0], self.history[-1]
+        span = last.time - first.time
+        if span <= 0:
+            return {}
+        twists = {}
+        for label in self.gaussians.labels.unique().tolist():
+            mine = self.gaussians.labels == label
+            before, after = first.means[mine].cpu(), last.means[mine].cpu()
+            q, _ = rigid_fit(before, after)
+            angle = 2 * math.acos(min(1.0, float(q[0])))
+            axis = q[1:] / q[1:].norm() if angle > 0 else q[1:]
+            twists[label] = (axis * angle / span, (after.mean(0) - before.mean(0)) / span)
+        return twists
 
     @torch.no_grad()
     def render(self, state: Forecast | None = None, viewmats=None, Ks=None, width: int | None = None,

@@ -1,0 +1,51 @@
+"""The canonical registration (``register_canonical``): after the canonical stage, each id's
+Gaussians sit where an ICP onto frame 0's points leaves them, so that a later ICP does not take
+the photometric fit's offset out as a motion. Reference: a brute-force ICP written here (all-pairs
+nearest Gaussian, scipy's least-squares rotation), run from the fitted Gaussians; and
+``native_points``: the points come from the frame at its own resolution."""
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from physmani_ms.world_model.online import WorldModel, preset
+from synthetic_scene import SYNTHETIC, TARGET_ID, RigidScene
+
+
+def icp_shift(gaussians: np.ndarray, points: np.ndarray, steps: int = 10) -> float:
+    """How far (m) a point-to-nearest-Gaussian rigid ICP moves the centroid of ``gaussians`` [N, 3]
+    onto ``points`` [M, 3]."""
+    moved = gaussians.copy()
+    for _ in range(steps):
+        nearest = np.argmin(((points[:, None] - moved[None]) ** 2).sum(-1), axis=1)
+        source = moved[nearest]
+        turn, _ = Rotation.align_vectors(points - points.mean(0), source - source.mean(0))
+        moved = turn.apply(moved - source.mean(0)) + points.mean(0)
+    return float(np.linalg.norm(moved.mean(0) - gaussians.mean(0)))
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return RigidScene(size=96).frame(0.0)
+
+
+def block_shift(frame, **settings) -> float:
+    model = WorldModel(preset("small", **dict(SYNTHETIC, image_size=48), **settings))
+    model.fit_canonical(frame)
+    block = model.gaussians.labels == TARGET_ID
+    points, _, labels = frame.backproject()  # the 96 px frame's own points
+    return icp_shift(model.gaussians.means[block].detach().double().numpy(), points[labels == TARGET_ID].double().numpy())
+
+
+def test_registered_gaussians_sit_where_an_icp_onto_frame_0_leaves_them(frame):
+    # Measured: 2.0 mm registered (the model's ICP takes 5 steps, this one 10), 5.5 mm without.
+    registered, fitted = block_shift(frame), block_shift(frame, register_canonical=False)
+    assert registered < 0.5 * fitted, (registered, fitted)
+
+
+def test_seen_points_come_at_the_frames_own_resolution(frame):
+    native = WorldModel(preset("small", **dict(SYNTHETIC, image_size=48))).seen_points(frame)
+    coarse = WorldModel(preset("small", **dict(SYNTHETIC, image_size=48), native_points=False)).seen_points(frame)
+    torch.testing.assert_close(native[0], frame.backproject()[0])
+    assert len(native[0]) == pytest.approx(4 * len(coarse[0]), rel=0.05)
