@@ -60,7 +60,7 @@ ABLATIONS = {
     "small at 128 px": dict(image_size=128),
     "small, forecasts with the velocity held": dict(forecast_velocity="held"),
     "small, points at image_size": dict(native_points=False),
-    "small, no canonical registration": dict(register_canonical=False),
+    "small + canonical registration": dict(register_canonical=True),
     "small, no turn cap": dict(max_spin=1e6),
     "small as in round 4 (points at image_size, no registration, no turn cap)":
         dict(native_points=False, register_canonical=False, max_spin=1e6),

@@ -40,7 +40,7 @@ def block_shift(frame, **settings) -> float:
 
 def test_registered_gaussians_sit_where_an_icp_onto_frame_0_leaves_them(frame):
     # Measured: 2.0 mm registered (the model's ICP takes 5 steps, this one 10), 5.5 mm without.
-    registered, fitted = block_shift(frame), block_shift(frame, register_canonical=False)
+    registered, fitted = block_shift(frame, register_canonical=True), block_shift(frame, register_canonical=False)
     assert registered < 0.5 * fitted, (registered, fitted)
 
 

@@ -28,9 +28,7 @@ def scene():
 
 
 def track(scene, relocate_error: float):
-    # Relocation alone: the canonical registration, which moves this blurred block's Gaussians
-    # off their photometric fit onto the ICP's, raised the errors below to 0.7-1.3 cm (README).
-    model = WorldModel(preset("small", **SYNTHETIC, relocate_error=relocate_error, register_canonical=False))
+    model = WorldModel(preset("small", **SYNTHETIC, relocate_error=relocate_error))
     model.fit_canonical(scene.frame(0.0))
     target = model.gaussians.labels == TARGET_ID
     n = int(target.sum())

@@ -60,9 +60,9 @@ using the segmentation ids that the Gaussians keep from the frame they were made
 - the ICP of both (:meth:`WorldModel._icp`) turns an id by at most ``max_spin`` x ``frame_dt``
   per update: a thin or symmetric body's few points leave big turns about its axes open, and
   unbounded fits turned Place Cup's branch by 1-3 rad within 20 updates;
-- ``register_canonical``: the canonical Gaussians of each id are moved by the same ICP onto frame
-  0's points, so that the photometric fit's few-mm offset of a small body from its points is not
-  taken out, later, as a motion;
+- ``register_canonical`` (off by default): the canonical Gaussians of each id are moved by the
+  same ICP onto frame 0's points, so that the photometric fit's few-mm offset of a small body
+  from its points is not taken out, later, as a motion;
 - ``forecast_velocity="track"`` (off: ``"field"``): forecasts move each id at the constant rigid
   velocity of its own committed track over the history (:meth:`WorldModel.track_twists`), not
   through f_vel.
@@ -146,7 +146,7 @@ class WorldModelConfig:
     max_spin: float = 2.0  # rad/s; the ICP turns an id by at most this times frame_dt per update (a thin or symmetric body's points leave big turns open)
     relocate_steps: int = 5  # ICP steps of relocation, of collapse recovery and of register_canonical
     native_points: bool = True  # the point term and the ICP take the frame's points at its own resolution (False: at image_size)
-    register_canonical: bool = True  # the canonical Gaussians are moved by the ICP onto frame 0's points
+    register_canonical: bool = False  # the canonical Gaussians are moved by the ICP onto frame 0's points (README: not a clear gain)
     compile: bool = False
     rasterizer: str | None = None  # rasterize()'s backend; None: gsplat on CUDA, native on CPU
     seed: int = 0
