@@ -192,14 +192,27 @@ def _as_frame(frame: RGBDFrame | dict) -> RGBDFrame:
     return RGBDFrame.from_maniskill_pointcloud(frame) if isinstance(frame, dict) else frame
 
 
+def _quat_to_rotvec(q: torch.Tensor) -> torch.Tensor:
+    """The rotation q [4] (wxyz, w >= 0) as a rotation vector [3]: axis times angle (rad)."""
+    angle = 2 * math.acos(min(1.0, float(q[0])))
+    return q[1:] / q[1:].norm() * angle if angle > 0 else torch.zeros_like(q[1:])
+
+
+def _rotvec_to_quat(rotvec: torch.Tensor) -> torch.Tensor:
+    """A rotation vector [3] (axis times angle, rad) as a quaternion [4] (wxyz)."""
+    angle = float(rotvec.norm())
+    axis = rotvec / angle if angle > 0 else rotvec
+    return torch.cat([rotvec.new_tensor([math.cos(angle / 2)]), axis * math.sin(angle / 2)])
+
+
 def _clamp_turn(q: torch.Tensor, budget: float) -> tuple[torch.Tensor, float]:
     """The rotation q [4] (wxyz, w >= 0) shortened about its own axis to at most ``budget`` rad,
     and the budget left after it."""
-    angle = 2 * math.acos(min(1.0, float(q[0])))
+    rotvec = _quat_to_rotvec(q)
+    angle = float(rotvec.norm())
     if angle <= budget:
         return q, budget - angle
-    axis = q[1:] / q[1:].norm()
-    return torch.cat([q.new_tensor([math.cos(budget / 2)]), axis * math.sin(budget / 2)]), 0.0
+    return _rotvec_to_quat(rotvec * (budget / angle)), 0.0
 
 
 def _apply_twists(twists: dict[int, tuple[torch.Tensor, torch.Tensor]], labels: torch.Tensor, means: torch.Tensor,
@@ -210,9 +223,7 @@ def _apply_twists(twists: dict[int, tuple[torch.Tensor, torch.Tensor]], labels: 
     means, quats = means.clone(), quats.clone()
     for label, (omega, velocity) in twists.items():
         mine = labels == label
-        angle = float(omega.norm()) * dt
-        axis = omega / omega.norm() if angle > 0 else omega
-        q = torch.cat([omega.new_tensor([math.cos(angle / 2)]), axis * math.sin(angle / 2)]).to(means)
+        q = _rotvec_to_quat(omega * dt).to(means)
         centre = means[mine].mean(0)
         means[mine] = (means[mine] - centre) @ quat_wxyz_to_matrix(q).T + centre + velocity.to(means) * dt
         quats[mine] = quat_multiply(q.expand(int(mine.sum()), 4), quats[mine])
@@ -671,11 +682,12 @@ class WorldModel:
         budget = dict.fromkeys(mine, cfg.max_spin * cfg.frame_dt)  # rad each id may still turn
         for step in range(cfg.relocate_steps):
             matches = matches if step == 0 and matches is not None else self.label_matches(seen, means)
+            on_cpu = means.cpu()  # the ids' rows are disjoint, so one copy serves the whole step
             for label, rows_of_label in mine.items():
                 if label not in matches:
                     continue
                 rows, targets = matches[label]
-                matched = means.cpu()[rows]
+                matched = on_cpu[rows]
                 q = rigid_fit(matched, targets)[0] if cfg.relocate_rotation else torch.tensor([1.0, 0.0, 0.0, 0.0])
                 q, budget[label] = _clamp_turn(q, budget[label])
                 t = targets.mean(0) - quat_wxyz_to_matrix(q) @ matched.mean(0)
@@ -780,10 +792,7 @@ class WorldModel:
         for label in self.gaussians.labels.unique().tolist():
             mine = self.gaussians.labels == label
             before, after = first.means[mine].cpu(), last.means[mine].cpu()
-            q, _ = rigid_fit(before, after)
-            angle = 2 * math.acos(min(1.0, float(q[0])))
-            axis = q[1:] / q[1:].norm() if angle > 0 else q[1:]
-            twists[label] = (axis * angle / span, (after.mean(0) - before.mean(0)) / span)
+            twists[label] = (_quat_to_rotvec(rigid_fit(before, after)[0]) / span, (after.mean(0) - before.mean(0)) / span)
         return twists
 
     @torch.no_grad()
