@@ -64,6 +64,8 @@ ABLATIONS = {
     "small, no turn cap": dict(max_spin=1e6),
     "small as in round 4 (points at image_size, no registration, no turn cap)":
         dict(native_points=False, register_canonical=False, max_spin=1e6),
+    "small, relocation at 1 mm": dict(relocate_error=0.001),
+    "small, relocation at 1 mm + canonical registration": dict(relocate_error=0.001, register_canonical=True),
 }
 
 

@@ -52,7 +52,7 @@ class WmEval:
     """Frames streamed per episode (60 = 3 s)."""
     stream: str = "expert"
     """expert (the task's expert, rendered as ManiSkill point clouds) or scripted (an arm sway)."""
-    methods: tuple[str, ...] = ("ours", "static", "const_vel", "freegave_online", "ours_track")
+    methods: tuple[str, ...] = ("ours", "static", "const_vel", "freegave_online", "ours_field")
     set: tuple[str, ...] = ()
     """World-model settings over the preset, as KEY=VALUE (JSON values), e.g. label_codes=false."""
     compile: bool = False

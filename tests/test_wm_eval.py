@@ -62,7 +62,7 @@ def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
     for env_id, summary in combined["tasks"].items():
         assert summary["stream"] == "expert" and summary["seeds"] == [0]
         methods = summary["methods"]
-        assert set(methods) == {"ours", "static", "const_vel", "freegave_online", "ours_track"}
+        assert set(methods) == {"ours", "static", "const_vel", "freegave_online", "ours_field"}
         for name in ("ours", "freegave_online"):
             assert set(methods[name]) == {"h0", "h1", "h5", "ms_per_update", "collapses", "relocations"}
             assert set(methods[name]["h1"]) == {"psnr", "ssim", "logrmse", "target_psnr", "traj_err", "track_err"}
@@ -72,9 +72,11 @@ def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
             # A centroid is never farther from the truth's than the points are on average.
             assert methods[name]["h1"]["traj_err"] <= methods[name]["h1"]["track_err"] + 1e-9
         assert methods["freegave_online"]["relocations"] == 0  # FreeGave as published: no relocation
-        assert set(methods["static"]) == set(methods["ours_track"]) == {"h1", "h5"}  # no fitting (and no state) of their own
-        # ours_track moves ours' own Gaussians on along their track, which static holds still.
-        assert methods["ours_track"]["h5"]["traj_err"] != methods["static"]["h5"]["traj_err"]
+        assert set(methods["static"]) == set(methods["ours_field"]) == {"h1", "h5"}  # no fitting (and no state) of their own
+        # ours_field moves ours' own Gaussians on through f_vel, which static holds still and ours
+        # moves along their track instead.
+        assert methods["ours_field"]["h5"]["traj_err"] != methods["static"]["h5"]["traj_err"]
+        assert methods["ours_field"]["h5"]["traj_err"] != methods["ours"]["h5"]["traj_err"]
         assert set(methods["const_vel"]["h1"]) == {"traj_err"}  # a centre only
         assert summary["lpips"].startswith("skipped")
         # 5 updates (frames 1..5), each forecasting as far as frame 6 allows.
@@ -99,7 +101,7 @@ def test_wm_eval_resumes_from_finished_episodes(wm_eval_run, monkeypatch):
 
 
 @pytest.mark.parametrize("argv, line", [
-    (["--methods", "ours", "oracle"], "unknown method 'oracle'; allowed: ours, static, const_vel, freegave_online, ours_track"),
+    (["--methods", "ours", "oracle"], "unknown method 'oracle'; allowed: ours, static, const_vel, freegave_online, ours_field"),
     (["--stream", "replayed"], "unknown stream 'replayed'; allowed: expert, scripted"),
     (["--set", "lambda_pointz=3"], "unknown world-model setting(s) ['lambda_pointz']; allowed: the fields of WorldModelConfig"),
     (["--set", "lambda_points"], "invalid setting 'lambda_points'; allowed: KEY=VALUE, e.g. lambda_points=3"),

@@ -34,19 +34,21 @@ def _stream(model, scene, updates: int):
     return model.gaussians.labels == TARGET_ID, reports
 
 
-def test_forecast_of_a_translating_block_beats_holding_it_still(scene, one_thread):
-    """After 6 frames of a block moving at 0.3 m/s, the +10-step (0.5 s) forecast of its centre
-    must be within half of static's error. Static's error is the whole 15 cm the block moves
-    (plus the current lag); the margin asks the field to have recovered at least half of that
-    displacement, leaving room for what 6 frames of T = 8 iterations at 48 px cannot pin down
-    (the canonical fit's ~1 cm offset of the target Gaussians, the remaining velocity error).
-    Over 8 seeds on 2 threads the ratio ranged 0.2-0.5, except for runs where f_vel collapsed
-    onto its static slot (see the README), which this test would catch."""
+@pytest.mark.parametrize("forecast", [None, "field"], ids=["default (track)", "field"])
+def test_forecast_of_a_translating_block_beats_holding_it_still(scene, one_thread, forecast):
+    """After 6 frames of a block moving at 0.3 m/s, the +10-step (0.5 s) forecast of its centre,
+    by the default forecast (the block's own track) and by f_vel (the paper's), must be within
+    half of static's error. Static's error is the whole 15 cm the block moves (plus the current
+    lag); the margin asks the forecast to have recovered at least half of that displacement,
+    leaving room for what 6 frames of T = 8 iterations at 48 px cannot pin down (the canonical
+    fit's ~1 cm offset of the target Gaussians, the remaining velocity error). Over 8 seeds on 2
+    threads f_vel's ratio ranged 0.2-0.5, except for runs where f_vel collapsed onto its static
+    slot (see the README), which this test would catch."""
     model = WorldModel(preset("small", **SYNTHETIC))
     target, reports = _stream(model, scene, updates=6)
     assert not any(r.rolled_back for r in reports)
     t = model.time
-    future = model.predict(10)
+    future = model.predict(10, velocity=forecast)
     assert future[-1].time == pytest.approx(t + 10 * DT)
     ours = metrics.traj_err(future[-1].means[target].mean(0), scene.centre(t + 10 * DT))
     static = metrics.traj_err(model.current().means[target].mean(0), scene.centre(t + 10 * DT))

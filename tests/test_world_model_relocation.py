@@ -2,7 +2,8 @@
 than one update's f_vel follows, has its Gaussians moved back onto its points after every update
 where they have fallen more than ``relocate_error`` behind; the moved state is what the model
 commits as its present (the history term's track), and f_vel, refitted to that track, holds the
-block's velocity; a turning bar is turned back onto its points (``relocate_rotation``). Truth: the
+block's velocity; a turning bar is turned back onto its points (``relocate_rotation``); a block
+a few mm behind is moved only when that lag is over ``relocate_error``. Truth: the
 scene's closed-form block pose (tests/synthetic_scene.py), against a model with relocation off,
 or in translation only, on the same frames."""
 
@@ -27,8 +28,8 @@ def scene():
     return RigidScene(velocity=(0.6, 0.0, 0.0))
 
 
-def track(scene, relocate_error: float):
-    model = WorldModel(preset("small", **SYNTHETIC, relocate_error=relocate_error))
+def track(scene, **settings):
+    model = WorldModel(preset("small", **SYNTHETIC, **settings))
     model.fit_canonical(scene.frame(0.0))
     target = model.gaussians.labels == TARGET_ID
     n = int(target.sum())
@@ -43,7 +44,7 @@ def track(scene, relocate_error: float):
 
 
 def test_relocation_keeps_a_fast_block_on_its_points(scene):
-    model, reports, errors, v = track(scene, relocate_error=0.005)
+    model, reports, errors, v = track(scene)
     _, held_reports, held_errors, _ = track(scene, relocate_error=0.0)
     assert not any(r.relocated for r in held_reports)
     assert all(r.relocated in ([], [TARGET_ID]) and not r.collapsed for r in reports)
@@ -57,13 +58,10 @@ def test_relocation_keeps_a_fast_block_on_its_points(scene):
 TURN = 0.4  # rad in one frame interval: 8 rad/s
 
 
-@pytest.fixture(scope="module")
-def bar():
-    """A 20 cm bar turned by TURN about its vertical axis in one frame interval, at 96 px: the
-    model fitted to its first frame, the per-point closed-form truth of its Gaussians after the
-    turn, and the points seen then."""
-    scene = RigidScene(velocity=(0.0, 0.0, 0.0), yaw_rate=TURN / DT, half_size=(0.1, 0.02, 0.02), size=96)
-    model = WorldModel(preset("small", **SYNTHETIC))
+def fitted(scene, **settings):
+    """The model (``settings`` over the preset) fitted to the scene's first frame, the per-point
+    closed-form truth of its target's Gaussians one frame interval later, and the points seen then."""
+    model = WorldModel(preset("small", **SYNTHETIC, **settings))
     model.fit_canonical(scene.frame(0.0))
     rows = model.gaussians.labels == TARGET_ID
     n = int(rows.sum())
@@ -71,10 +69,25 @@ def bar():
     return model, rows, truth, model.seen_points(scene.frame(DT))
 
 
-def relocate(bar, **settings):
-    """The bar's Gaussians before and after recover_lost with ``settings`` over the model's, the
-    ids relocated, and the rotation (scipy's least-squares fit) that carried its means."""
-    model, rows, _, seen = bar
+@pytest.fixture(scope="module")
+def bar():
+    """A 20 cm bar turned by TURN about its vertical axis in one frame interval, at 96 px."""
+    return fitted(RigidScene(velocity=(0.0, 0.0, 0.0), yaw_rate=TURN / DT, half_size=(0.1, 0.02, 0.02), size=96))
+
+
+@pytest.fixture(scope="module")
+def creeping():
+    """A block that moves 3 mm in one frame interval (6 cm/s), at 96 px, its canonical Gaussians
+    registered onto their points: this scene's photometric fit leaves them 3-5 mm off (the ICP
+    moves a still block that far), which would hide a lag of 3 mm."""
+    return fitted(RigidScene(velocity=(0.06, 0.0, 0.0), size=96), register_canonical=True)
+
+
+def relocate(case, **settings):
+    """The target's Gaussians of a :func:`fitted` ``case`` before and after recover_lost with
+    ``settings`` over the model's, the ids relocated, and the rotation (scipy's least-squares
+    fit) that carried its means."""
+    model, rows, _, seen = case
     moved = copy.deepcopy(model)
     moved.config = replace(model.config, **settings)
     _, relocated = moved.recover_lost(seen)
@@ -110,3 +123,17 @@ def test_the_icp_turns_a_body_at_most_max_spin_per_frame_interval(bar):
     assert cap < 0.3 * TURN
     _, _, _, carried = relocate(bar)
     assert carried.magnitude() == pytest.approx(cap, abs=2e-3)
+
+
+def test_relocate_error_is_the_lag_that_relocation_takes_out(creeping):
+    """A body left 3 mm behind its points is moved onto them with ``relocate_error`` = 1 mm and
+    left where it is with the default 5 mm (README, round 6: the lower threshold took Place Cup's
+    branch out of its slide along its own axis, but did not help tracking overall).
+    Measured: 3.0 mm before, 1.1 mm after."""
+    truth = creeping[2]
+    before, after, relocated, _ = relocate(creeping, relocate_error=0.001)
+    _, kept, kept_relocated, _ = relocate(creeping)
+    initial, error = traj_err(before[0], truth), traj_err(after[0], truth)
+    assert relocated == [TARGET_ID] and kept_relocated == []
+    assert torch.equal(kept[0], before[0])
+    assert 0.0025 < initial < 0.0035 and error < 0.4 * initial, (initial, error)

@@ -10,8 +10,8 @@ k+h at the model's resolution. The parts, each in one place:
   ``ours`` (:class:`WorldModel`), ``static`` (ours' current reconstruction held still, no
   fitting of its own), ``const_vel`` (the target's observed, segmented centroid extrapolated at
   its finite-difference velocity between frames k-1 and k), ``freegave_online``
-  (:class:`FreeGaveOnline`) and ``ours_track`` (ours' reconstruction, each body moved on at the
-  rigid velocity of its own recent track, no f_vel);
+  (:class:`FreeGaveOnline`) and ``ours_field`` (ours' own updates forecast through f_vel, the
+  paper's forecast, where ``ours`` moves each body on at the rigid velocity of its own track);
 - **truth** (:class:`EpisodeTruth`): the points a method predicts (a model's target Gaussians;
   for ``const_vel`` the target's pixels of frame 0) are attached to the target's body at frame 0
   (:mod:`ground_truth`), so their true positions at any frame are known;
@@ -46,7 +46,7 @@ from physmani_ms.world_model.online import WorldModel, WorldModelConfig, preset,
 from physmani_ms.world_model.rasterizer import Render
 from physmani_ms.world_model.streams import STREAM_KINDS, Stream, record_stream
 
-METHODS = ("ours", "static", "const_vel", "freegave_online", "ours_track")
+METHODS = ("ours", "static", "const_vel", "freegave_online", "ours_field")
 REPORT_HORIZONS = (1, 5, 10)
 IMAGE_METRICS = ("psnr", "ssim", "logrmse", "target_psnr")
 LPIPS_NOTE = "skipped: no --lpips-weights file given (its backbone weights cannot be fetched offline, NOTES.md Sec. 3)"
@@ -234,17 +234,17 @@ class StaticForecaster(Forecaster):
         return [Prediction(now, self.ours.attached.at(k + h), still) for h in range(1, horizons + 1)]
 
 
-class TrackForecaster(Forecaster):
-    """``ours``' reconstruction, each body moved on at the constant rigid velocity of its own
-    recent track (``predict(velocity="track")``, no f_vel): what ours' forecasts would be from its
-    tracking alone, so that the table says what f_vel adds over that."""
+class FieldForecaster(Forecaster):
+    """``ours``' own updates forecast through f_vel at the future times (``predict(velocity="field")``,
+    the paper's forecast), beside ``ours``' default, each body's own track: what f_vel's
+    forecast adds over, or loses against, that track on the same updates."""
 
     def __init__(self, name: str, ours: ModelForecaster):
         super().__init__(name)
         self.ours = ours
 
     def forecast(self, k: int, horizons: int) -> list[Prediction]:
-        return self.ours.forecast(k, horizons, velocity="track")
+        return self.ours.forecast(k, horizons, velocity="field")
 
 
 class ConstVelForecaster(Forecaster):
@@ -270,16 +270,16 @@ class ConstVelForecaster(Forecaster):
 
 
 def forecasters(methods) -> list[Forecaster]:
-    """The methods of a run, in the order they must step (``static`` and ``ours_track`` read
+    """The methods of a run, in the order they must step (``static`` and ``ours_field`` read
     ``ours``' model, which runs, unscored, when only they are asked for)."""
     out: list[Forecaster] = []
-    if {"ours", "static", "ours_track"} & set(methods):
+    if {"ours", "static", "ours_field"} & set(methods):
         ours = ModelForecaster("ours", WorldModel)
         out.append(ours)
         if "static" in methods:
             out.append(StaticForecaster("static", ours))
-        if "ours_track" in methods:
-            out.append(TrackForecaster("ours_track", ours))
+        if "ours_field" in methods:
+            out.append(FieldForecaster("ours_field", ours))
     if "const_vel" in methods:
         out.append(ConstVelForecaster("const_vel"))
     if "freegave_online" in methods:

@@ -64,7 +64,7 @@ class FreeGaveOnline(WorldModel):
         config = config or WorldModelConfig()
         # FreeGave as published: none of ours' additions (PAPER_UPDATE), and no known poses.
         super().__init__(replace(config, velocity=replace(config.velocity, static_slot=False), known_poses=False,
-                                 forecast_velocity="field", **PAPER_UPDATE), device)
+                                 **PAPER_UPDATE), device)
         self.window, self.velocity_weight = window, velocity_weight
         self.deformation = DeformationField(self.config.velocity.position_freqs, self.config.velocity.time_freqs,
                                             self.config.velocity.width).to(self.device)

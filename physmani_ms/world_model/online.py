@@ -63,9 +63,11 @@ using the segmentation ids that the Gaussians keep from the frame they were made
 - ``register_canonical`` (off by default): the canonical Gaussians of each id are moved by the
   same ICP onto frame 0's points, so that the photometric fit's few-mm offset of a small body
   from its points is not taken out, later, as a motion;
-- ``forecast_velocity="track"`` (off: ``"field"``): forecasts move each id at the constant rigid
-  velocity of its own committed track over the history (:meth:`WorldModel.track_twists`), not
-  through f_vel.
+- ``forecast_velocity="track"`` (the default; the paper's is ``"field"``): forecasts move each id
+  at the constant rigid velocity of its own committed track over the history
+  (:meth:`WorldModel.track_twists`), not through f_vel, which forecast worse than that track's
+  own extrapolation on every expert stream measured (README); f_vel still makes every update
+  and gives the velocity components.
 
 ``compile=True`` wraps the fixed-shape part of an iteration (the integration through
 ``f_weight`` and the basis, given the iteration's ``f_code`` weights, computed once per
@@ -138,7 +140,7 @@ class WorldModelConfig:
     lambda_history: float = 3.0  # weight of the history term (m), with velocity_window > 0
     divergence_factor: float = 20.0
     max_speed: float = 10.0  # m/s; an update that moves a Gaussian faster than this diverged
-    forecast_velocity: str = "field"  # "field": f_vel at the future times (the paper); "held": at the present; "track": each body's tracked motion (WorldModel.track_twists)
+    forecast_velocity: str = "track"  # "track": each body's tracked motion (WorldModel.track_twists); "field": f_vel at the future times (the paper); "held": at the present
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
     collapse_error: float = 0.01  # m ... and collapsed if the ICP onto its points moves its Gaussians this far (mean)
     relocate_error: float = 0.005  # m; an id whose Gaussians the ICP moves this far (mean) onto its points is moved; 0 = off
@@ -165,9 +167,9 @@ PRESETS: dict[str, WorldModelConfig] = {
 
 
 # Settings over a preset that turn every one of ours' additions off, leaving the paper's update
-# (known poses are off by default): preset("small", **PAPER_UPDATE).
+# and its forecast through f_vel (known poses are off by default): preset("small", **PAPER_UPDATE).
 PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, relocate_error=0.0,
-                    register_canonical=False)
+                    register_canonical=False, forecast_velocity="field")
 
 
 def preset(name: str, **overrides) -> WorldModelConfig:
