@@ -15,7 +15,7 @@
 
     .venv/bin/python benchmarks/world_model.py [--env-ids A B] [--episodes 3] [--frames 60]
 
-Writes ``<out>/world_model.{json,md}``, ``<out>/ablation.md``, ``<out>/wm_eval.{json,md}`` and
+Writes ``<out>/world_model.{json,md}``, ``<out>/bounds.md``, ``<out>/ablation.md``, ``<out>/wm_eval.{json,md}`` and
 ``<out>/<env_id>/*.png``. Each (config, episode) result is cached under ``<out>/episodes``.
 """
 
@@ -31,10 +31,12 @@ from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.world_model import report
+from physmani_ms.world_model.forecast_bounds import RULES, extrapolation_errors, true_target_centroids
 from physmani_ms.world_model.evaluation import METHODS, EvalSettings, aggregate, cached_episodes, forecasters
 from physmani_ms.world_model.online import PAPER_UPDATE, PRESETS, WorldModel, preset
 from physmani_ms.world_model.streams import record_stream
 
+HORIZONS = (1, 5, 10)
 TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
 
 
@@ -164,6 +166,27 @@ def timing_lines(timing: dict, args) -> list[str]:
     return lines
 
 
+def bounds(streams: dict, window: int) -> dict:
+    """{env_id: {rule: {h: mean error (m)}}}, the errors averaged over the task's streams."""
+    out = {}
+    for env_id, task_streams in streams.items():
+        runs = [extrapolation_errors(true_target_centroids(s), HORIZONS, window) for s in task_streams]
+        out[env_id] = {rule: {h: sum(r[rule][h] for r in runs) / len(runs) for h in HORIZONS} for rule in RULES}
+    return out
+
+
+def bounds_table(results: dict, window: int) -> str:
+    lines = [f"Extrapolations of the target's true centroid (const_vel_w: over {window} frames); error / static's error.\n",
+             "| task | static +1 / +5 / +10 (m) | " + " | ".join(f"{rule} / static, +1 / +5 / +10" for rule in RULES[1:]) + " |",
+             "|---|---|" + "---|" * (len(RULES) - 1)]
+    for env_id, r in results.items():
+        static = r["static"]
+        cells = [" / ".join(f"{static[h]:.4f}" for h in HORIZONS)]
+        cells += [" / ".join(f"{r[rule][h] / static[h]:.2f}" for h in HORIZONS) for rule in RULES[1:]]
+        lines.append(f"| {env_id.removeprefix('PhysMani').removesuffix('-v1')} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env-ids", nargs="+", default=list(TASKS))
@@ -191,6 +214,10 @@ def main() -> None:
                for env_id in tqdm(args.env_ids, desc="streams")}
     base = dict(env_ids=tuple(args.env_ids), episodes=args.episodes, seed=args.seed, frames=args.frames)
 
+    window = preset("small").velocity_window
+    bound = bounds(streams, window)
+    write_text_atomic(args.out / "bounds.md", bounds_table(bound, window))
+
     tasks = run(EvalSettings(**base, methods=tuple(args.methods)), streams, args.out, "table2", figures=True)
     combined = {"tasks": tasks}
     write_text_atomic(args.out / "wm_eval.json", json.dumps(combined, indent=2))
@@ -208,11 +235,12 @@ def main() -> None:
     timing = None if args.no_timing else cached_timing(args, streams[args.env_ids[0]][0], tasks)
     lines = [report.markdown_table(combined), "## Ablation (ours and static on the same streams)\n"]
     lines.append(ablation_table(ablation) if ablation else "(not run)\n")
+    lines += ["## Bounds: forecasts from the true past motion\n", bounds_table(bound, window)]
     lines.append("## Time per update\n")
     lines += timing_lines(timing, args) if timing else ["(not run: --no-timing)", ""]
     text = "\n".join(lines) + "\n"
     write_text_atomic(args.out / "world_model.json",
-                      json.dumps({"timing": timing, "tasks": tasks, "ablation": ablation}, indent=2))
+                      json.dumps({"timing": timing, "tasks": tasks, "ablation": ablation, "bounds": bound}, indent=2))
     write_text_atomic(args.out / "world_model.md", text)
     print(text)
 

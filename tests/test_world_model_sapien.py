@@ -7,9 +7,11 @@ import gymnasium as gym
 import pytest
 import torch
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 import physmani_ms.tasks  # noqa: F401  (registers the envs)
 from physmani_ms.experts import expert_for
+from physmani_ms.world_model.forecast_bounds import true_target_centroids
 from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
 from physmani_ms.world_model.online import WorldModel, preset
 from physmani_ms.world_model.streams import record_stream
@@ -69,6 +71,18 @@ def test_the_truth_lies_on_what_the_cameras_see(stream):
     gap, _ = cKDTree(carried.numpy()).query(seen.numpy())
     assert float(torch.tensor(gap).median()) < 0.003
     assert float((seen.mean(0) - points0.mean(0)).norm()) > 0.03
+
+
+def test_the_bounds_true_centroid_rides_on_the_cube(stream):
+    """The forecast bounds' truth: the true centroid at frame k is frame 0's, carried by the
+    cube's recorded pose (scipy's rotations, quaternions x, y, z, w): R_k R_0^T (c_0 - p_0) + p_k."""
+    centroids = true_target_centroids(stream).numpy()
+    poses = stream.poses[:, (stream.body_ids == stream.target_id).nonzero()[0, 0]].double().numpy()
+    rotations = Rotation.from_quat(poses[:, [4, 5, 6, 3]])
+    local = rotations[0].inv().apply(centroids[0] - poses[0, :3])
+    expected = rotations.apply(local) + poses[:, :3]
+    assert abs(centroids - expected).max() < 1e-5
+    assert float(torch.tensor(centroids[-1] - centroids[0]).norm()) > 0.03  # the cube moved
 
 
 def test_the_robots_links_move_as_their_recorded_poses_say(stream):
