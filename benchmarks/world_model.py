@@ -54,7 +54,7 @@ ABLATIONS = {
     "+ relocation": paper_update_with("relocate_error"),
     "all but the history term": dict(velocity_window=0),
     "all but relocation": dict(relocate_error=0.0),
-    "small (all five)": {},
+    "small (the default)": {},
     "small, relocation by translation only": dict(relocate_rotation=False),
     "small + known robot poses": dict(known_poses=True),
     "small + known robot poses, relocation by translation only": dict(known_poses=True, relocate_rotation=False),
@@ -64,10 +64,12 @@ ABLATIONS = {
     "small, points at image_size": dict(native_points=False),
     "small + canonical registration": dict(register_canonical=True),
     "small, no turn cap": dict(max_spin=1e6),
-    "small as in round 4 (points at image_size, no registration, no turn cap)":
-        dict(native_points=False, register_canonical=False, max_spin=1e6),
-    "small, relocation at 1 mm": dict(relocate_error=0.001),
-    "small, relocation at 1 mm + canonical registration": dict(relocate_error=0.001, register_canonical=True),
+    "small as in round 4 (points at image_size, no registration, no turn cap, 5 mm, no points offset)":
+        dict(native_points=False, register_canonical=False, max_spin=1e6, relocate_error=0.005, offset_points=False),
+    "small, no points offset": dict(offset_points=False),
+    "small, no points offset + canonical registration": dict(offset_points=False, register_canonical=True),
+    "small, relocation at 5 mm": dict(relocate_error=0.005),
+    "small as in round 6 (relocation at 5 mm, no points offset)": dict(relocate_error=0.005, offset_points=False),
 }
 
 

@@ -3,7 +3,8 @@ than one update's f_vel follows, has its Gaussians moved back onto its points af
 where they have fallen more than ``relocate_error`` behind; the moved state is what the model
 commits as its present (the history term's track), and f_vel, refitted to that track, holds the
 block's velocity; a turning bar is turned back onto its points (``relocate_rotation``); a block
-a few mm behind is moved only when that lag is over ``relocate_error``. Truth: the
+a few mm behind is moved only when that lag is over ``relocate_error``; with ``offset_points``
+the canonical fit's own offset from the points is not taken for a lag. Truth: the
 scene's closed-form block pose (tests/synthetic_scene.py), against a model with relocation off,
 or in translation only, on the same frames."""
 
@@ -47,10 +48,14 @@ def test_relocation_keeps_a_fast_block_on_its_points(scene):
     model, reports, errors, v = track(scene)
     _, held_reports, held_errors, _ = track(scene, relocate_error=0.0)
     assert not any(r.relocated for r in held_reports)
-    assert all(r.relocated in ([], [TARGET_ID]) and not r.collapsed for r in reports)
-    assert model.relocations == sum(len(r.relocated) for r in reports) >= 2
-    # Measured: 0.1-0.8 cm after each update with relocation, 1.3-3.0 cm without.
-    assert max(errors) < 0.01, errors
+    # At 1 mm the table (id 0), whose view the block changes as it crosses it, is relocated too.
+    assert all(set(r.relocated) <= {0, TARGET_ID} and not r.collapsed for r in reports)
+    assert sum(TARGET_ID in r.relocated for r in reports) >= 2
+    assert model.relocations == sum(len(r.relocated) for r in reports)
+    # Measured: 0.6-1.2 cm after each update with the default (0.3-1.0 cm without the points
+    # offset: the block crosses 24 cm of the cameras' views in 8 frames, so its canonical offset
+    # does not hold; round 6's 5 mm without the offset, 0.4-0.8 cm), 1.8-4.8 cm without relocation.
+    assert max(errors) < 0.015, errors
     assert sum(errors) < 0.5 * sum(held_errors), (errors, held_errors)
     assert abs(float(v[0]) - 0.6) < 0.15 and float(v[1:].norm()) < 0.15, v  # measured 0.59 m/s along x
 
@@ -80,7 +85,7 @@ def creeping():
     """A block that moves 3 mm in one frame interval (6 cm/s), at 96 px, its canonical Gaussians
     registered onto their points: this scene's photometric fit leaves them 3-5 mm off (the ICP
     moves a still block that far), which would hide a lag of 3 mm."""
-    return fitted(RigidScene(velocity=(0.06, 0.0, 0.0), size=96), register_canonical=True)
+    return fitted(RigidScene(velocity=(0.06, 0.0, 0.0), size=96), register_canonical=True, offset_points=False)
 
 
 def relocate(case, **settings):
@@ -126,14 +131,49 @@ def test_the_icp_turns_a_body_at_most_max_spin_per_frame_interval(bar):
 
 
 def test_relocate_error_is_the_lag_that_relocation_takes_out(creeping):
-    """A body left 3 mm behind its points is moved onto them with ``relocate_error`` = 1 mm and
-    left where it is with the default 5 mm (README, round 6: the lower threshold took Place Cup's
-    branch out of its slide along its own axis, but did not help tracking overall).
-    Measured: 3.0 mm before, 1.1 mm after."""
+    """A body left 3 mm behind its points is moved onto them with ``relocate_error`` = 1 mm (the
+    default since round 7) and left where it is with round 6's 5 mm. Measured: 3.0 mm before,
+    1.1 mm after."""
     truth = creeping[2]
     before, after, relocated, _ = relocate(creeping, relocate_error=0.001)
-    _, kept, kept_relocated, _ = relocate(creeping)
+    _, kept, kept_relocated, _ = relocate(creeping, relocate_error=0.005)
     initial, error = traj_err(before[0], truth), traj_err(after[0], truth)
     assert relocated == [TARGET_ID] and kept_relocated == []
     assert torch.equal(kept[0], before[0])
+    assert 0.0025 < initial < 0.0035 and error < 0.4 * initial, (initial, error)
+
+
+@pytest.fixture(scope="module")
+def still():
+    """A block that does not move, at 96 px: this scene's photometric fit leaves its Gaussians
+    3-5 mm off its points (as in ``creeping``)."""
+    scene = RigidScene(velocity=(0.0, 0.0, 0.0), size=96)
+    return fitted(scene, offset_points=False), fitted(scene, offset_points=True)
+
+
+def test_offset_points_keep_a_still_bodys_centre_where_the_fit_put_it(still):
+    """The ICP onto raw points moves a still block by the canonical fit's offset, which a 1 mm
+    threshold takes for a lag; with ``offset_points`` the points are moved back by the offset
+    measured at the canonical frame, and the block's centre stays put (the ICP may still turn
+    it within the turn cap: a cube's points leave its turns loosely held). Measured: the centre
+    3.8 mm off against 0.8 mm."""
+    raw, offset = still
+    truth = raw[2]  # the block has not moved: the truth is where its Gaussians are
+    before, moved, relocated, _ = relocate(raw, relocate_error=0.001)
+    _, kept, _, _ = relocate(offset, relocate_error=0.001)
+    assert traj_err(before[0], truth) < 1e-6
+    assert TARGET_ID in relocated and traj_err(moved[0], truth) > 0.002
+    assert traj_err(kept[0], offset[2]) < 0.3 * traj_err(moved[0], truth)
+    assert float(offset[0].point_offsets[TARGET_ID].norm()) > 0.002
+
+
+def test_offset_points_leave_a_lag_to_be_taken_out():
+    """With the offset taken out of the points instead of the Gaussians moved onto them
+    (``creeping`` is registered), a block 3 mm behind is still moved onto where it should be
+    at 1 mm: the offset hides no lag. Measured: 3.0 mm before, 1.0 mm after."""
+    case = fitted(RigidScene(velocity=(0.06, 0.0, 0.0), size=96), offset_points=True)
+    truth = case[2]
+    before, after, relocated, _ = relocate(case, relocate_error=0.001)
+    initial, error = traj_err(before[0], truth), traj_err(after[0], truth)
+    assert relocated == [TARGET_ID]
     assert 0.0025 < initial < 0.0035 and error < 0.4 * initial, (initial, error)

@@ -63,6 +63,10 @@ using the segmentation ids that the Gaussians keep from the frame they were made
 - ``register_canonical`` (off by default): the canonical Gaussians of each id are moved by the
   same ICP onto frame 0's points, so that the photometric fit's few-mm offset of a small body
   from its points is not taken out, later, as a motion;
+- ``offset_points`` (on by default since round 7): the other way round, each id's points are shifted by that
+  offset (:meth:`WorldModel._point_offsets`, measured once at the canonical frame) before the
+  point term and the ICP compare them with its Gaussians, which stay where the photometric fit
+  put them;
 - ``forecast_velocity="track"`` (the default; the paper's is ``"field"``): forecasts move each id
   at the constant rigid velocity of its own committed track over the history
   (:meth:`WorldModel.track_twists`), not through f_vel, which forecast worse than that track's
@@ -143,12 +147,13 @@ class WorldModelConfig:
     forecast_velocity: str = "track"  # "track": each body's tracked motion (WorldModel.track_twists); "field": f_vel at the future times (the paper); "held": at the present
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
     collapse_error: float = 0.01  # m ... and collapsed if the ICP onto its points moves its Gaussians this far (mean)
-    relocate_error: float = 0.005  # m; an id whose Gaussians the ICP moves this far (mean) onto its points is moved; 0 = off
+    relocate_error: float = 0.001  # m; an id whose Gaussians the ICP moves this far (mean) onto its points is moved; 0 = off
     relocate_rotation: bool = True  # relocation fits a rigid motion (False: a translation)
     max_spin: float = 2.0  # rad/s; the ICP turns an id by at most this times frame_dt per update (a thin or symmetric body's points leave big turns open)
     relocate_steps: int = 5  # ICP steps of relocation, of collapse recovery and of register_canonical
     native_points: bool = True  # the point term and the ICP take the frame's points at its own resolution (False: at image_size)
     register_canonical: bool = False  # the canonical Gaussians are moved by the ICP onto frame 0's points (README: not a clear gain)
+    offset_points: bool = True  # each id's points are shifted by its Gaussians' ICP offset from frame 0's points before the point term and the ICP take them
     compile: bool = False
     rasterizer: str | None = None  # rasterize()'s backend; None: gsplat on CUDA, native on CPU
     seed: int = 0
@@ -169,7 +174,7 @@ PRESETS: dict[str, WorldModelConfig] = {
 # Settings over a preset that turn every one of ours' additions off, leaving the paper's update
 # and its forecast through f_vel (known poses are off by default): preset("small", **PAPER_UPDATE).
 PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, relocate_error=0.0,
-                    register_canonical=False, forecast_velocity="field")
+                    register_canonical=False, offset_points=False, forecast_velocity="field")
 
 
 def preset(name: str, **overrides) -> WorldModelConfig:
@@ -270,6 +275,7 @@ class WorldModel:
         torch.manual_seed(cfg.seed)
         self.field = self._fresh_field()
         self.gaussians: Gaussians | None = None
+        self.point_offsets: dict[int, torch.Tensor] = {}  # id -> [3] m, with offset_points (seen_points)
         self.label_codes: LabelCodes | None = None  # made with the canonical Gaussians
         self.history: list[Forecast] = []  # the committed states of the last velocity_window frames, oldest first
         self.canonical_means: torch.Tensor | None = None  # g_0 [N, 3], the input of f_vel
@@ -305,9 +311,19 @@ class WorldModel:
         """The frame's back-projected points (world [M, 3] m, colours [M, 3], ids [M]; on the CPU)
         that the point term and the ICP take: at the frame's own resolution with
         ``native_points``, else at the model's ``image_size``, whose few pixels of a small target
-        (about 12 of Place Cup's branch at 64 px) leave its fit a few mm off."""
+        (about 12 of Place Cup's branch at 64 px) leave its fit a few mm off. With ``offset_points``,
+        once the canonical stage has measured them (:meth:`_point_offsets`), each id's points are
+        moved back by its offset, so that the point term and the ICP hold each body's Gaussians
+        where the photometric fit put them against its points, instead of taking that offset out
+        as if it were a motion."""
         frame = _as_frame(frame)
-        return (frame if self.config.native_points else resample(frame, self.config.image_size)).to("cpu").backproject()
+        points, colours, labels = (frame if self.config.native_points else resample(frame, self.config.image_size)).to("cpu").backproject()
+        if self.point_offsets:
+            table = torch.zeros(max(int(labels.max()) if len(labels) else 0, max(self.point_offsets)) + 1, 3)
+            for label, offset in self.point_offsets.items():
+                table[label] = offset
+            points = points - table[labels]
+        return points, colours, labels
 
     # ---- canonical stage ------------------------------------------------------------------
     def fit_canonical(self, frame: RGBDFrame | dict, known_poses: dict[int, torch.Tensor] | None = None) -> float:
@@ -341,12 +357,14 @@ class WorldModel:
                 optimizer = self._property_optimizer()
         if len(self.gaussians) < cfg.densify_to:  # densify_at at or past the last iteration
             self._split(grad_accum, cfg.densify_to - len(self.gaussians))
+        self.point_offsets = {}
         if cfg.register_canonical:
             labels = self.gaussians.labels
             means, quats = self._icp(self.seen_points(raw), {label: labels == label for label in labels.unique().tolist()})
             with torch.no_grad():
                 self.gaussians.means.copy_(means)
                 self.gaussians.quats.copy_(quats)
+        self.point_offsets = self._point_offsets(self.seen_points(raw)) if cfg.offset_points else {}
         self.canonical_means = self.gaussians.means.detach().clone()
         self.neighbours = (rigidity_neighbours(self.canonical_means, self.gaussians.labels, cfg.rigidity_neighbours)
                            if cfg.lambda_rigidity > 0 else None)
@@ -559,6 +577,17 @@ class WorldModel:
             if reason := self._step(loss, [self._refine_optimizer], losses):
                 return reason
         return None
+
+    @torch.no_grad()
+    def _point_offsets(self, seen) -> dict[int, torch.Tensor]:
+        """Per segmentation id seen in the canonical frame's points ``seen``, the mean move [3]
+        (world frame, m) of its canonical Gaussians under the ICP onto those points
+        (:meth:`_icp`): where the photometric fit put a body's Gaussian centres against its
+        visible surface (a few mm inside it, or off it on a thin body)."""
+        labels = self.gaussians.labels
+        mine = {label: labels == label for label in seen[2].unique().tolist() if bool((labels == label).any())}
+        means, _ = self._icp(seen, mine)
+        return {label: (means[m] - self.gaussians.means[m]).mean(0).detach().cpu() for label, m in mine.items()}
 
     def _observed_points(self, seen) -> tuple[torch.Tensor, torch.Tensor]:
         """Up to ``points_per_iter`` of the frame's back-projected points (``seen``) [M, 3] and their ids [M]."""
