@@ -63,10 +63,10 @@ using the segmentation ids that the Gaussians keep from the frame they were made
 - ``register_canonical`` (off by default): the canonical Gaussians of each id are moved by the
   same ICP onto frame 0's points, so that the photometric fit's few-mm offset of a small body
   from its points is not taken out, later, as a motion;
-- ``offset_points`` (on by default since round 7): the other way round, each id's points are shifted by that
-  offset (:meth:`WorldModel._point_offsets`, measured once at the canonical frame) before the
-  point term and the ICP compare them with its Gaussians, which stay where the photometric fit
-  put them;
+- ``offset_points`` (on by default since round 7): the other way round, each id's points are
+  shifted by that offset (:meth:`WorldModel._point_offsets`, measured once at the canonical
+  frame) before the point term and the ICP compare them with its Gaussians, which stay where
+  the photometric fit put them; with it, relocation runs at 1 mm (README, round 7);
 - ``forecast_velocity="track"`` (the default; the paper's is ``"field"``): forecasts move each id
   at the constant rigid velocity of its own committed track over the history
   (:meth:`WorldModel.track_twists`), not through f_vel, which forecast worse than that track's
