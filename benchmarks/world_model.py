@@ -31,12 +31,12 @@ from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.world_model import report
-from physmani_ms.world_model.forecast_bounds import RULES, extrapolation_errors, true_target_centroids
 from physmani_ms.world_model.evaluation import METHODS, EvalSettings, aggregate, cached_episodes, forecasters
+from physmani_ms.world_model.forecast_bounds import RULES, extrapolation_errors, true_target_centroids
 from physmani_ms.world_model.online import PAPER_UPDATE, PRESETS, WorldModel, preset
 from physmani_ms.world_model.streams import record_stream
 
-HORIZONS = (1, 5, 10)
+HORIZONS = (1, 5, 10)  # of the bounds (section 5)
 TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
 
 
