@@ -2,8 +2,9 @@
 target's *true* centroid from its true past, so these are the errors of a model that tracked
 perfectly and forecast by that rule, and their ratios to ``static`` those of ``wm-eval``'s
 trajectory ratio (ours / static) with perfect tracking; a model's own ratio also carries its
-tracking error, in its forecast and in static's held state alike. Where the target's motion changes after the frame a forecast starts
-from (the arm lifting the cube, a sled turning round), no extrapolation of the past sees it.
+tracking error, in its forecast and in static's held state alike. Where the target's motion
+changes after the frame a forecast starts from (the arm lifting the cube, a sled turning
+round), no extrapolation of the past sees it.
 
 Conventions: centroids [F, 3] in the world frame (m), one per frame, frame k at k * dt; a forecast
 from frame k with horizon h predicts frame k + h. The rules, with d_w = (c_k - c_{k-w}) / w:

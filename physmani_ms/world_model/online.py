@@ -357,14 +357,16 @@ class WorldModel:
                 optimizer = self._property_optimizer()
         if len(self.gaussians) < cfg.densify_to:  # densify_at at or past the last iteration
             self._split(grad_accum, cfg.densify_to - len(self.gaussians))
-        self.point_offsets = {}
+        self.point_offsets = {}  # none yet: the ICPs below take the raw points
+        seen = self.seen_points(raw) if cfg.register_canonical or cfg.offset_points else None
         if cfg.register_canonical:
             labels = self.gaussians.labels
-            means, quats = self._icp(self.seen_points(raw), {label: labels == label for label in labels.unique().tolist()})
+            means, quats = self._icp(seen, {label: labels == label for label in labels.unique().tolist()})
             with torch.no_grad():
                 self.gaussians.means.copy_(means)
                 self.gaussians.quats.copy_(quats)
-        self.point_offsets = self._point_offsets(self.seen_points(raw)) if cfg.offset_points else {}
+        if cfg.offset_points:
+            self.point_offsets = self._point_offsets(seen)
         self.canonical_means = self.gaussians.means.detach().clone()
         self.neighbours = (rigidity_neighbours(self.canonical_means, self.gaussians.labels, cfg.rigidity_neighbours)
                            if cfg.lambda_rigidity > 0 else None)
