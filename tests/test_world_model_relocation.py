@@ -4,7 +4,7 @@ where they have fallen more than ``relocate_error`` behind; the moved state is w
 commits as its present (the history term's track), and f_vel, refitted to that track, holds the
 block's velocity; a turning bar is turned back onto its points (``relocate_rotation``); a block
 a few mm behind is moved only when that lag is over ``relocate_error``; with ``offset_points``
-the canonical fit's own offset from the points is not taken for a lag. Truth: the
+the canonical fit's own offset from the points is not taken for a lag, and turns with its body. Truth: the
 scene's closed-form block pose (tests/synthetic_scene.py), against a model with relocation off,
 or in translation only, on the same frames."""
 
@@ -165,6 +165,29 @@ def test_offset_points_keep_a_still_bodys_centre_where_the_fit_put_it(still):
     assert TARGET_ID in relocated and traj_err(moved[0], truth) > 0.002
     assert traj_err(kept[0], offset[2]) < 0.3 * traj_err(moved[0], truth)
     assert float(offset[0].point_offsets[TARGET_ID].norm()) > 0.002
+
+
+def test_offset_points_turn_with_their_body(still):
+    """The offset sits in the body: once the block's Gaussians have turned by 90 deg about the
+    x axis through their centre, its points are moved back by the canonical offset turned the
+    same way (scipy's rotation), and the table's, which has not turned, by its own as it was."""
+    model = copy.deepcopy(still[1][0])
+    rows = model.gaussians.labels == TARGET_ID
+    turn = Rotation.from_euler("x", 90, degrees=True)
+    with torch.no_grad():
+        means = model.gaussians.means[rows]
+        centre = means.mean(0)
+        model.gaussians.means[rows] = torch.from_numpy(turn.apply((means - centre).double().numpy())).float() + centre
+    frame = RigidScene(velocity=(0.0, 0.0, 0.0), size=96).frame(DT)
+    raw = copy.deepcopy(model)
+    raw.point_offsets = {}
+    (points, _, labels), (moved, _, _) = raw.seen_points(frame), model.seen_points(frame)
+    offset, table_offset = (model.point_offsets[i].double().numpy() for i in (TARGET_ID, 0))
+    expected = turn.apply(offset)
+    assert np.linalg.norm(expected - offset) > 0.002  # the turn changes the offset: the check can fail
+    shift = (points - moved).double().numpy()
+    assert np.abs(shift[(labels == TARGET_ID).numpy()] - expected).max() < 1e-4
+    assert np.abs(shift[(labels == 0).numpy()] - table_offset).max() < 1e-5
 
 
 def test_offset_points_leave_a_lag_to_be_taken_out():

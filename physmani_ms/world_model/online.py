@@ -65,8 +65,9 @@ using the segmentation ids that the Gaussians keep from the frame they were made
   from its points is not taken out, later, as a motion;
 - ``offset_points`` (on by default since round 7): the other way round, each id's points are
   shifted by that offset (:meth:`WorldModel._point_offsets`, measured once at the canonical
-  frame) before the point term and the ICP compare them with its Gaussians, which stay where
-  the photometric fit put them; with it, relocation runs at 1 mm (README, round 7);
+  frame, and turned with the body since, :meth:`WorldModel._offsets_now`) before the point term
+  and the ICP compare them with its Gaussians, which stay where the photometric fit put them;
+  with it, relocation runs at 1 mm (README, rounds 7 and 8);
 - ``forecast_velocity="track"`` (the default; the paper's is ``"field"``): forecasts move each id
   at the constant rigid velocity of its own committed track over the history
   (:meth:`WorldModel.track_twists`), not through f_vel, which forecast worse than that track's
@@ -313,17 +314,27 @@ class WorldModel:
         ``native_points``, else at the model's ``image_size``, whose few pixels of a small target
         (about 12 of Place Cup's branch at 64 px) leave its fit a few mm off. With ``offset_points``,
         once the canonical stage has measured them (:meth:`_point_offsets`), each id's points are
-        moved back by its offset, so that the point term and the ICP hold each body's Gaussians
-        where the photometric fit put them against its points, instead of taking that offset out
-        as if it were a motion."""
+        moved back by its offset, turned with the body (:meth:`_offsets_now`), so that the point
+        term and the ICP hold each body's Gaussians where the photometric fit put them against its
+        points, instead of taking that offset out as if it were a motion."""
         frame = _as_frame(frame)
         points, colours, labels = (frame if self.config.native_points else resample(frame, self.config.image_size)).to("cpu").backproject()
         if self.point_offsets:
             table = torch.zeros(max(int(labels.max()) if len(labels) else 0, max(self.point_offsets)) + 1, 3)
-            for label, offset in self.point_offsets.items():
+            for label, offset in self._offsets_now().items():
                 table[label] = offset
             points = points - table[labels]
         return points, colours, labels
+
+    @torch.no_grad()
+    def _offsets_now(self) -> dict[int, torch.Tensor]:
+        """Each id's points offset (:attr:`point_offsets`, measured in the world frame at the
+        canonical frame) turned by the rotation [3, 3] that best carries the id's canonical
+        Gaussians onto its present ones (:func:`rigid_fit`): the offset sits in the body, so a
+        body that has turned since (Place Cup's branch, by 1.3 rad in 3 s) carries it round."""
+        means, canonical, labels = self.gaussians.means.detach().cpu(), self.canonical_means.cpu(), self.gaussians.labels.cpu()
+        return {label: quat_wxyz_to_matrix(rigid_fit(canonical[labels == label], means[labels == label])[0]) @ offset
+                for label, offset in self.point_offsets.items()}
 
     # ---- canonical stage ------------------------------------------------------------------
     def fit_canonical(self, frame: RGBDFrame | dict, known_poses: dict[int, torch.Tensor] | None = None) -> float:
