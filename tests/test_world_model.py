@@ -30,16 +30,18 @@ SEEDS = range(5)
 
 @pytest.fixture(scope="module")
 def translated(scene):
-    """Models of seeds 0-4 (on one thread: multi-threaded CPU reductions make the online fit
-    differ from run to run, one thread makes a seeded run reproducible), each after 6 frames of the block
-    moving at 0.3 m/s, with its target rows and update reports."""
+    """Models of seeds 0-4, each after 6 frames of the block moving at 0.3 m/s, with its target
+    rows and update reports; on one thread, since multi-threaded CPU reductions make the online
+    fit differ from run to run and one thread makes a seeded run reproducible."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    runs = []
-    for seed in SEEDS:
-        model = WorldModel(preset("small", **SYNTHETIC, seed=seed))
-        runs.append((model, *_stream(model, scene, updates=6)))
-    torch.set_num_threads(threads)
+    try:
+        runs = []
+        for seed in SEEDS:
+            model = WorldModel(preset("small", **SYNTHETIC, seed=seed))
+            runs.append((model, *_stream(model, scene, updates=6)))
+    finally:
+        torch.set_num_threads(threads)
     return runs
 
 

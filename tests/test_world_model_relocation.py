@@ -4,9 +4,9 @@ where they have fallen more than ``relocate_error`` behind; the moved state is w
 commits as its present (the history term's track), and f_vel, refitted to that track, holds the
 block's velocity; a turning bar is turned back onto its points (``relocate_rotation``); a block
 a few mm behind is moved only when that lag is over ``relocate_error``; with ``offset_points``
-the canonical fit's own offset from the points is not taken for a lag, and turns with its body. Truth: the
-scene's closed-form block pose (tests/synthetic_scene.py), against a model with relocation off,
-or in translation only, on the same frames."""
+the canonical fit's own offset from the points is not taken for a lag, and turns with its body.
+Truth: the scene's closed-form block pose (tests/synthetic_scene.py), against a model with
+relocation off, or in translation only, on the same frames."""
 
 import copy
 from dataclasses import replace
