@@ -52,6 +52,7 @@ ABLATIONS = {
     "+ point term": paper_update_with("lambda_points"),
     "+ history term": paper_update_with("velocity_window"),
     "+ relocation": paper_update_with("relocate_error"),
+    "+ Gaussians drawn at the frame's resolution": paper_update_with("native_init"),
     "all but the history term": dict(velocity_window=0),
     "all but relocation": dict(relocate_error=0.0),
     "small (the default)": {},
@@ -65,11 +66,14 @@ ABLATIONS = {
     "small + canonical registration": dict(register_canonical=True),
     "small, no turn cap": dict(max_spin=1e6),
     "small as in round 4 (points at image_size, no registration, no turn cap, 5 mm, no points offset)":
-        dict(native_points=False, register_canonical=False, max_spin=1e6, relocate_error=0.005, offset_points=False),
+        dict(native_points=False, register_canonical=False, max_spin=1e6, relocate_error=0.005, offset_points=False,
+             native_init=False),
     "small, no points offset": dict(offset_points=False),
     "small, no points offset + canonical registration": dict(offset_points=False, register_canonical=True),
     "small, relocation at 5 mm": dict(relocate_error=0.005),
-    "small as in round 6 (relocation at 5 mm, no points offset)": dict(relocate_error=0.005, offset_points=False),
+    "small as in round 6 (relocation at 5 mm, no points offset)": dict(relocate_error=0.005, offset_points=False,
+                                                                      native_init=False),
+    "small, Gaussians drawn at image_size (as until round 8)": dict(native_init=False),
 }
 
 

@@ -58,3 +58,18 @@ def test_a_forced_collapse_is_detected_counted_and_recovered(scene, label_codes)
     moved = 0.3 * UPDATES * DT  # 12 cm
     assert held_error > 0.8 * moved  # unrecovered, the block's Gaussians stay where they were
     assert error < 0.3 * moved, (error, held_error)
+
+
+def test_a_recovered_collapse_keeps_the_track(scene):
+    # Right after the recovery, the block's track over the kept history has the catch-up in it,
+    # so its track forecast carries it on at about the scene's closed-form 0.3 m/s along x (an
+    # emptied history, as until round 9, leaves no track: every id is held still).
+    model = WorldModel(preset("small", **SYNTHETIC))
+    model.fit_canonical(scene.frame(0.0))
+    force_collapse(model)
+    for k in range(1, 4):
+        if model.update(scene.frame(k * DT), k * DT).collapsed:
+            break
+    assert model.collapses == 1 and len(model.history) == k + 1
+    _, velocity = model.track_twists()[TARGET_ID]
+    assert 0.15 < float(velocity[0]) < 0.45 and abs(float(velocity[1])) < 0.05, velocity

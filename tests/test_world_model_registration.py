@@ -49,3 +49,34 @@ def test_seen_points_come_at_the_frames_own_resolution(frame):
     coarse = WorldModel(preset("small", **dict(SYNTHETIC, image_size=48), native_points=False)).seen_points(frame)
     torch.testing.assert_close(native[0], frame.backproject()[0])
     assert len(native[0]) == pytest.approx(4 * len(coarse[0]), rel=0.05)
+
+
+def pinhole_points(frame, label: int) -> np.ndarray:
+    """[M, 3] world points of the pixels of ``label`` with a depth return, by the pinhole model
+    written out here: pixel centres at integer + 0.5, OpenCV camera, world-to-camera viewmats."""
+    out = []
+    for depth, seg, K, view in zip(frame.depth.double().numpy(), frame.segmentation.numpy(), frame.Ks.double().numpy(),
+                                   frame.viewmats.double().numpy()):
+        v, u = np.nonzero((seg == label) & (depth > 0))
+        z = depth[v, u]
+        camera = np.stack([(u + 0.5 - K[0, 2]) / K[0, 0] * z, (v + 0.5 - K[1, 2]) / K[1, 1] * z, z], -1)
+        out.append((camera - view[:3, 3]) @ view[:3, :3])  # R^T (x - t), row by row
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("native_init", [True, False])
+def test_canonical_gaussians_are_drawn_from_the_frames_own_pixels(native_init):
+    # A 2 cm block: about 4x as many pixels in the 96 px frame as at the model's 48 px, where
+    # it has fewer than min_per_label (64). No canonical iterations and no split, so the
+    # Gaussians are where they were drawn.
+    frame = RigidScene(size=96, half_size=(0.01, 0.01, 0.01)).frame(0.0)
+    settings = dict(SYNTHETIC, image_size=48, canonical_iters=0, densify_to=SYNTHETIC["num_gaussians"], native_init=native_init)
+    model = WorldModel(preset("small", **settings))
+    model.fit_canonical(frame)
+    drawn = model.gaussians.means[model.gaussians.labels == TARGET_ID].detach().double().numpy()
+    native, coarse = pinhole_points(frame, TARGET_ID), pinhole_points(model.prepare(frame), TARGET_ID)
+    assert len(coarse) < 64 <= len(native), (len(coarse), len(native))
+    source = native if native_init else coarse
+    assert len(drawn) >= min(64, len(source))
+    nearest = np.sqrt(((drawn[:, None] - source[None]) ** 2).sum(-1)).min(1)
+    assert nearest.max() < 1e-5, nearest.max()

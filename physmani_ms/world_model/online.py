@@ -15,7 +15,8 @@ Times are seconds of sim time since the canonical frame. Frames are resampled to
 at that resolution (:meth:`WorldModel.prepare`); the point term and the ICP below take the
 frame's points at its own resolution (``native_points``, :meth:`WorldModel.seen_points`).
 
-Canonical stage: N Gaussians from the frame's depth (Appendix A.1), ``canonical_iters``
+Canonical stage: N Gaussians from the frame's depth (Appendix A.1; with ``native_init``, its
+points at the frame's own resolution, below), ``canonical_iters``
 iterations of Eq. 4 on ``canonical_views`` random views each, and at ``densify_at`` one split
 of the Gaussians with the largest accumulated position gradients, so that exactly
 ``densify_to`` remain. The count never changes after that, so every update has static shapes.
@@ -68,6 +69,10 @@ using the segmentation ids that the Gaussians keep from the frame they were made
   frame, and turned with the body since, :meth:`WorldModel._offsets_now`) before the point term
   and the ICP compare them with its Gaussians, which stay where the photometric fit put them;
   with it, relocation runs at 1 mm (README, rounds 7 and 8);
+- ``native_init`` (on by default since round 9): the canonical Gaussians are drawn from the
+  frame's points at its own resolution, not at ``image_size``, so that a small body gets its
+  ``min_per_label`` Gaussians (Place Cup's branch: 20 from its pixels at 64 px, 59 at 128 px);
+  with 20, the ICP along the thin branch is nearly free over +-4 mm and it slid about 1 cm;
 - ``forecast_velocity="track"`` (the default; the paper's is ``"field"``): forecasts move each id
   at the constant rigid velocity of its own committed track over the history
   (:meth:`WorldModel.track_twists`), not through f_vel, which forecast worse than that track's
@@ -153,6 +158,7 @@ class WorldModelConfig:
     max_spin: float = 2.0  # rad/s; the ICP turns an id by at most this times frame_dt per update (a thin or symmetric body's points leave big turns open)
     relocate_steps: int = 5  # ICP steps of relocation, of collapse recovery and of register_canonical
     native_points: bool = True  # the point term and the ICP take the frame's points at its own resolution (False: at image_size)
+    native_init: bool = True  # the canonical Gaussians are drawn from the frame's points at its own resolution (False: at image_size)
     register_canonical: bool = False  # the canonical Gaussians are moved by the ICP onto frame 0's points (README: not a clear gain)
     offset_points: bool = True  # each id's points are shifted by its Gaussians' ICP offset from frame 0's points before the point term and the ICP take them
     compile: bool = False
@@ -175,7 +181,7 @@ PRESETS: dict[str, WorldModelConfig] = {
 # Settings over a preset that turn every one of ours' additions off, leaving the paper's update
 # and its forecast through f_vel (known poses are off by default): preset("small", **PAPER_UPDATE).
 PAPER_UPDATE = dict(label_codes=False, lambda_points=0.0, lambda_rigidity=0.0, velocity_window=0, relocate_error=0.0,
-                    register_canonical=False, offset_points=False, forecast_velocity="field")
+                    register_canonical=False, offset_points=False, native_init=False, forecast_velocity="field")
 
 
 def preset(name: str, **overrides) -> WorldModelConfig:
@@ -348,7 +354,7 @@ class WorldModel:
         raw = _as_frame(frame)
         frame = self.prepare(raw)
         self._check_known(known_poses)
-        self.gaussians = Gaussians.from_frame(frame.to("cpu"), cfg.num_gaussians, generator=self.generator,
+        self.gaussians = Gaussians.from_frame((raw if cfg.native_init else frame).to("cpu"), cfg.num_gaussians, generator=self.generator,
                                               init_scale=cfg.init_scale, min_per_label=cfg.min_per_label).to(self.device)
         self.viewmats, self.Ks = frame.viewmats, frame.Ks
         self.width, self.height = frame.size
@@ -672,14 +678,17 @@ class WorldModel:
         - collapsed: ids on the static slot (:meth:`on_static_slot`) whose Gaussians the steps
           move more than ``collapse_error`` in the mean. Their code logits are also set back to
           their initial pattern (with :class:`LabelCodes`, the id's row; without, the whole of
-          ``f_code`` is re-initialised), and the history starts again, since f_vel's track up
-          to the collapse is wrong; ``collapses`` counts them;
+          ``f_code`` is re-initialised); ``collapses`` counts them;
         - relocated (with ``relocate_error`` > 0): ids not on the static slot whose Gaussians the
-          steps move more than ``relocate_error`` in the mean. The committed present becomes the
-          moved state and f_vel is refitted to that track (:meth:`_fit_history`);
-          ``relocations`` counts them. An id on the static slot is never relocated: if it has
-          moved, that is a collapse, which relocation would hide, and if it has not, its shift
-          is the nearest-point offsets' bias where the view of it changes.
+          steps move more than ``relocate_error`` in the mean; ``relocations`` counts them.
+
+        After either, the committed present becomes the moved state, so that the track over the
+        history has the catch-up in it, and f_vel is refitted to that track
+        (:meth:`_fit_history`). The history is kept: until round 9 a collapse emptied it, and
+        with it every other id's track forecast for the next updates (a robot link collapses a
+        few times in a Place Cup episode). An id on the static slot is never relocated: if it has
+        moved, that is a collapse, which relocation would hide, and if it has not, its shift is
+        the nearest-point offsets' bias where the view of it changes.
 
         Both take the whole ICP's move, since one step underestimates a motion: most of a body's
         points still lie near some of its Gaussians. The other ids are left where they were."""
@@ -703,9 +712,8 @@ class WorldModel:
         elif collapsed:
             self._reset_label_codes(collapsed)
         if collapsed:
-            self.history = [self.current()]
             log.warning("world model at t=%.3f s: ids %s had collapsed onto the static slot; recovered", self.time, collapsed)
-        elif relocated:
+        if collapsed or relocated:
             self.history[-1] = self.current()
             self._fit_history()
         self.collapses += len(collapsed)
