@@ -354,7 +354,8 @@ class WorldModel:
         raw = _as_frame(frame)
         frame = self.prepare(raw)
         self._check_known(known_poses)
-        self.gaussians = Gaussians.from_frame((raw if cfg.native_init else frame).to("cpu"), cfg.num_gaussians, generator=self.generator,
+        drawn_from = raw if cfg.native_init else frame
+        self.gaussians = Gaussians.from_frame(drawn_from.to("cpu"), cfg.num_gaussians, generator=self.generator,
                                               init_scale=cfg.init_scale, min_per_label=cfg.min_per_label).to(self.device)
         self.viewmats, self.Ks = frame.viewmats, frame.Ks
         self.width, self.height = frame.size
