@@ -12,6 +12,9 @@
    rasterisers, and ``compile=True``) and ``paper`` (its canonical stage shortened to
    ``--paper-canonical-iters``, which leaves the Gaussian count and the update's cost as they
    are); freegave-online's time per update over ours', from (3).
+5. **Bounds** (written first; ``--bounds-only`` stops there): extrapolations of the target's
+   true centroid, and a spin-blind tracker where the target has a spin axis
+   (:mod:`physmani_ms.world_model.forecast_bounds`).
 
     .venv/bin/python benchmarks/world_model.py [--env-ids A B] [--episodes 3] [--frames 60]
 
@@ -27,12 +30,13 @@ from dataclasses import asdict
 from pathlib import Path
 
 import torch
+from mani_skill.utils.registration import REGISTERED_ENVS
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.world_model import report
 from physmani_ms.world_model.evaluation import METHODS, EvalSettings, aggregate, cached_episodes, forecasters
-from physmani_ms.world_model.forecast_bounds import RULES, extrapolation_errors, true_target_centroids
+from physmani_ms.world_model.forecast_bounds import RULES, extrapolation_errors, spin_blind_errors, true_target_centroids
 from physmani_ms.world_model.online import PAPER_UPDATE, PRESETS, WorldModel, preset
 from physmani_ms.world_model.streams import record_stream
 
@@ -172,23 +176,45 @@ def timing_lines(timing: dict, args) -> list[str]:
     return lines
 
 
+def spin_axis(env_id: str) -> tuple[float, float, float] | None:
+    """The task's ``moving_target_spin_axis`` (body frame; None: every turn of its target shows)."""
+    return REGISTERED_ENVS[env_id].cls.moving_target_spin_axis
+
+
 def bounds(streams: dict, window: int) -> dict:
-    """{env_id: {rule: {h: mean error (m)}}}, the errors averaged over the task's streams."""
+    """{env_id: {rule: {h: mean error (m)}}}, the errors averaged over the task's streams; for a
+    task whose target has a spin axis, also ``"spin_blind"``: :func:`spin_blind_errors` averaged."""
+    mean = lambda values: sum(values) / len(values)
     out = {}
     for env_id, task_streams in streams.items():
-        runs = [extrapolation_errors(true_target_centroids(s), HORIZONS, window) for s in task_streams]
-        out[env_id] = {rule: {h: sum(r[rule][h] for r in runs) / len(runs) for h in HORIZONS} for rule in RULES}
+        true = [true_target_centroids(s) for s in task_streams]
+        runs = [extrapolation_errors(c, HORIZONS, window) for c in true]
+        out[env_id] = {rule: {h: mean([r[rule][h] for r in runs]) for h in HORIZONS} for rule in RULES}
+        axis = spin_axis(env_id)
+        if axis is not None:
+            blind = [spin_blind_errors(c, true_target_centroids(s, spin_axis=axis), HORIZONS, window)
+                     for c, s in zip(true, task_streams)]
+            out[env_id]["spin_blind"] = {"tracking": mean([b["tracking"] for b in blind]),
+                                         **{part: {h: mean([b[part][h] for b in blind]) for h in HORIZONS}
+                                            for part in ("forecast", "static")}}
     return out
 
 
 def bounds_table(results: dict, window: int) -> str:
-    lines = [f"Extrapolations of the target's true centroid (const_vel_w: over {window} frames); error / static's error.\n",
-             "| task | static +1 / +5 / +10 (m) | " + " | ".join(f"{rule} / static, +1 / +5 / +10" for rule in RULES[1:]) + " |",
-             "|---|---|" + "---|" * (len(RULES) - 1)]
+    lines = [f"Extrapolations of the target's true centroid (const_vel_w: over {window} frames); error / static's error. "
+             "Spin-blind: a tracker that knows the target's every pose but its turn about its own symmetry axis "
+             "(`moving_target_spin_axis`), with perfect foresight otherwise; its error at the present (a floor of "
+             "tracking) and its forecasts' error over its own state held still (a floor of ours / static).\n",
+             "| task | static +1 / +5 / +10 (m) | " + " | ".join(f"{rule} / static, +1 / +5 / +10" for rule in RULES[1:])
+             + " | spin-blind: present (m); over its static, +1 / +5 / +10 |",
+             "|---|---|" + "---|" * len(RULES)]
     for env_id, r in results.items():
         static = r["static"]
         cells = [" / ".join(f"{static[h]:.4f}" for h in HORIZONS)]
         cells += [" / ".join(f"{r[rule][h] / static[h]:.2f}" for h in HORIZONS) for rule in RULES[1:]]
+        blind = r.get("spin_blind")
+        cells.append(f"{blind['tracking']:.4f}; " + " / ".join(f"{blind['forecast'][h] / blind['static'][h]:.2f}" for h in HORIZONS)
+                     if blind else "no spin axis")
         lines.append(f"| {env_id.removeprefix('PhysMani').removesuffix('-v1')} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -207,6 +233,7 @@ def main() -> None:
     parser.add_argument("--paper-frames", type=int, default=4)
     parser.add_argument("--paper-canonical-iters", type=int, default=350)
     parser.add_argument("--paper-torch", action="store_true", help="also time paper with the torch rasteriser")
+    parser.add_argument("--bounds-only", action="store_true", help="write bounds.md (section 5) and stop")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/world_model"))
     args = parser.parse_args()
     bad = [m for m in args.methods if m not in METHODS]
@@ -223,6 +250,9 @@ def main() -> None:
     window = preset("small").velocity_window
     bound = bounds(streams, window)
     write_text_atomic(args.out / "bounds.md", bounds_table(bound, window))
+    if args.bounds_only:
+        print(bounds_table(bound, window))
+        return
 
     tasks = run(EvalSettings(**base, methods=tuple(args.methods)), streams, args.out, "table2", figures=True)
     combined = {"tasks": tasks}

@@ -1,10 +1,13 @@
 """The extrapolation bounds against closed forms: a uniformly accelerated centroid, whose
-extrapolation errors follow from c(t) = c0 + v t + a t^2 / 2 by hand."""
+extrapolation errors follow from c(t) = c0 + v t + a t^2 / 2 by hand; and the spin-blind pose
+against scipy's rotations, composed from a known swing and twist."""
 
+import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.forecast_bounds import extrapolation_errors
+from physmani_ms.world_model.forecast_bounds import extrapolation_errors, without_spin
 
 DT, FRAMES = 0.05, 40
 
@@ -43,3 +46,22 @@ def test_uniform_acceleration_leaves_each_rule_its_closed_form_error(window):
 def test_too_short_a_stream_is_refused_with_its_length():
     with pytest.raises(ValueError, match="12 frames"):
         extrapolation_errors(torch.zeros(12, 3), (1, 5, 10), window=5)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_spin_blind_pose_keeps_the_swing_and_drops_the_twist_about_the_body_axis(seed):
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    normal = np.cross(axis, rng.normal(size=3))  # an axis of swing, perpendicular to the body's
+    normal /= np.linalg.norm(normal)
+    start = Rotation.random(random_state=seed)
+    swing = Rotation.from_rotvec(normal * rng.uniform(0.1, 1.5))
+    twist = Rotation.from_rotvec(axis * rng.uniform(0.3, 2.5))
+    now = start * swing * twist  # in the body's own frame: the twist about its axis, then the swing
+    wxyz = lambda r: torch.tensor(np.roll(r.as_quat(), 1))  # scipy's xyzw -> wxyz
+    blind = without_spin(wxyz(start), wxyz(now), torch.tensor(axis))
+    expected = (start * swing).as_matrix()
+    got = Rotation.from_quat(np.roll(blind.numpy(), -1)).as_matrix()
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+    assert np.linalg.norm((now.as_matrix() - expected)) > 0.1  # the twist was there to drop

@@ -12,7 +12,9 @@ Conventions (all tasks)
   variant defaults to 1, the High variant to ``HIGH_SPEED_SCALE``; everything else is identical.
 - ``moving_target`` is the Actor or Link whose motion the robot must anticipate; its segmentation
   id is ``moving_target.per_scene_id``. The ``state``/``state_dict`` obs include its pose and
-  velocity.
+  velocity. ``moving_target_spin_axis`` (body frame) is the axis about which it is a solid of
+  revolution, so that no camera sees it turn about it, or None (the world model's bounds,
+  ``world_model/forecast_bounds.py``).
 - Batched: tensors have a leading env dim; step code has no per-env Python loops, so the GPU sim
   with ``num_envs > 1`` runs the same code as the CPU sim.
 """
@@ -119,6 +121,7 @@ class PhysManiEnv(BaseEnv):
     fixture_center_range: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.08), (-0.08, 0.08))
     fixture_base_z: float = 0.001  # m, carrier bottom sits 1 mm above the table
     default_speed_scale: float = 1.0
+    moving_target_spin_axis: tuple[float, float, float] | None = None  # body frame; module docstring
 
     camera_size: int = 128
     human_camera_size: int = 512

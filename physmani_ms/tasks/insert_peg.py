@@ -41,6 +41,7 @@ class InsertPegEnv(RotatingPhysManiEnv):
     insert_tolerance = 0.014
     insert_depth = 0.02
     ring_region = ((-0.26, -0.18), (-0.15, 0.15))
+    moving_target_spin_axis = (0.0, 0.0, 1.0)  # the peg, a cylinder about its link's z
     max_dense_reward = 4.0
 
     def _build_fixture_carrier(self, builder, carrier):
