@@ -46,7 +46,7 @@ def run(scene, recover: bool, **settings):
 @pytest.mark.parametrize("label_codes", [True, False], ids=["label codes", "f_code alone"])
 def test_a_forced_collapse_is_detected_counted_and_recovered(scene, label_codes):
     model, reports, static, error = run(scene, recover=True, label_codes=label_codes)
-    # The ICP's move sees the block's shift once it is over collapse_error (1 cm; the block moves
+    # The ICP's move sees the block's shift once it is over collapse_error (5 mm; the block moves
     # 1.5 cm a frame): measured at the first update.
     detected = [k for k, r in enumerate(reports, start=1) if r.collapsed]
     assert detected and detected[0] <= 2, detected

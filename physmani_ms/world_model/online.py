@@ -152,7 +152,7 @@ class WorldModelConfig:
     max_speed: float = 10.0  # m/s; an update that moves a Gaussian faster than this diverged
     forecast_velocity: str = "track"  # "track": each body's tracked motion (WorldModel.track_twists); "field": f_vel at the future times (the paper); "held": at the present
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
-    collapse_error: float = 0.01  # m ... and collapsed if the ICP onto its points moves its Gaussians this far (mean)
+    collapse_error: float = 0.005  # m ... and collapsed if the ICP onto its points moves its Gaussians this far (mean; 0.01 until round 9)
     relocate_error: float = 0.001  # m; an id whose Gaussians the ICP moves this far (mean) onto its points is moved; 0 = off
     relocate_rotation: bool = True  # relocation fits a rigid motion (False: a translation)
     max_spin: float = 2.0  # rad/s; the ICP turns an id by at most this times frame_dt per update (a thin or symmetric body's points leave big turns open)
