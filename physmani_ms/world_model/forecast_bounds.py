@@ -24,8 +24,10 @@ a turntable, ``PhysManiEnv.moving_target_spin_axis``) shows nothing of its turn 
 yet the truth of ``wm-eval`` attaches its points to its body, so that turn moves their true
 centroid (by 2 r sin(theta / 2) for a centroid r off the axis, turned by theta).
 :func:`spin_blind_errors` scores a tracker that knows the target's every pose but that turn
-(:func:`without_spin`): its error at the present is a floor of any model's tracking error, and
-its forecasts' ratio to its own state held still the floor of ``wm-eval``'s ratio to static.
+(:func:`without_spin`): its error at the present is a floor of the tracking error of a model
+that knows the target only from what the cameras see of it, and its forecasts' ratio to its own
+state held still that model's floor of ``wm-eval``'s ratio to static. (A model could beat it
+only by a prior, e.g. that a body carried round by a turntable turns with it.)
 """
 
 from __future__ import annotations
