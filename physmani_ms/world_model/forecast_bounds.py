@@ -99,15 +99,12 @@ def true_target_centroids(stream: Stream, image_size: int | None = 64, spin_axis
     ``image_size``, as ``wm-eval`` sees them), each attached to the target's body there; with
     ``spin_axis`` [3] (body frame), under the target's spin-blind poses (:func:`without_spin`)."""
     truth = EpisodeTruth(stream, image_size)
-    points = truth.target_points[0]
-    ids = torch.full((len(points),), stream.target_id)
-    attached = truth.attach(points, ids)
-    if spin_axis is None:
-        return torch.stack([attached.at(k).double().mean(0) for k in range(len(truth))])
-    q0, axis = stream.body_poses(0, ids[:1])[0, 3:], torch.as_tensor(spin_axis)
-    centroids = []
-    for k in range(len(truth)):
-        pose = stream.body_poses(k, ids[:1])[0].double()
-        blind = torch.cat([pose[:3], without_spin(q0, pose[3:], axis)])
-        centroids.append(attached.attachment.at(blind.expand(len(points), 7)).double().mean(0))
-    return torch.stack(centroids)
+    points, target = truth.target_points[0], torch.tensor([stream.target_id])
+    attachment = truth.attach(points, target.expand(len(points))).attachment
+    q0 = stream.body_poses(0, target)[0, 3:]
+
+    def pose(k: int) -> torch.Tensor:
+        p = stream.body_poses(k, target)[0].double()
+        return p if spin_axis is None else torch.cat([p[:3], without_spin(q0, p[3:], torch.as_tensor(spin_axis))])
+
+    return torch.stack([attachment.at(pose(k).expand(len(points), 7)).double().mean(0) for k in range(len(truth))])
