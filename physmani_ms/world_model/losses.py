@@ -61,13 +61,16 @@ def point_loss(means: torch.Tensor, labels: torch.Tensor, observed: torch.Tensor
                cap: float = 0.05) -> torch.Tensor:
     """Mean distance (m) from each observed point [M, 3] to the nearest Gaussian ``means``
     [N, 3] of its own segmentation id, each distance capped at ``cap``; observed points whose
-    id no Gaussian has are left out."""
+    id no Gaussian has are left out. Gathers by repeated indices here and in
+    :func:`rigidity_loss` use ``index_select``, whose CPU backward sums in a fixed order; plain
+    indexing's backward (``index_put_`` with accumulation) sums in parallel in no fixed order,
+    and the updates of two runs then drift apart (tests/test_world_model_reproducible.py)."""
     keep = torch.isin(observed_labels, labels)
     observed, observed_labels = observed[keep], observed_labels[keep]
     if len(observed) == 0:
         return means.sum() * 0.0
     idx = nearest_same_label(observed, observed_labels, means, labels)
-    return torch.linalg.norm(means[idx] - observed.to(means), dim=-1).clamp_max(cap).mean()
+    return torch.linalg.norm(means.index_select(0, idx) - observed.to(means), dim=-1).clamp_max(cap).mean()
 
 
 def rigidity_neighbours(means: torch.Tensor, labels: torch.Tensor, k: int) -> torch.Tensor:
@@ -86,7 +89,8 @@ def rigidity_neighbours(means: torch.Tensor, labels: torch.Tensor, k: int) -> to
 
 def rigidity_loss(means: torch.Tensor, canonical: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
     """Mean |(|x_i - x_j|) - (|x0_i - x0_j|)| (m) over each Gaussian i and its canonical
-    ``neighbours`` [N, k] j: zero for any rigid motion of every neighbourhood."""
-    now = torch.linalg.norm(means[:, None] - means[neighbours], dim=-1)
+    ``neighbours`` [N, k] j: zero for any rigid motion of every neighbourhood (gathered by
+    ``index_select``, as in :func:`point_loss`)."""
+    now = torch.linalg.norm(means[:, None] - means.index_select(0, neighbours.reshape(-1)).view(*neighbours.shape, 3), dim=-1)
     then = torch.linalg.norm(canonical[:, None] - canonical[neighbours], dim=-1)
     return (now - then).abs().mean()

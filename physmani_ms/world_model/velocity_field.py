@@ -136,7 +136,9 @@ class VelocityField(nn.Module):
 class LabelCodes(nn.Module):
     """Learned code logits per segmentation id, shared by the Gaussians of that id: ``forward()``
     is [N, K (+ 1)], each Gaussian's row of its label's logits (zero at the start), added to
-    ``f_code``'s logits, so that one body's Gaussians can pick their slots together."""
+    ``f_code``'s logits, so that one body's Gaussians can pick their slots together. The rows are
+    gathered by ``index_select``, whose CPU backward sums a label's gradient in a fixed order
+    (:func:`losses.point_loss` says why)."""
 
     def __init__(self, labels: torch.Tensor, slots: int):
         super().__init__()
@@ -145,4 +147,4 @@ class LabelCodes(nn.Module):
         self.logits = nn.Parameter(torch.zeros(len(ids), slots, device=labels.device))
 
     def forward(self) -> torch.Tensor:
-        return self.logits[self.index]
+        return self.logits.index_select(0, self.index)
