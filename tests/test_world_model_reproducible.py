@@ -5,8 +5,9 @@ each point's nearest Gaussian, the rigidity neighbourhoods) is an ``index_put_``
 accumulation, whose CPU kernel sums in parallel in no fixed order; the field's gradients then
 differed at 1e-13, Adam's normalisation made that 1e-8 in its parameters within the first
 iteration, and on a Place Cup stream the Gaussians of two runs were 3 cm apart after 5 updates.
-Truth: the first model's own Gaussians; the check fails with indexing in place of
-``index_select`` in ``LabelCodes`` and the point and rigidity terms."""
+Truth: the first model's own Gaussians; the check fails (3 runs in 3) with the rigidity term's
+gather by plain indexing, and did not fail with only the point term's or only ``LabelCodes``'
+(one run each)."""
 
 import torch
 
