@@ -1,6 +1,6 @@
 """The closed-loop evaluation harness: the expert policy scores as ``physmani-ms expert`` does;
-keyposes are reached in the simulator, latency holds the arm for exactly ceil(L / 50 ms) steps,
-planning failures hold and are counted; 1 and 2 workers, shards + merge and a run killed with
+timed keyposes are reached in the simulator at their steps, latency holds the arm for exactly
+ceil(L / 50 ms) steps, planning failures hold and are counted; 1 and 2 workers, shards + merge and a run killed with
 SIGKILL and resumed all give the same per-episode results as one uninterrupted run."""
 
 import json
@@ -18,16 +18,17 @@ import pytest
 import torch
 
 from physmani_ms.cli import main
-from physmani_ms.eval.closed_loop import GRIP_STEPS, run_keypose_episodes
+from physmani_ms.eval.actions import TimedAction
+from physmani_ms.eval.closed_loop import run_closed_loop
 from physmani_ms.eval.harness import evaluate, jobs
 from physmani_ms.eval.settings import EvalSettings
 from physmani_ms.eval.latency import Latency
-from physmani_ms.eval.policies import KeyposeCommand, KeyposePolicy
+from physmani_ms.eval.policies import TimedPolicy
 from physmani_ms.eval.report import merge_summaries
 from physmani_ms.experts.runner import evaluate_expert
 
 ENV_ID = "PhysManiPickCube-v1"
-TIMING = ("wall_s", "planning_s", "measured_latency_ms")
+TIMING = ("wall_s", "planning_s", "measured_latency_ms", "executor_ms_per_step")
 
 
 def _results(summary: dict) -> list[dict]:
@@ -53,20 +54,21 @@ class ActionLog(gym.Wrapper):
         return super().step(action)
 
 
-class FixedKeyposes(KeyposePolicy):
-    """Returns the given keyposes in order, one per query, then holds."""
+class FixedKeyposes(TimedPolicy):
+    """Keyposes ``(pose, gripper_open, due step)`` in order: at each query, the first one not
+    yet due; none once all are past (the arm holds)."""
 
-    def __init__(self, commands):
-        self.commands = commands
+    def __init__(self, keyposes):
+        super().__init__("keypose", 16)
+        self.keyposes = keyposes
 
     def reset(self, seeds, env_id):
-        self.given, self.tcp_at_query = 0, []
+        self.tcp_at_query = {}
 
-    def query(self, task, obs, env_ids):
-        self.tcp_at_query.append(task.agent.tcp_pose.raw_pose[0].cpu().numpy())
-        command = self.commands[min(self.given, len(self.commands) - 1)]
-        self.given += 1
-        return [command]
+    def query(self, task, obs, env_ids, step, proprio):
+        self.tcp_at_query[step] = task.agent.tcp_pose.raw_pose[0].cpu().numpy()
+        ahead = next(((p, o, due) for p, o, due in self.keyposes if due > step), None)
+        return [TimedAction() if ahead is None else TimedAction.keypose(ahead[0], ahead[1], ahead[2] - step)]
 
 
 def _pose(p):
@@ -88,31 +90,30 @@ def test_expert_policy_scores_as_physmani_ms_expert(tmp_path):
 
 @pytest.mark.parametrize("latency_ms", [0, 250])
 def test_keyposes_are_reached_after_the_charged_latency(latency_ms):
-    """Two keyposes: the sim's TCP reaches each (within 1 cm, checked on the sim's own pose),
-    the arm's command does not change for ceil(L / 50 ms) steps after the first query, and the
-    closing keypose closes the fingers."""
+    """Two timed keyposes, a due at step 25 and b (closing) at step 45 (the untimed paths take
+    18 and 9 steps): the arm's command does
+    not change for ceil(L / 50 ms) steps after the first query; the loop queries every 10 steps
+    and at each arrival; the sim's own TCP is within 1 cm of a at its arrival and of b at the
+    end, and the closing keypose closes the fingers from the step after its arrival."""
     a, b = _pose([0.0, 0.1, 0.2]), _pose([0.05, -0.05, 0.12])
-    policy = FixedKeyposes([KeyposeCommand(a, True), KeyposeCommand(b, False)])
+    policy = FixedKeyposes([(a, True, 25), (b, False, 45)])
     env = _env()
     try:
-        record = run_keypose_episodes(env, policy, ENV_ID, [0], 10, Latency.parse(str(latency_ms)))[0]
+        record = run_closed_loop(env, policy, ENV_ID, [0], 10, Latency.parse(str(latency_ms)))[0]
         delay = math.ceil(latency_ms / 50)
         assert record["charged_latency_steps"][0] == delay
         actions = np.stack(env.actions)
         np.testing.assert_allclose(actions[:delay, :7], np.tile(env.reset_qpos, (delay, 1)), atol=1e-6)
         assert np.abs(actions[delay + 1, :7] - env.reset_qpos).max() > 1e-4  # moving once it arrives
-        # The second query comes once keypose a is reached (or 10 steps after the first).
-        second = record["decision_steps"][1]
-        assert 0 < second - record["decision_steps"][0] <= 10
-        if second - record["decision_steps"][0] < 10:
-            np.testing.assert_allclose(policy.tcp_at_query[1][:3], a[:3], atol=0.01)
-        # b is held to the end of the episode: the sim's TCP is there, the fingers closed.
+        assert record["decision_steps"][:7] == [0, 10, 20, 25, 30, 40, 45]
+        np.testing.assert_allclose(policy.tcp_at_query[25][:3], a[:3], atol=0.01)
+        np.testing.assert_allclose(policy.tcp_at_query[45][:3], b[:3], atol=0.01)
         tcp = env.unwrapped.agent.tcp_pose.raw_pose[0].numpy()
         np.testing.assert_allclose(tcp[:3], b[:3], atol=0.01)
         assert abs(abs(float(np.dot(tcp[3:], b[3:]))) - 1) < 1e-3
-        assert (actions[-GRIP_STEPS:, 7] == -1).all()
+        assert (actions[:45, 7] == 1).all() and (actions[45:, 7] == -1).all()
         assert env.unwrapped.agent.robot.get_qpos()[0, 7:].sum() < 0.03  # fingers closed (on nothing)
-        assert record["planning_failures"] == 0 and record["steps"] == len(actions)
+        assert record["planning_failures"] == record["late_arrivals"] == 0 and record["steps"] == len(actions)
     finally:
         env.close()
 
@@ -121,13 +122,12 @@ def test_a_planning_failure_holds_the_arm_and_is_counted():
     far = _pose([1.5, 0.0, 0.2])  # 2 m from the robot's base: out of reach
     env = _env()
     try:
-        record = run_keypose_episodes(env, FixedKeyposes([KeyposeCommand(far, True)]), ENV_ID, [0], 10,
-                                      Latency.parse("0"))[0]
+        record = run_closed_loop(env, FixedKeyposes([(far, True, 10_000)]), ENV_ID, [0], 10, Latency.parse("0"))[0]
         actions = np.stack(env.actions)
         assert np.abs(actions[:, :7] - actions[0, :7]).max() == 0  # held still throughout
         queries = len(record["decision_steps"])
         assert record["planning_failures"] == queries == math.ceil(record["steps"] / 10)
-        assert not record["success"] and record["failure"] == f"task not solved ({queries} planning failures)"
+        assert not record["success"] and record["failure"] == "planning failure"
     finally:
         env.close()
 
@@ -139,8 +139,9 @@ def test_latency_in_steps():
 
 
 def test_one_and_two_workers_give_the_same_episodes(tmp_path):
-    one = evaluate(EvalSettings((ENV_ID,), "0-3", "expert-keyposes"), tmp_path / "one.json", progress=False)
-    two = evaluate(EvalSettings((ENV_ID,), "0-3", "expert-keyposes", workers=2), tmp_path / "two.json",
+    env_ids = (ENV_ID, "PhysManiPlaceCupHigh-v1")
+    one = evaluate(EvalSettings(env_ids, "0-1", "expert-keyposes", "keypose"), tmp_path / "one.json", progress=False)
+    two = evaluate(EvalSettings(env_ids, "0-1", "expert-keyposes", "keypose", workers=2), tmp_path / "two.json",
                    progress=False)
     assert _results(one) == _results(two)
     assert {e["success"] for e in one["episodes"]} == {True, False}  # these seeds show both outcomes
@@ -198,6 +199,9 @@ def test_resuming_with_other_settings_is_refused(tmp_path):
     (["--shard", "2/2"], "invalid shard '2/2'"),
     (["--latency", "soon"], "invalid latency 'soon'"),
     (["--num-envs", "8", "--policy", "random"], "num_envs=8 needs the GPU sim"),
+    (["--latency", "250", "--horizon", "12"], "invalid horizon 12 for query_every 10 and a latency of 5 steps"),
+    (["--policy", "expert-keyposes"], "policy 'expert-keyposes' answers in keyposes, not action 'chunk'"),
+    (["--action", "dense"], "invalid action 'dense'; allowed: chunk, keypose"),
 ])
 def test_bad_eval_input_is_one_line(argv, needle, tmp_path, capsys):
     if "--num-envs" in argv and torch.cuda.is_available():
@@ -233,14 +237,14 @@ class PointCloudProbe(FixedKeyposes):
 
     obs_mode = "pointcloud"
 
-    def query(self, task, obs, env_ids):
+    def query(self, task, obs, env_ids, step, proprio):
         cloud = obs["pointcloud"]
         target = int(task.moving_target.per_scene_id[0])
         on_target = (cloud["segmentation"][0, :, 0] == target) & (cloud["xyzw"][0, :, 3] > 0)
         self.seen.append(dict(obs_tcp=obs["extra"]["tcp_pose"][0].numpy(), tcp=task.agent.tcp_pose.raw_pose[0].numpy(),
                               target_points=cloud["xyzw"][0, on_target, :3].numpy(),
                               target=task.moving_target.pose.p[0].numpy()))
-        return super().query(task, obs, env_ids)
+        return super().query(task, obs, env_ids, step, proprio)
 
     def reset(self, seeds, env_id):
         super().reset(seeds, env_id)
@@ -250,11 +254,11 @@ class PointCloudProbe(FixedKeyposes):
 def test_a_point_cloud_policy_sees_the_stepping_env_at_each_query():
     """The loop steps in state mode and renders only at queries, through an observer env set
     to the stepping env's state: what the policy sees is where the arm and target are."""
-    policy = PointCloudProbe([KeyposeCommand(_pose([0.0, 0.1, 0.2]), True), KeyposeCommand(_pose([0.05, 0.0, 0.15]), True)])
+    policy = PointCloudProbe([(_pose([0.0, 0.1, 0.2]), True, 40), (_pose([0.05, 0.0, 0.15]), True, 80)])
     env = _env()
     observer = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
     try:
-        record = run_keypose_episodes(env, policy, ENV_ID, [0], 10, Latency.parse("0"), observer)[0]
+        record = run_closed_loop(env, policy, ENV_ID, [0], 10, Latency.parse("0"), observer)[0]
     finally:
         env.close()
         observer.close()

@@ -136,7 +136,7 @@ def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):
     """A world_model checkpoint in the closed loop: the Gaussians and components it is given at
     each query are those of a world model run over every one of the stepping env's states since
     reset (rendered in a fresh point-cloud env), and the update runs at every step."""
-    from physmani_ms.eval.closed_loop import run_keypose_episodes
+    from physmani_ms.eval.closed_loop import run_closed_loop
     from physmani_ms.eval.latency import Latency
     from physmani_ms.eval.policies import CheckpointPolicy
     from physmani_ms.policy.config import preset
@@ -162,7 +162,7 @@ def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):
     env = gym.make(ENV_ID, obs_mode="state", control_mode="pd_joint_pos", render_backend="none", max_episode_steps=7)
     observer = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos", max_episode_steps=7)
     try:
-        run_keypose_episodes(env, policy, ENV_ID, [3], 3, Latency.parse("0"), observer)
+        run_closed_loop(env, policy, ENV_ID, [3], 3, Latency.parse("0"), observer)
     finally:
         env.close()
         observer.close()

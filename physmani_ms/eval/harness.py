@@ -28,7 +28,8 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
-from physmani_ms.eval.closed_loop import run_keypose_episodes
+from physmani_ms.eval.actions import check_action
+from physmani_ms.eval.closed_loop import run_closed_loop
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import StepPolicy, make_policy
 from physmani_ms.eval.report import summarize, write_summary
@@ -38,19 +39,22 @@ from physmani_ms.tasks.base import check_env_ids
 from physmani_ms.tasks.drop_hoop import VARIANTS
 
 VIDEO_SIZE = 256  # px, side of the --video frames (the tasks' human camera)
+CONTROL_TIMESTEP = 0.05  # s, one env step of every task (tasks/base.py: 20 Hz control)
 
 
 def check_settings(settings: EvalSettings) -> None:
     """One-line ValueErrors for bad values, before any env is built."""
     check_env_ids(list(settings.env_ids))
     for env_id in settings.env_ids:
-        make_policy(settings.policy, env_id)
+        make_policy(settings.policy, env_id, settings.action, settings.horizon)
     parse_seeds(settings.seeds)
-    Latency.parse(settings.latency)
+    latency = Latency.parse(settings.latency)
     parse_shard(settings.shard)
     for name in ("query_every", "workers", "num_envs"):
         if getattr(settings, name) < 1:
             raise ValueError(f"invalid {name} {getattr(settings, name)}; allowed: an int >= 1")
+    check_action(settings.action, settings.horizon, settings.query_every,
+                 None if latency.ms is None else latency.steps(0.0, CONTROL_TIMESTEP))
     if settings.variant is not None:
         if settings.variant not in VARIANTS:
             raise ValueError(f"invalid variant {settings.variant!r}; allowed: {', '.join(VARIANTS)}")
@@ -61,7 +65,7 @@ def check_settings(settings: EvalSettings) -> None:
     if settings.num_envs > 1 and not torch.cuda.is_available():
         raise ValueError(f"num_envs={settings.num_envs} needs the GPU sim, and CUDA is not available; "
                          "use num_envs=1 with --workers W on CPU")
-    if settings.num_envs > 1 and settings.policy in ("expert", "expert-keyposes"):
+    if settings.num_envs > 1 and settings.policy in ("expert", "expert-trajectory", "expert-keyposes"):
         raise ValueError(f"policy {settings.policy!r} runs the expert on the CPU sim, one env at a time; "
                          "use num_envs=1 (with --workers W)")
 
@@ -123,7 +127,7 @@ def make_eval_env(env_id: str, obs_mode: str, settings: EvalSettings, video_dir:
 
 def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_dir: Path | None) -> list[dict]:
     """Evaluate ``seeds`` of ``env_id`` in one env (one seed per sub-env); their records."""
-    policy = make_policy(settings.policy, env_id)
+    policy = make_policy(settings.policy, env_id, settings.action, settings.horizon)
     start = time.perf_counter()
     env = make_eval_env(env_id, "state", settings, video_dir)
     rendered = not isinstance(policy, StepPolicy) and policy.obs_mode != "state"
@@ -134,10 +138,12 @@ def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_di
             success, steps, failure = policy.run(env)
             records = [dict(env_id=env_id, seed=seeds[0], success=success, steps=steps, failure=failure,
                             decision_steps=[], charged_latency_steps=[], measured_latency_ms=[],
-                            planning_s=None, planning_failures=0)]
+                            planning_s=None, planning_failures=0, planned_segments=0, late_arrivals=0,
+                            late_steps=0, ik_steps=0, ik_error_mm=[], ik_error_deg=[],
+                            executor_ms_per_step=None)]
         else:
-            records = run_keypose_episodes(env, policy, env_id, seeds, settings.query_every,
-                                           Latency.parse(settings.latency), observer)
+            records = run_closed_loop(env, policy, env_id, seeds, settings.query_every,
+                                      Latency.parse(settings.latency), observer)
         if video_dir is not None:
             env.flush_video(name=f"{env_id}_seed{seeds[0]:06d}" + (f"-{seeds[-1]:06d}" if len(seeds) > 1 else ""))
     finally:

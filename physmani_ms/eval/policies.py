@@ -1,20 +1,25 @@
 """The policies the evaluation harness runs, behind two interfaces.
 
-- :class:`KeyposePolicy`: queried by the harness's closed loop (``closed_loop.py``) for the next
-  keypose of each env it names; the harness plans to it and executes it. ``query(task, obs,
-  env_ids)`` gets the batched observation (``obs_mode`` of the policy, leading env dimension)
-  and returns one :class:`KeyposeCommand` per env id, in order. Policies here: ``random``
-  (the lower bound), ``expert-keyposes`` (the expert's own keyposes of the same seed, the
-  keypose path's upper bound) and a trained checkpoint (``physmani-ms train``'s ``.pt``, on
-  point-cloud observations). A policy with ``observes_every_step`` also gets
-  ``observe(task, obs, step)`` at reset (step 0) and after every step, before any query there:
-  the ``world_model`` dynamics source runs the world model on every frame.
+- :class:`TimedPolicy`: queried by the harness's closed loop (``closed_loop.py``) for a timed
+  action (``actions.py``: its step, frame and unit conventions) for each env it names; the loop
+  executes it on time. ``query(task, obs, env_ids, step, proprio)`` gets the batched
+  observation (``obs_mode`` of the policy, leading env dimension), the step of the query and
+  each asking env's proprioception history, and returns one :class:`TimedAction` per env id, in
+  order, of the protocol (``chunk`` or ``keypose``) and chunk length (``horizon``) it was made
+  with. Policies here: ``random`` (the lower bound), ``expert-trajectory`` (the expert's own
+  commanded TCP targets of the same seed, the chunk protocol's ceiling), ``expert-keyposes``
+  (its keyposes with their steps, the keypose protocol's ceiling) and a trained checkpoint
+  (``physmani-ms train``'s ``.pt``, on point-cloud observations). A policy with
+  ``observes_every_step`` also gets ``observe(task, obs, step)`` at reset (step 0) and after
+  every step, before any query there: the ``world_model`` dynamics source runs the world model
+  on every frame.
 - :class:`StepPolicy`: acts at every step itself, with its own tracking. The only one is
   ``expert``, the privileged scripted expert (the upper bound), which needs one env
   (``num_envs == 1``) and reads the true state.
 
-Conventions: poses are world-frame TCP poses ``[7]`` (p xyz in m, q wxyz); ``gripper_open`` is
-the gripper command once the pose is reached, True open.
+The expert ceilings run the expert first, on the same seed in a fresh CPU env
+(:func:`record_expert`). A fixture's motion depends only on sim time and the seed, so a loop
+that executes on time replays the expert's interaction; what it loses is the executor's.
 """
 
 from __future__ import annotations
@@ -26,38 +31,30 @@ import numpy as np
 import torch
 
 from physmani_ms.data.instructions import instruction_for
+from physmani_ms.eval.actions import ACTIONS, TimedAction
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.base import down_pose
-from physmani_ms.experts.planning import angle_between
 from physmani_ms.experts.runner import make_expert_env
 from physmani_ms.policy.dynamics import WorldModelDynamics
 from physmani_ms.world_model.gaussians import RGBDFrame
 
-POLICY_NAMES = ("expert", "expert-keyposes", "random")
+POLICY_NAMES = ("expert", "expert-trajectory", "expert-keyposes", "random")
 
 RANDOM_WORKSPACE = ((-0.3, 0.25), (-0.3, 0.3), (0.02, 0.35))
 """m, world x, y, z ranges of the random policy's keyposes: the table area the tasks use, in
 front of the robot (its base is at x = -0.615)."""
 
-REACHED_POSITION = 0.015  # m, TCP to keypose, for expert-keyposes to move on to the next one
-REACHED_ANGLE = 0.15  # rad
 
-
-@dataclass
-class KeyposeCommand:
-    """The next keypose of one env: TCP pose [7] (world p xyz + q wxyz), the gripper command
-    once there (True open); ``pose=None`` holds the arm where it is."""
-
-    pose: np.ndarray | None
-    gripper_open: bool
-
-
-class KeyposePolicy:
-    """Base of the keypose policies: :meth:`reset` at each episode start, then :meth:`query`."""
+class TimedPolicy:
+    """Base of the closed-loop policies: :meth:`reset` at each episode start, then :meth:`query`.
+    ``action`` is the protocol it answers in and ``horizon`` the chunk length J."""
 
     name = ""
     obs_mode = "state"
     observes_every_step = False
+
+    def __init__(self, action: str = "chunk", horizon: int = 16):
+        self.action, self.horizon = action, horizon
 
     def reset(self, seeds: list[int], env_id: str) -> None:
         """A new episode in each env, with these seeds (one per env)."""
@@ -65,7 +62,14 @@ class KeyposePolicy:
     def observe(self, task, obs: dict, step: int) -> None:
         """The observation after ``step`` env steps (0: the reset), if ``observes_every_step``."""
 
-    def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
+    def record_extras(self, env: int) -> dict:
+        """Fields this policy adds to env ``env``'s episode record (none by default)."""
+        return {}
+
+    def query(self, task, obs: dict, env_ids: list[int], step: int, proprio: np.ndarray) -> list[TimedAction]:
+        """Timed actions for ``env_ids``, queried at ``step``; ``proprio`` [len(env_ids), 3, 8]
+        is each one's TCP pose and finger opening (m) at steps t - 2q, t - q and t (clamped at 0;
+        q the query spacing), oldest first, as the dataset's samples have it."""
         raise NotImplementedError
 
 
@@ -93,80 +97,118 @@ class ExpertPolicy(StepPolicy):
         return outcome.success, outcome.steps, outcome.failure
 
 
-class RandomPolicy(KeyposePolicy):
-    """Keyposes drawn uniformly in :data:`RANDOM_WORKSPACE`, pointing down at a uniform yaw,
-    the gripper open or closed with probability 1/2; each env's draws depend only on its seed."""
+class RandomPolicy(TimedPolicy):
+    """One pose per query drawn uniformly in :data:`RANDOM_WORKSPACE`, pointing down at a
+    uniform yaw, the gripper open or closed with probability 1/2; a keypose due ``query_every``
+    steps later, or a chunk holding that pose. Each env's draws depend only on its seed."""
 
     name = "random"
 
     def reset(self, seeds: list[int], env_id: str) -> None:
         self.rngs = [np.random.default_rng(seed) for seed in seeds]
 
-    def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
-        commands = []
+    def query(self, task, obs, env_ids, step, proprio) -> list[TimedAction]:
+        actions = []
         for i in env_ids:
             rng = self.rngs[i]
             p = [rng.uniform(*RANDOM_WORKSPACE[axis]) for axis in range(3)]
             pose = down_pose(p, yaw=rng.uniform(-math.pi / 2, math.pi / 2))
-            commands.append(KeyposeCommand(np.concatenate([pose.p, pose.q]), bool(rng.random() < 0.5)))
-        return commands
+            pose, gripper_open = np.concatenate([pose.p, pose.q]), bool(rng.random() < 0.5)
+            if self.action == "keypose":
+                actions.append(TimedAction.keypose(pose, gripper_open, self.horizon))
+            else:
+                actions.append(TimedAction.chunk(np.tile(pose, (self.horizon, 1)), [gripper_open] * self.horizon))
+        return actions
 
 
-class ExpertKeyposePolicy(KeyposePolicy):
-    """The expert reduced to keyposes: the keyposes the expert recorded on the same seed (run
-    first in a fresh CPU env), given in order; it moves on to the next one once the observed
-    TCP is within :data:`REACHED_POSITION` and :data:`REACHED_ANGLE` of the current one. What
-    the keypose path loses against the expert's own tracking on moving targets."""
+@dataclass
+class ExpertRecording:
+    """What the expert did on one seed: its keyposes, and at every step s its commanded TCP
+    target ``waypoints[s - 1]`` [7] (forward kinematics of its ``pd_joint_pos`` target) and
+    gripper command ``gripper_open[s - 1]``."""
+
+    keyposes: list[Keypose]
+    success: bool
+    steps: int
+    waypoints: np.ndarray  # [steps, 7]
+    gripper_open: np.ndarray  # [steps] bool
+    actions: np.ndarray  # [steps, 8]
+
+
+def record_expert(env_id: str, seed: int) -> ExpertRecording:
+    """Run the expert of ``env_id`` on ``seed`` in a fresh CPU env and keep what it commanded."""
+    env = make_expert_env(env_id)
+    try:
+        env.reset(seed=seed)
+        expert = expert_for(env_id)(env)
+        outcome = expert.run()
+        waypoints = expert.arm.tcp_poses(outcome.actions[:, :7])
+    finally:
+        env.close()
+    return ExpertRecording(outcome.keyposes, outcome.success, outcome.steps, waypoints, outcome.actions[:, 7] > 0,
+                           outcome.actions)
+
+
+class ExpertTrajectoryPolicy(TimedPolicy):
+    """The expert's commanded TCP targets: at a query at step t, those of steps t + 1 ... t + J
+    of the expert's recording on the same seed (fewer near its end; the arm then holds). The
+    chunk protocol's ceiling."""
+
+    name = "expert-trajectory"
+
+    def reset(self, seeds: list[int], env_id: str) -> None:
+        self.recordings = [record_expert(env_id, seed) for seed in seeds]
+
+    def record_extras(self, env: int) -> dict:
+        """The expert's own outcome on the seed, for a paired comparison."""
+        return dict(expert_success=self.recordings[env].success, expert_steps=self.recordings[env].steps)
+
+    def query(self, task, obs, env_ids, step, proprio) -> list[TimedAction]:
+        actions = []
+        for i in env_ids:
+            rec = self.recordings[i]
+            rows = slice(step, min(step + self.horizon, len(rec.waypoints)))
+            offsets = np.arange(rows.start, rows.stop) - step + 1
+            actions.append(TimedAction(offsets, rec.waypoints[rows], rec.gripper_open[rows]))
+        return actions
+
+
+class ExpertKeyposePolicy(ExpertTrajectoryPolicy):
+    """The expert's keyposes with their steps: at a query at step t, the first keypose the
+    expert recorded after step t on the same seed, due at its recorded step (none once past the
+    last: the arm holds). The keypose protocol's ceiling."""
 
     name = "expert-keyposes"
 
-    def reset(self, seeds: list[int], env_id: str) -> None:
-        self.keyposes: list[list[Keypose]] = []
-        for seed in seeds:
-            env = make_expert_env(env_id)
-            try:
-                env.reset(seed=seed)
-                self.keyposes.append(expert_for(env_id)(env).run().keyposes)
-            finally:
-                env.close()
-        self.index = [0] * len(seeds)
-
-    def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
-        tcp = task.agent.tcp_pose.raw_pose.cpu().numpy()
-        commands = []
+    def query(self, task, obs, env_ids, step, proprio) -> list[TimedAction]:
+        actions = []
         for i in env_ids:
-            keyposes = self.keyposes[i]
-            if not keyposes:
-                commands.append(KeyposeCommand(None, True))
-                continue
-            current = keyposes[min(self.index[i], len(keyposes) - 1)]
-            if self.index[i] < len(keyposes) - 1 and _reached(tcp[i], current.tcp_pose):
-                self.index[i] += 1
-                current = keyposes[self.index[i]]
-            commands.append(KeyposeCommand(np.asarray(current.tcp_pose, dtype=np.float64), current.gripper_open))
-        return commands
+            ahead = next((k for k in self.recordings[i].keyposes if k.step > step), None)
+            actions.append(TimedAction() if ahead is None else
+                           TimedAction.keypose(ahead.tcp_pose, ahead.gripper_open, ahead.step - step))
+        return actions
 
 
-def _reached(tcp: np.ndarray, pose: np.ndarray) -> bool:
-    return (float(np.linalg.norm(tcp[:3] - pose[:3])) < REACHED_POSITION
-            and angle_between(tcp[3:].astype(np.float64), pose[3:].astype(np.float64)) < REACHED_ANGLE)
-
-
-class CheckpointPolicy(KeyposePolicy):
+class CheckpointPolicy(TimedPolicy):
     """A trained keypose policy (``physmani-ms train``'s checkpoint): point-cloud observations,
-    the episode's instruction (``data/instructions.py``, by seed) and the TCP at this and the two
-    previous queries (the first repeated) as its proprioception history, as in training; with
-    the checkpoint's ``oracle`` dynamics, the live simulator's velocities; with ``world_model``,
-    one online world model per env, fitted on the reset frame and updated on every step's frame
-    (its update time is not charged as latency: it runs between queries, as PhysMani's does)."""
+    the episode's instruction (``data/instructions.py``, by seed) and the loop's proprioception
+    history (steps t - 2q, t - q, t), as in training; with the checkpoint's ``oracle`` dynamics,
+    the live simulator's velocities; with ``world_model``, one online world model per env, fitted
+    on the reset frame and updated on every step's frame (its update time is not charged as
+    latency: it runs between queries, as PhysMani's does). Today's model predicts the next
+    keypose without its time, so it answers in the ``keypose`` protocol only, due one step after
+    the query: the loop gets there as soon as the joint limits allow."""
 
     obs_mode = "pointcloud"
-    HISTORY = 3
 
-    def __init__(self, path: str, env_id: str):
+    def __init__(self, path: str, env_id: str, action: str = "keypose", horizon: int = 16):
         from physmani_ms.policy.train import load_checkpoint, load_policy
 
         state = load_checkpoint(path)
+        if action != "keypose":
+            raise ValueError(f"checkpoint {path!r} predicts untimed keyposes, not action {action!r}; "
+                             "allowed: --action keypose")
+        super().__init__(action, horizon)
         if env_id not in state["tasks"]:
             raise ValueError(f"checkpoint {path!r} was trained on {', '.join(state['tasks'])}, not {env_id!r}")
         self.name, self.model = path, load_policy(state)
@@ -175,7 +217,6 @@ class CheckpointPolicy(KeyposePolicy):
     def reset(self, seeds: list[int], env_id: str) -> None:
         self.seeds = seeds
         self.instructions = [instruction_for(env_id, seed) for seed in seeds]
-        self.history: list[list[torch.Tensor]] = [[] for _ in seeds]
         self.generator = torch.Generator().manual_seed(seeds[0])  # the flow noise: one stream per episode batch
         self.world_models = ([WorldModelDynamics(self.model.config.world_model_preset) for _ in seeds]
                              if self.observes_every_step else [])
@@ -184,37 +225,41 @@ class CheckpointPolicy(KeyposePolicy):
         for i, dynamics in enumerate(self.world_models):
             dynamics.observe(RGBDFrame.from_maniskill_pointcloud(obs, i), step)
 
-    def query(self, task, obs: dict, env_ids: list[int]) -> list[KeyposeCommand]:
+    def query(self, task, obs, env_ids, step, proprio) -> list[TimedAction]:
         from physmani_ms.policy.features import oracle_dynamics
         from physmani_ms.policy.observation import from_pointcloud_obs
 
         full = from_pointcloud_obs(obs)
         if self.model.config.dynamics == "oracle":
-            full = oracle_dynamics(task, full, self.model.config.dynamics_points, self.seeds,
-                                   int(task.elapsed_steps.max()))
+            full = oracle_dynamics(task, full, self.model.config.dynamics_points, self.seeds, step)
         elif self.model.config.dynamics == "world_model":
             features = [dynamics.features() for dynamics in self.world_models]
             full.gaussians = torch.stack([g for g, _ in features]).to(full.xyz.device)
             full.components = torch.stack([c for _, c in features]).to(full.xyz.device)
-        current = full.proprio[:, -1].cpu()  # [N, 8]
-        for i in env_ids:
-            self.history[i] = (self.history[i] or [current[i]] * self.HISTORY)[1:] + [current[i]]
         picked = full.select(env_ids)
-        picked.proprio = torch.stack([torch.stack(self.history[i]) for i in env_ids]).to(picked.xyz.device)
+        picked.proprio = torch.as_tensor(proprio, dtype=torch.float32, device=picked.xyz.device)
         device = next(self.model.parameters()).device
         keyposes = self.model.select_action(picked.to(device), [self.instructions[i] for i in env_ids],
                                             self.generator).cpu().numpy()
-        return [KeyposeCommand(k[:7].astype(np.float64), bool(k[7] > 0.5)) for k in keyposes]
+        return [TimedAction.keypose(k[:7].astype(np.float64), bool(k[7] > 0.5), 1) for k in keyposes]
 
 
-def make_policy(name: str, env_id: str) -> KeyposePolicy | StepPolicy:
-    """The policy called ``name`` (one of :data:`POLICY_NAMES`, or a checkpoint file) for ``env_id``."""
+def make_policy(name: str, env_id: str, action: str = "chunk", horizon: int = 16) -> TimedPolicy | StepPolicy:
+    """The policy called ``name`` (one of :data:`POLICY_NAMES`, or a checkpoint file) for
+    ``env_id``, answering in protocol ``action`` (:data:`~physmani_ms.eval.actions.ACTIONS`)
+    with chunks of ``horizon`` waypoints."""
+    if action not in ACTIONS:
+        raise ValueError(f"invalid action {action!r}; allowed: {', '.join(ACTIONS)}")
     if name == "expert":
         return ExpertPolicy(env_id)
-    if name == "random":
-        return RandomPolicy()
-    if name == "expert-keyposes":
-        return ExpertKeyposePolicy()
     if name.endswith(".pt"):
-        return CheckpointPolicy(name, env_id)
-    raise ValueError(f"unknown policy {name!r}; allowed: {', '.join(POLICY_NAMES)} or a checkpoint file (.pt)")
+        return CheckpointPolicy(name, env_id, action, horizon)
+    policies = {"random": RandomPolicy, "expert-trajectory": ExpertTrajectoryPolicy,
+                "expert-keyposes": ExpertKeyposePolicy}
+    if name not in policies:
+        raise ValueError(f"unknown policy {name!r}; allowed: {', '.join(POLICY_NAMES)} or a checkpoint file (.pt)")
+    if name == "expert-trajectory" and action != "chunk":
+        raise ValueError("policy 'expert-trajectory' answers in chunks, not action 'keypose'; allowed: --action chunk")
+    if name == "expert-keyposes" and action != "keypose":
+        raise ValueError("policy 'expert-keyposes' answers in keyposes, not action 'chunk'; allowed: --action keypose")
+    return policies[name](action, horizon)

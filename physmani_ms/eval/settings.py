@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-RESULT_SETTINGS = ("policy", "latency", "query_every", "speed_scale", "variant")
+RESULT_SETTINGS = ("policy", "action", "horizon", "latency", "query_every", "speed_scale", "variant")
 """The settings an episode's result depends on: a resumed run must have the same ones."""
 
 
@@ -14,12 +14,18 @@ class EvalSettings:
     seeds: str = "0-9"
     """Seeds: 'A-B' (inclusive), 'A,B,C' or a mix."""
     policy: str = "expert"
-    """expert (the scripted expert, acting per step), expert-keyposes (its keyposes through the
-    planner) or random (random keyposes)."""
+    """expert (the scripted expert, acting per step), expert-trajectory (its commanded TCP
+    targets of the same seed, as chunks), expert-keyposes (its keyposes with their steps),
+    random, or a checkpoint (.pt)."""
+    action: str = "chunk"
+    """The timed action protocol: chunk (J waypoints, one per step, tracked by IK) or keypose
+    (the next keypose and its step, planned to arrive then)."""
+    horizon: int = 16
+    """J, the waypoints of a chunk (16 = 800 ms); at least query_every + the latency's steps."""
     latency: str = "0"
     """Milliseconds charged per policy query in sim time (ceil(L / 50) steps), or 'measured'."""
     query_every: int = 10
-    """Steps between policy queries (sooner when the keypose is reached)."""
+    """Steps between policy queries (keypose: also at each arrival)."""
     speed_scale: float | None = None
     """Override every task's fixture speed scale."""
     variant: str | None = None

@@ -11,6 +11,8 @@ Conventions
 - A :class:`Keypose` is recorded at the step at which the expert reaches it: ``step`` is the
   number of env steps taken so far, ``tcp_pose`` the TCP's actual pose there, and
   ``gripper_open`` the gripper command from then on.
+- Every action sent is kept in :attr:`ExpertOutcome.actions` ``[steps, 8]``: row ``s - 1`` is
+  the action of env step ``s``, the one that takes the env from ``s - 1`` to ``s`` steps taken.
 - A planning failure raises :class:`PlanningFailed` inside :meth:`Expert.solve`;
   :meth:`Expert.run` turns it, and the end of the episode, into a failed :class:`ExpertOutcome`.
 """
@@ -58,6 +60,7 @@ class ExpertOutcome:
     steps: int
     keyposes: list[Keypose] = field(default_factory=list)
     failure: str = ""  # empty on success; else why: a planning failure or the episode's end
+    actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 8)))  # [steps, 8], see the module docstring
 
 
 @dataclass
@@ -103,7 +106,7 @@ class Expert:
     # ------------------------------------------------------------------ episode
     def run(self) -> ExpertOutcome:
         """Act from the env's current (freshly reset) state until the script ends, then settle."""
-        self.steps, self.keyposes, self.success = 0, [], False
+        self.steps, self.keyposes, self.success, self.actions = 0, [], False, []
         self.gripper = OPEN
         self.target = self.qpos()
         failure = ""
@@ -116,7 +119,8 @@ class Expert:
             failure = str(err)
         if not self.success and not failure:
             failure = "task not solved"
-        return ExpertOutcome(self.success, self.steps, self.keyposes, "" if self.success else failure)
+        return ExpertOutcome(self.success, self.steps, self.keyposes, "" if self.success else failure,
+                             np.asarray(self.actions, dtype=np.float64).reshape(-1, 8))
 
     def solve(self) -> None:
         raise NotImplementedError
@@ -201,6 +205,7 @@ class Expert:
     def step(self, arm_target: np.ndarray) -> None:
         self.target = arm_target
         action = np.concatenate([arm_target, [self.gripper]]).astype(np.float32)
+        self.actions.append(action)
         _, _, terminated, truncated, info = self.env.step(action)
         self.steps += 1
         self.success = bool(info["success"][0])

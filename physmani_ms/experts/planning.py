@@ -60,7 +60,12 @@ class JointPath:
     def slowed(self, factor: float) -> JointPath:
         """The same path taken ``factor`` (>= 1) times slower: rows resampled linearly, so joint
         velocities fall by ``factor`` and accelerations by its square."""
-        steps = np.linspace(0.0, self.num_steps - 1, int(round((self.num_steps - 1) * factor)) + 1)
+        return self.resampled(int(round((self.num_steps - 1) * factor)) + 1)
+
+    def resampled(self, num_steps: int) -> JointPath:
+        """The same path in ``num_steps`` rows (linear in time between its rows), from its first
+        row to its last: ``num_steps`` above :attr:`num_steps` takes it slower."""
+        steps = np.linspace(0.0, self.num_steps - 1, num_steps)
         rows = np.arange(self.num_steps)
         return JointPath(np.stack([np.interp(steps, rows, joint) for joint in self.positions.T], axis=1))
 
@@ -108,6 +113,12 @@ class ArmPlanner:
         local = model.get_link_pose(self._tcp_index)
         return self.base * sapien.Pose(p=local[:3], q=local[3:])
 
+    def tcp_poses(self, arm_qpos: np.ndarray) -> np.ndarray:
+        """Forward kinematics of many joint vectors ``arm_qpos`` [n, 7]: TCP poses [n, 7]
+        (world p xyz + q wxyz)."""
+        poses = [self.tcp_pose(row) for row in np.asarray(arm_qpos, dtype=np.float64).reshape(-1, ARM_DOF)]
+        return np.array([np.concatenate([pose.p, pose.q]) for pose in poses]).reshape(-1, 7)
+
     def ik(self, pose: sapien.Pose, seed: np.ndarray, tolerance: float = 2e-3) -> np.ndarray | None:
         """Joint positions [7] that put the TCP at ``pose``, found by damped-least-squares IK
         from ``seed`` (so consecutive targets give consecutive, smooth solutions); ``None`` if
@@ -122,6 +133,11 @@ class ArmPlanner:
         reached = self.tcp_pose(qpos)
         error = np.linalg.norm(reached.p - pose.p) + angle_between(reached.q, pose.q)
         return qpos if error < tolerance else None
+
+    def hits_table(self, arm_qpos: np.ndarray) -> bool:
+        """Does the arm at ``arm_qpos`` [7] touch the table's collision cloud (the clearance the
+        planner keeps from the table top)?"""
+        return bool(self.planner.check_for_env_collision(qpos=self._full(arm_qpos), with_point_cloud=True))
 
     def clear_of(self, positions: np.ndarray, points_at, radius: float) -> bool:
         """Is the arm clear at every row ``k`` of ``positions`` [n, 7] of
