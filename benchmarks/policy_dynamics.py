@@ -31,7 +31,7 @@ from pathlib import Path
 import torch
 
 from physmani_ms.atomic_io import write_text_atomic
-from physmani_ms.data.dataset import KeyposeDataset
+from physmani_ms.data.dataset import DemoDataset
 from physmani_ms.policy.config import preset
 from physmani_ms.policy.features import cost_table, world_model_dir
 from physmani_ms.policy.train import keypose_errors, load_policy, train, write_features
@@ -63,7 +63,7 @@ def main() -> None:
               episodes=episodes, init=stage1 / "best.pt")
         runs[f"stage 2 ({source})"] = run
 
-    val = KeyposeDataset(args.data, "val", args.env_ids, history=3, episodes=args.val_episodes)
+    val = DemoDataset(args.data, "val", args.env_ids, history=3, episodes=args.val_episodes)
     rows = {}
     for name, run in runs.items():
         model = load_policy(run / "best.pt")

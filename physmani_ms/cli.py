@@ -182,8 +182,9 @@ class Collect:
     all_tasks: bool = False
     """Collect every task (ignores --env-id)."""
     num_success: int = 160
-    observations: str = "keyposes"
-    """Frames to render: keyposes (step 0 + each keypose), all (every step) or none."""
+    observations: str = "every:10"
+    """Frames to render: every:K (steps 0, K, 2K, ...; every:10 is the loop's query spacing), all
+    (every step), keyposes (step 0 + each keypose) or none."""
 
 
 @dataclass
@@ -192,8 +193,10 @@ class DatasetInfo:
 
     root: tyro.conf.Positional[Path]
     fix: bool = False
-    """First rewrite (atomically) each trajectory.json that records the collection's
-    render_backend, which ManiSkill's replay_trajectory cannot convert to rendered obs modes."""
+    """First bring older task folders up to date (atomically): rewrite each trajectory.json that
+    records the collection's render_backend, which ManiSkill's replay_trajectory cannot convert
+    to rendered obs modes, and add the timed labels (commanded TCP targets, gripper commands,
+    proprioception per step) from the recorded actions where they are missing."""
 
 
 @dataclass
@@ -294,14 +297,14 @@ def _train(args: Train) -> None:
 
 
 def _wm_features(args: WmFeatures) -> None:
-    from physmani_ms.data.dataset import KeyposeDataset
+    from physmani_ms.data.dataset import DemoDataset
     from physmani_ms.policy.config import preset
     from physmani_ms.policy.features import cost_table
     from physmani_ms.policy.train import write_features
 
     config = preset("small", dynamics="world_model", world_model_preset=args.world_model_preset)
     samples = [s for split in args.splits
-               for s in KeyposeDataset(args.data, split, list(args.env_ids) or None, episodes=args.episodes).samples]
+               for s in DemoDataset(args.data, split, list(args.env_ids) or None, episodes=args.episodes).samples]
     costs = write_features(config, samples)
     print(f"computed {len(costs)} episodes ({len({s[:2] for s in samples}) - len(costs)} were cached)")
     print(cost_table(sorted({task_dir for task_dir, _, _ in samples}), args.world_model_preset))
@@ -324,8 +327,8 @@ def _dataset_info(args: DatasetInfo) -> None:
 
     dirs = task_dirs(args.root)
     for task_dir in dirs if args.fix else ():
-        if fix_task(task_dir):
-            print(f"fixed: {task_dir / 'trajectory.json'} (env_kwargs without render_backend)")
+        for fixed in fix_task(task_dir):
+            print(f"fixed: {fixed}")
     print(summary_table([validate_task(d) for d in dirs]))
 
 

@@ -16,7 +16,7 @@ from mani_skill.trajectory.utils import index_dict
 from physmani_ms.cli import main
 from physmani_ms.data import collect as collect_module
 from physmani_ms.data.collect import collect, split_seeds
-from physmani_ms.data.dataset import KeyposeDataset, task_dirs, validate_task
+from physmani_ms.data.dataset import DemoDataset, task_dirs, validate_task
 from physmani_ms.data.observations import frame_from_obs, make_render_env
 from physmani_ms.experts.runner import make_expert_env
 
@@ -155,6 +155,86 @@ def test_dataset_info_fixes_a_recorded_render_backend(dataset, tmp_path, capsys)
     assert "fixed" not in capsys.readouterr().out
 
 
+def test_dataset_info_adds_the_timed_labels_to_an_older_dataset(dataset, tmp_path, capsys):
+    """A dataset collected before the timed labels: --fix adds them, to trajectory.h5 and the
+    shards, from the recorded actions and states, equal to what collection writes."""
+    shutil.copytree(dataset, tmp_path / "old")
+    task_dir = tmp_path / "old" / ENV_ID
+    files = [task_dir / "trajectory.h5", *sorted((task_dir / "shards").glob("seed_*.h5"))]
+    for path in files:
+        with h5py.File(path, "a") as f:
+            for name in f:
+                del f[name]["timed"]
+    with pytest.raises(ValueError, match=r"has no timed labels; `physmani-ms dataset-info --fix"):
+        DemoDataset(tmp_path / "old", "train")
+    assert main(["dataset-info", str(tmp_path / "old"), "--fix"]) == 0
+    out = capsys.readouterr().out
+    assert all(f"fixed: {path} (timed labels" in out for path in files)
+    for path in files:
+        fixed, collected = _h5_tree(path), _h5_tree(dataset / path.relative_to(tmp_path / "old"))
+        for name in (n for n in collected if n.split("/")[1:2] == ["timed"]):
+            np.testing.assert_array_equal(fixed[name], collected[name], err_msg=name)
+
+
+def _sim_tcp(robot, tcp_link, arm_qpos):
+    """SAPIEN's own forward kinematics: the TCP link's pose [7] with the arm at ``arm_qpos``."""
+    qpos = robot.get_qpos().clone()
+    qpos[0, :7] = qpos.new_tensor(np.asarray(arm_qpos, dtype=np.float32))
+    robot.set_qpos(qpos)
+    return tcp_link.pose.raw_pose[0].numpy()
+
+
+def test_chunk_labels_are_the_commanded_targets_of_the_next_steps(dataset):
+    """At each sample's step t: the J = 16 waypoints equal the simulator's forward kinematics
+    of the recorded actions t + 1 ... t + 16 (the last repeating past the end), the gripper
+    commands their sign, and the proprioception the simulator's TCP at the recorded joint
+    positions of steps t - 20, t - 10, t (clamped at 0) with the recorded finger opening."""
+    task_dir = dataset / ENV_ID
+    samples = DemoDataset(dataset, "train", action="chunk", horizon=16, query_every=10)
+    env = make_expert_env(ENV_ID)
+    env.reset(seed=0)
+    robot = env.unwrapped.agent.robot
+    tcp_link = env.unwrapped.agent.tcp
+    try:
+        with h5py.File(task_dir / "trajectory.h5", "r") as f:
+            assert len(samples) > 0
+            for index in range(len(samples)):
+                _, name, t = samples.samples[index]
+                sample = samples[index]
+                actions = f[name]["actions"][:]
+                qpos = f[name]["env_states/articulations/panda"][:, 13:22]
+                assert sample["step"] == t < len(actions)
+                for k, waypoint in enumerate(sample["waypoints"]):
+                    row = min(t + k, len(actions) - 1)
+                    reference = _sim_tcp(robot, tcp_link, actions[row, :7])
+                    np.testing.assert_allclose(waypoint[:3], reference[:3], atol=2e-5)
+                    assert abs(abs(float(np.dot(waypoint[3:7], reference[3:]))) - 1) < 1e-5
+                    assert waypoint[7] == float(actions[row, 7] > 0)
+                for k, s in enumerate([max(0, t - 20), max(0, t - 10), t]):
+                    reference = _sim_tcp(robot, tcp_link, qpos[s, :7])
+                    np.testing.assert_allclose(sample["proprio_history"][k, :3], reference[:3], atol=2e-5)
+                    assert sample["proprio_history"][k, 7] == pytest.approx(qpos[s, 7] + qpos[s, 8], abs=1e-6)
+    finally:
+        env.close()
+
+
+def test_every_k_renders_every_kth_step(dataset, tmp_path):
+    """--observations every:20 renders steps 0, 20, 40, ... of each episode, and those frames
+    are the ones the keypose frames share (the same replay)."""
+    from physmani_ms.data.observations import replay_observations
+
+    task_dir = tmp_path / ENV_ID
+    shutil.copytree(dataset / ENV_ID, task_dir)
+    replay_observations(task_dir, "every:20", progress=False)
+    with h5py.File(task_dir / "trajectory.h5", "r") as trajs, h5py.File(task_dir / "observations.h5", "r") as obs, \
+            h5py.File(dataset / ENV_ID / "observations.h5", "r") as keyframes:
+        assert obs.attrs["frames"] == "every:20"
+        for name in trajs:
+            steps = obs[name]["step"][:]
+            np.testing.assert_array_equal(steps, np.arange(0, len(trajs[name]["actions"]) + 1, 20))
+            np.testing.assert_array_equal(obs[name]["rgb"][0], keyframes[name]["rgb"][0])  # step 0 in both
+
+
 def test_interrupted_collection_resumes_to_the_same_files(dataset, tmp_path, monkeypatch):
     real = collect_module.record_episode
     calls = []
@@ -213,11 +293,12 @@ def test_replayed_observations_equal_live_ones(dataset):
 def test_reader_samples_agree_with_the_keyposes(dataset):
     task_dir = dataset / ENV_ID
     split = json.loads((task_dir / "split.json").read_text())
-    samples = KeyposeDataset(dataset, "train", history=2, horizon=2)
+    samples = DemoDataset(dataset, "train", history=2, horizon=2)
     with h5py.File(task_dir / "trajectory.h5", "r") as f:
         counts = {i: len(f[f"traj_{i}/keyposes/step"]) for i in split["train"]["episode_ids"]}
         poses = {i: f[f"traj_{i}/keyposes/tcp_pose"][:] for i in counts}
-    assert len(samples) == sum(counts.values())
+        steps = {i: f[f"traj_{i}/keyposes/step"][:] for i in counts}
+    assert len(samples) == sum(counts.values())  # the reset frame and every keypose's but the last
     first = samples[0]
     assert first["step"] == 0 and first["rgb"].shape == (4, 128, 128, 3)
     assert first["seed"] in split["train"]["seeds"]
@@ -226,6 +307,7 @@ def test_reader_samples_agree_with_the_keyposes(dataset):
     # The frame of sample 1 is where keypose 0 was reached: the observed TCP is that keypose.
     np.testing.assert_allclose(second["proprio_history"][-1, :3], poses[episode][0][:3], atol=1e-4)
     np.testing.assert_allclose(second["next_keyposes"][:, :7], poses[episode][1:3], atol=1e-6)
+    np.testing.assert_array_equal(second["keypose_offsets"], steps[episode][1:3] - steps[episode][0])
     assert (second["segmentation"] == second["target_id"]).any()  # the target is in view
 
 

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from physmani_ms.cli import main
-from physmani_ms.eval.actions import TimedAction
+from physmani_ms.actions import TimedAction
 from physmani_ms.eval.closed_loop import run_closed_loop
 from physmani_ms.eval.harness import evaluate, jobs
 from physmani_ms.eval.settings import EvalSettings

@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from physmani_ms.cli import main
 from physmani_ms.data.collect import collect
-from physmani_ms.data.dataset import KeyposeDataset
+from physmani_ms.data.dataset import DemoDataset
 from physmani_ms.policy.config import preset
 from physmani_ms.policy.layers import density_sample, rope_3d
 from physmani_ms.policy.model import KeyposePolicy
@@ -91,7 +91,7 @@ def _batched(value):
 def test_a_keyframe_equals_the_live_point_cloud_observation(dataset):
     """The dataset's keyframe, unprojected, against ``obs_mode="pointcloud"`` of a live env set
     to the same recorded env state."""
-    sample = KeyposeDataset(dataset, "train", history=3)[1]
+    sample = DemoDataset(dataset, "train", history=3)[1]
     ours = from_keyframe(sample)
     task_dir = dataset / ENV_ID
     episodes = json.loads((task_dir / "trajectory.json").read_text())["episodes"]
@@ -168,7 +168,7 @@ def test_training_fits_a_batch(dataset, head):
     either head over the same trunk."""
     torch.manual_seed(0)
     model = KeyposePolicy(preset("small", head=head, **TINY))
-    batch = make_batch(KeyposeDataset(dataset, "train", history=3), [0, 1, 2, 3], torch.device("cpu"))
+    batch = make_batch(DemoDataset(dataset, "train", history=3), [0, 1, 2, 3], torch.device("cpu"))
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
 
     def loss():
@@ -221,7 +221,7 @@ def test_keypose_errors_are_the_closed_form_offsets(dataset, monkeypatch):
     with the gripper flipped: 3 cm, 10 deg and 0% openness accuracy."""
     from physmani_ms.policy import train as train_module
 
-    val = KeyposeDataset(dataset, "train", history=3)
+    val = DemoDataset(dataset, "train", history=3)
     targets = {}
 
     def answer(obs, instructions, generator=None):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from physmani_ms.eval.actions import TimedAction
+from physmani_ms.actions import TimedAction
 from physmani_ms.eval.closed_loop import run_closed_loop
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import ExpertTrajectoryPolicy, TimedPolicy

@@ -4,7 +4,9 @@ successes, and write ManiSkill's own trajectory files with keyposes and a split 
 Layout of ``OUT/<env_id>/``
 - ``shards/seed_XXXXXX.{h5,json}``: one successful episode each, written by ManiSkill's
   ``RecordEpisode`` (env states, actions, rewards, success) plus ``keyposes/{step, tcp_pose,
-  gripper_open}`` in its ``traj_0`` group and ``instruction``/``keyposes`` in its JSON episode.
+  gripper_open}`` and the timed labels ``timed/{waypoints, gripper_open, proprio}``
+  (``timed_labels.py``: the commanded TCP target and gripper command of every step) in its
+  ``traj_0`` group, and ``instruction``/``keyposes`` in its JSON episode.
   A shard is written in a temporary folder and moved in, the ``.json`` last: a shard counts only
   once its ``.json`` exists, so an interrupted episode leaves nothing behind.
 - ``attempts.json``: every seed tried, with success, steps, wall time and failure (atomic).
@@ -33,8 +35,10 @@ from tqdm import tqdm
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.data.dataset import convertible_meta
 from physmani_ms.data.instructions import instruction_for
-from physmani_ms.data.observations import FRAME_CHOICES, observations_done, replay_observations
+from physmani_ms.data.observations import DEFAULT_FRAMES, observations_done, parse_frames, replay_observations
+from physmani_ms.data.timed_labels import write_timed_labels
 from physmani_ms.experts import Keypose, expert_for
+from physmani_ms.experts.planning import ArmPlanner
 from physmani_ms.experts.runner import make_expert_env
 from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
 
@@ -81,13 +85,14 @@ def record_episode(env_id: str, seed: int, task_dir: Path) -> dict:
                                  save_on_reset=False, record_env_state=True, source_type="motionplanning",
                                  source_desc="physmani-ms privileged scripted expert")
         recorder.reset(seed=seed)
-        outcome = expert_for(env_id)(recorder).run()
+        expert = expert_for(env_id)(recorder)
+        outcome = expert.run()
         if outcome.success:
             recorder.flush_trajectory()
         recorder.close()  # closes the env too
         if outcome.success:
             h5, js = Path(tmp) / "episode.h5", Path(tmp) / "episode.json"
-            _add_keyposes(h5, js, outcome.keyposes, instruction_for(env_id, seed))
+            _add_labels(h5, js, outcome.keyposes, instruction_for(env_id, seed), expert.arm)
             target = shard_path(task_dir, seed)
             h5.replace(target)
             js.replace(target.with_suffix(".json"))  # the commit
@@ -95,8 +100,11 @@ def record_episode(env_id: str, seed: int, task_dir: Path) -> dict:
                 wall_s=round(time.perf_counter() - start, 3), failure=outcome.failure)
 
 
-def _add_keyposes(h5_path: Path, json_path: Path, keyposes: list[Keypose], instruction: str) -> None:
+def _add_labels(h5_path: Path, json_path: Path, keyposes: list[Keypose], instruction: str,
+                planner: ArmPlanner) -> None:
+    """The keyposes, the timed labels (``timed_labels.py``) and the instruction of a shard."""
     with h5py.File(h5_path, "a") as f:
+        write_timed_labels(f["traj_0"], planner)
         group = f["traj_0"].create_group("keyposes")
         group.create_dataset("step", data=np.array([k.step for k in keyposes], dtype=np.int32))
         group.create_dataset("tcp_pose", data=np.array([k.tcp_pose for k in keyposes], dtype=np.float32).reshape(-1, 7))
@@ -136,17 +144,18 @@ def merge_shards(task_dir: Path, seeds: list[int]) -> None:
     write_text_atomic(task_dir / "split.json", json.dumps(manifest, indent=2))
 
 
-def collect(env_id: str, num_success: int, out: Path, observations: str | None = "keyposes",
+def collect(env_id: str, num_success: int, out: Path, observations: str | None = DEFAULT_FRAMES,
             progress: bool = True, first_seed: int = 0, max_attempts: int | None = None) -> Path:
     """Collect ``num_success`` successful demos of ``env_id`` into ``out/<env_id>/`` from
     seed ``first_seed`` on, resuming whatever an earlier run of the same folder left, then
-    render their ``observations`` frames ("keyposes", "all" or None); returns the task folder.
+    render their ``observations`` frames (``observations.py``: "every:K", "all", "keyposes" or
+    None); returns the task folder.
     Gives up (ValueError) after ``max_attempts`` seeds (default 3 N)."""
     expert_for(env_id)
     if num_success < 1:
         raise ValueError(f"invalid num_success {num_success}; allowed: an int >= 1")
-    if observations is not None and observations not in FRAME_CHOICES:
-        raise ValueError(f"invalid observations {observations!r}; allowed: {', '.join(FRAME_CHOICES)} or none")
+    if observations is not None:
+        observations = parse_frames(observations)
     max_attempts = 3 * num_success if max_attempts is None else max_attempts
     task_dir = Path(out) / env_id
     attempts = _load_attempts(task_dir)
@@ -177,7 +186,7 @@ def collect(env_id: str, num_success: int, out: Path, observations: str | None =
     return task_dir
 
 
-def collect_all(num_success: int, out: Path, observations: str | None = "keyposes",
+def collect_all(num_success: int, out: Path, observations: str | None = DEFAULT_FRAMES,
                 env_ids: list[str] | None = None) -> list[Path]:
     """:func:`collect` for every task (or ``env_ids``), with overall progress."""
     env_ids = ALL_ENV_IDS if not env_ids else env_ids

@@ -3,27 +3,37 @@
 A dataset root holds one folder per env id, as written by ``collect.py`` (``trajectory.h5``,
 ``trajectory.json``, ``split.json``) and ``observations.py`` (``observations.h5``).
 
-A sample (:class:`KeyposeDataset`) is one keyframe of one episode:
+A sample (:class:`DemoDataset`) is one rendered frame at step t of one episode (steps as in
+``physmani_ms/actions.py``: t steps taken; the loop queries there):
 - the frame's observation: ``rgb`` [C, H, W, 3] uint8, ``depth`` [C, H, W] int16 mm,
   ``segmentation`` [C, H, W] int16, ``intrinsic_cv`` [C, 3, 3], ``extrinsic_cv`` [C, 3, 4];
-- ``proprio_history`` [history, 8]: TCP pose (p xyz, q wxyz) and finger opening (m, the sum of
-  the two finger joints) at this keyframe and the ones before it, oldest first (the first
-  keyframe repeats where the episode is shorter);
-- ``next_keyposes`` [horizon, 8]: the next keyposes' TCP pose and gripper command (1 open,
-  0 closed), the last one repeating past the episode's end;
-- ``instruction``, ``env_id``, ``seed``, ``step``, ``target_pose`` [7], ``target_id``.
+- ``proprio_history`` [history, 8]: TCP pose (p xyz, q wxyz) and finger opening (m) at steps
+  t - 2q, t - q and t for the query spacing q (clamped at 0), oldest first, as the closed loop
+  gives it (``physmani_ms.actions.proprio_rows``);
+- the label, by ``action``:
+  - ``chunk``: ``waypoints`` [J, 8], the commanded TCP target (p, wxyz) and gripper command (1
+    open, 0 closed) of steps t + 1 ... t + J (``timed_labels.py``), the last step repeating past
+    the episode's end;
+  - ``keypose``: ``next_keyposes`` [horizon, 8], the keyposes after step t (TCP pose, gripper
+    command) and ``keypose_offsets`` [horizon], their steps minus t, the last one repeating;
+- ``instruction``, ``env_id``, ``seed``, ``step`` (t), ``target_pose`` [7], ``target_id``.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from physmani_ms.atomic_io import write_text_atomic
+from physmani_ms.actions import ACTIONS, HISTORY, proprio_rows
+from physmani_ms.atomic_io import atomic_path, write_text_atomic
+from physmani_ms.data.observations import DEFAULT_FRAMES
+from physmani_ms.data.timed_labels import GROUP as TIMED
+from physmani_ms.data.timed_labels import has_timed_labels, write_timed_labels
 
 SPLITS = ("train", "val", "test")
 OBS_KEYS = ("rgb", "depth", "segmentation", "intrinsic_cv", "extrinsic_cv")
@@ -75,18 +85,50 @@ def convertible_meta(meta: dict) -> dict:
     return dict(meta, env_info=dict(env_info, env_kwargs=kwargs))
 
 
-def fix_task(task_dir: Path) -> bool:
-    """Rewrite ``trajectory.json`` of ``task_dir`` (atomically) as :func:`convertible_meta`, if it
-    is not already; returns whether it was rewritten. (Datasets collected before the collection
-    left ``render_backend`` out.)"""
-    path = Path(task_dir) / "trajectory.json"
+def fix_task(task_dir: Path) -> list[str]:
+    """Bring an older task folder up to date, atomically, file by file; returns what was fixed:
+    ``trajectory.json`` rewritten as :func:`convertible_meta` (datasets collected before the
+    collection left ``render_backend`` out), and the timed labels (``timed_labels.py``) added from
+    the recorded actions and env states to ``trajectory.h5`` and the shards that lack them."""
+    task_dir = Path(task_dir)
+    path = task_dir / "trajectory.json"
     meta = _read_json(path)
     _check_meta(path, meta)
-    fixed = convertible_meta(meta)
-    if fixed == meta:
-        return False
-    write_text_atomic(path, json.dumps(fixed, indent=2))
-    return True
+    fixed = []
+    if convertible_meta(meta) != meta:
+        write_text_atomic(path, json.dumps(convertible_meta(meta), indent=2))
+        fixed.append(f"{path} (env_kwargs without render_backend)")
+    stale = [h5 for h5 in [task_dir / "trajectory.h5", *sorted((task_dir / "shards").glob("seed_*.h5"))]
+             if h5.exists() and not _all_timed(h5)]
+    if stale:
+        planner = _planner(meta["env_info"]["env_id"])
+        for h5 in stale:
+            with atomic_path(h5) as tmp:
+                shutil.copyfile(h5, tmp)
+                with h5py.File(tmp, "a") as f:
+                    for name in f:
+                        if not has_timed_labels(f[name]):
+                            write_timed_labels(f[name], planner)
+            fixed.append(f"{h5} (timed labels from the recorded actions)")
+    return fixed
+
+
+def _all_timed(h5_path: Path) -> bool:
+    with _open_h5(h5_path) as f:
+        return all(has_timed_labels(f[name]) for name in f)
+
+
+def _planner(env_id: str):
+    """The experts' ``ArmPlanner`` of ``env_id``'s Panda (its kinematics), from a state env."""
+    from physmani_ms.experts.planning import ArmPlanner
+    from physmani_ms.experts.runner import make_expert_env
+
+    env = make_expert_env(env_id)
+    try:
+        env.reset(seed=0)
+        return ArmPlanner(env.unwrapped)
+    finally:
+        env.close()
 
 
 def _check_meta(meta_path: Path, meta: dict) -> None:
@@ -197,17 +239,23 @@ def summary_table(rows: list[TaskSummary]) -> str:
     return "\n".join(lines)
 
 
-class KeyposeDataset:
+class DemoDataset:
     """Policy training samples (see the module docstring) of one split, over the task folders
-    of ``root`` (or those of ``env_ids``), and of the split's first ``episodes`` episodes per task
-    if given. Needs ``observations.h5`` with keypose frames."""
+    of ``root`` (or those of ``env_ids``), and of the split's first ``episodes`` episodes per
+    task if given: one sample per rendered frame of ``observations.h5`` at a step t before the
+    episode's end (``keypose``: before its last keypose). ``action`` (``chunk`` or ``keypose``)
+    chooses the label, ``horizon`` its length (J waypoints, or keyposes), and ``query_every`` q
+    the spacing of the proprioception history (t - (history - 1) q ... t)."""
 
     def __init__(self, root: Path, split: str = "train", env_ids: list[str] | None = None,
-                 history: int = 3, horizon: int = 1, episodes: int | None = None):
+                 action: str = "keypose", horizon: int = 1, query_every: int = 10, history: int = HISTORY,
+                 episodes: int | None = None):
         if split not in SPLITS:
             raise ValueError(f"invalid split {split!r}; allowed: {', '.join(SPLITS)}")
-        self.history, self.horizon = history, horizon
-        self.samples: list[tuple[Path, str, int]] = []
+        if action not in ACTIONS:
+            raise ValueError(f"invalid action {action!r}; allowed: {', '.join(ACTIONS)}")
+        self.action, self.horizon, self.query_every, self.history = action, horizon, query_every, history
+        self.samples: list[tuple[Path, str, int]] = []  # (task folder, episode group, step t)
         dirs = task_dirs(root)
         if env_ids:
             known = {d.name for d in dirs}
@@ -219,39 +267,42 @@ class KeyposeDataset:
             split_ids = _read_json(task_dir / "split.json")[split]["episode_ids"][:episodes]
             obs_path = task_dir / "observations.h5"
             if not obs_path.exists():
-                raise ValueError(f"no observations.h5 in {str(task_dir)!r}; collect with --observations keyposes")
-            with _open_h5(task_dir / "trajectory.h5") as f:
-                counts = {i: len(f[f"traj_{i}/keyposes/step"]) for i in split_ids}
-            for i in split_ids:
-                self.samples += [(task_dir, f"traj_{i}", j) for j in range(counts[i])]
+                raise ValueError(f"no observations.h5 in {str(task_dir)!r}; collect with --observations {DEFAULT_FRAMES}")
+            with _open_h5(task_dir / "trajectory.h5") as trajs, _open_h5(obs_path) as obs:
+                for i in split_ids:
+                    traj = trajs[f"traj_{i}"]
+                    if not has_timed_labels(traj):
+                        raise ValueError(f"{str(task_dir / 'trajectory.h5')!r} has no timed labels; "
+                                         f"`physmani-ms dataset-info --fix {task_dir.parent}` adds them")
+                    end = traj["keyposes/step"][-1] if action == "keypose" else len(traj["actions"])
+                    self.samples += [(task_dir, f"traj_{i}", int(t)) for t in obs[f"traj_{i}/step"][:] if t < end]
 
     def __len__(self) -> int:
         return len(self.samples)
 
     def __getitem__(self, index: int) -> dict:
-        task_dir, name, j = self.samples[index]
+        task_dir, name, t = self.samples[index]
         with h5py.File(task_dir / "trajectory.h5", "r") as f:
-            kp = f[name]["keyposes"]
-            poses, opens = kp["tcp_pose"][:], kp["gripper_open"][:].astype(np.float32)
-            steps = kp["step"][:]
+            traj = f[name]
+            timed = traj[TIMED]
+            proprio = timed["proprio"][:][proprio_rows(t, self.query_every, self.history)]
+            if self.action == "chunk":
+                rows = np.minimum(np.arange(t, t + self.horizon), len(traj["actions"]) - 1)
+                label = dict(waypoints=np.concatenate(
+                    [timed["waypoints"][:][rows], timed["gripper_open"][:][rows, None].astype(np.float32)], axis=1))
+            else:
+                kp = traj["keyposes"]
+                steps = kp["step"][:]
+                ahead = np.minimum(np.searchsorted(steps, t, side="right") + np.arange(self.horizon), len(steps) - 1)
+                label = dict(next_keyposes=np.concatenate(
+                    [kp["tcp_pose"][:][ahead], kp["gripper_open"][:][ahead, None].astype(np.float32)], axis=1),
+                    keypose_offsets=(steps[ahead] - t).astype(np.int64))
         with h5py.File(task_dir / "observations.h5", "r") as f:
             obs = f[name]
-            frame_steps = obs["step"][:]
-
-            def frame_of(i: int) -> int:
-                """Sample i's frame: the reset for i <= 0, else where keypose i - 1 was reached."""
-                return int(np.searchsorted(frame_steps, 0 if i <= 0 else steps[i - 1]))
-
-            frame = frame_of(j)
+            frame = int(np.searchsorted(obs["step"][:], t))
             sample = {k: obs[k][frame] for k in OBS_KEYS}
-            past = [frame_of(i) for i in range(j - self.history + 1, j + 1)]
-            tcp, qpos = obs["tcp_pose"][:], obs["qpos"][:]
-            sample["proprio_history"] = np.concatenate(
-                [tcp[past], (qpos[past, 7] + qpos[past, 8])[:, None]], axis=1).astype(np.float32)
             sample["target_pose"] = obs["target_pose"][frame]
             sample.update(instruction=str(obs.attrs["instruction"]), seed=int(obs.attrs["seed"]),
-                          target_id=int(obs.attrs["target_id"]), step=int(frame_steps[frame]))
-        ahead = np.minimum(np.arange(j, j + self.horizon), len(steps) - 1)
-        sample["next_keyposes"] = np.concatenate([poses[ahead], opens[ahead, None]], axis=1)
-        sample["env_id"] = task_dir.name
+                          target_id=int(obs.attrs["target_id"]), step=t)
+        sample.update(label, proprio_history=proprio.astype(np.float32), env_id=task_dir.name)
         return sample

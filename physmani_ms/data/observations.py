@@ -13,8 +13,12 @@ frames (C = 4 cameras ``front, left, right, high``; H x W pixels):
 - ``qpos``, ``qvel`` [F, 9] (7 arm joints + 2 fingers, rad, m), ``tcp_pose`` [F, 7] and
   ``target_pose`` [F, 7] (world p xyz + q wxyz).
 - attributes ``instruction``, ``seed``, ``target_id``, ``cameras``.
-Frames are ``keyposes`` (step 0 and every keypose step, what the policy trains on) or ``all``
-(every step, the world model's streams).
+Frames (:func:`parse_frames`) are ``every:K`` (steps 0, K, 2K, ...; ``all`` is ``every:1``, the
+world model's streams) or ``keyposes`` (step 0 and every keypose step). The default,
+:data:`DEFAULT_FRAMES` = ``every:10``, is the closed loop's query spacing: with the loop querying
+at steps 0, 10, 20, ..., every query step has a training frame, and the proprioception history
+(t, t - 10, t - 20) reads rendered steps. It renders about 1 frame in 10 at ~200 ms a frame on a
+2-core CPU (4 cameras at 128 px), 6-15 frames a demo.
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ from tqdm import tqdm
 from physmani_ms.atomic_io import atomic_path
 from physmani_ms.tasks.base import CAMERA_NAMES
 
-FRAME_CHOICES = ("keyposes", "all")
+FRAME_CHOICES = ("every:K", "all", "keyposes")
+DEFAULT_FRAMES = "every:10"
 OBS_MODE = "rgb+depth+segmentation"
 
 
@@ -74,13 +79,26 @@ def batched_state(value):
     return np.asarray(value)[None]
 
 
+def parse_frames(spec: str) -> str:
+    """The canonical name of a frame choice: ``every:K`` (K >= 1; ``all`` is ``every:1``) or
+    ``keyposes``; a one-line ValueError otherwise."""
+    if spec == "all":
+        return "every:1"
+    if spec == "keyposes":
+        return spec
+    head, _, every = spec.partition(":")
+    if head == "every" and every.isdigit() and int(every) >= 1:
+        return f"every:{int(every)}"
+    raise ValueError(f"invalid observations {spec!r}; allowed: every:K (K >= 1, e.g. {DEFAULT_FRAMES}), all, "
+                     "keyposes or none")
+
+
 def frame_steps(traj: h5py.Group, frames: str) -> np.ndarray:
-    """The env steps to render for one episode: step 0 plus the keypose steps, or every step."""
-    if frames not in FRAME_CHOICES:
-        raise ValueError(f"invalid frames {frames!r}; allowed: {', '.join(FRAME_CHOICES)}")
+    """The env steps to render for one episode (``frames`` as :func:`parse_frames` takes it)."""
+    frames = parse_frames(frames)
     num_states = len(traj["actions"]) + 1
-    if frames == "all":
-        return np.arange(num_states, dtype=np.int32)
+    if frames != "keyposes":
+        return np.arange(0, num_states, int(frames.partition(":")[2]), dtype=np.int32)
     steps = np.concatenate([[0], traj["keyposes/step"][:]]).astype(np.int32)
     return np.unique(np.clip(steps, 0, num_states - 1))
 
@@ -91,12 +109,12 @@ def observations_done(task_dir: Path, frames: str, num_episodes: int) -> bool:
     if not path.exists():
         return False
     with h5py.File(path, "r") as f:
-        return f.attrs.get("frames") == frames and f.attrs.get("episodes") == num_episodes
+        return f.attrs.get("frames") in (frames, parse_frames(frames)) and f.attrs.get("episodes") == num_episodes
 
 
-def replay_observations(task_dir: Path, frames: str = "keyposes", progress: bool = True) -> Path:
+def replay_observations(task_dir: Path, frames: str = DEFAULT_FRAMES, progress: bool = True) -> Path:
     """Render ``observations.h5`` for the demos in ``task_dir/trajectory.h5`` (atomically)."""
-    task_dir = Path(task_dir)
+    task_dir, frames = Path(task_dir), parse_frames(frames)
     meta = json.loads((task_dir / "trajectory.json").read_text())
     env_id = meta["env_info"]["env_id"]
     env = make_render_env(env_id)

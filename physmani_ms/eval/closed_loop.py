@@ -1,6 +1,6 @@
 """The closed loop of a timed policy: query on schedule, wait out the latency, execute on time.
 
-Steps, offsets, frames and units are those of ``actions.py``. Per env, with t steps taken:
+Steps, offsets, frames and units are those of ``physmani_ms/actions.py``. Per env, with t steps taken:
 - **Query** at t = 0, q, 2q, ... for ``query_every`` q; in the ``keypose`` protocol also at the
   step a keypose is reached (its path executed).
 - **Latency**: a command queried at t arrives at ``t + latency.steps(...)`` (``latency.py``); the
@@ -37,7 +37,7 @@ import numpy as np
 import sapien
 import torch
 
-from physmani_ms.eval.actions import TimedAction
+from physmani_ms.actions import TimedAction, proprio_rows
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import TimedPolicy
 from physmani_ms.experts.base import CLOSED, OPEN
@@ -56,8 +56,6 @@ PATH_END = 5e-3
 motion can stop short where the line leaves the reachable set)."""
 CATCH_UP_PLANS = 3
 """Plans a chunk's catch-up may try (each to a later waypoint) before it settles for a late one."""
-HISTORY = 3
-"""Proprioception rows given to the policy: steps t - 2q, t - q and t."""
 
 
 def plan_to(planner: ArmPlanner, start: np.ndarray, pose: np.ndarray) -> np.ndarray | None:
@@ -77,12 +75,6 @@ def plan_to(planner: ArmPlanner, start: np.ndarray, pose: np.ndarray) -> np.ndar
 def _distance(a: sapien.Pose, b: sapien.Pose) -> float:
     """Position distance (m) plus rotation angle (rad) between two poses."""
     return float(np.linalg.norm(a.p - b.p)) + angle_between(a.q, b.q)
-
-
-def proprio_rows(step: int, query_every: int) -> list[int]:
-    """The steps of the proprioception history at a query at ``step``: t - 2q, t - q, t, clamped
-    at the episode's start, oldest first (the dataset's samples use the same)."""
-    return [max(0, step - k * query_every) for k in range(HISTORY - 1, -1, -1)]
 
 
 @dataclass

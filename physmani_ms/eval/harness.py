@@ -28,7 +28,7 @@ from mani_skill.utils.wrappers.record import RecordEpisode
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
-from physmani_ms.eval.actions import check_action
+from physmani_ms.actions import check_action
 from physmani_ms.eval.closed_loop import run_closed_loop
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import StepPolicy, make_policy

@@ -1,7 +1,7 @@
 """The policies the evaluation harness runs, behind two interfaces.
 
 - :class:`TimedPolicy`: queried by the harness's closed loop (``closed_loop.py``) for a timed
-  action (``actions.py``: its step, frame and unit conventions) for each env it names; the loop
+  action (``physmani_ms/actions.py``: its step, frame and unit conventions) for each env it names; the loop
   executes it on time. ``query(task, obs, env_ids, step, proprio)`` gets the batched
   observation (``obs_mode`` of the policy, leading env dimension), the step of the query and
   each asking env's proprioception history, and returns one :class:`TimedAction` per env id, in
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from physmani_ms.data.instructions import instruction_for
-from physmani_ms.eval.actions import ACTIONS, TimedAction
+from physmani_ms.actions import ACTIONS, TimedAction
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.base import down_pose
 from physmani_ms.experts.runner import make_expert_env
@@ -246,7 +246,7 @@ class CheckpointPolicy(TimedPolicy):
 
 def make_policy(name: str, env_id: str, action: str = "chunk", horizon: int = 16) -> TimedPolicy | StepPolicy:
     """The policy called ``name`` (one of :data:`POLICY_NAMES`, or a checkpoint file) for
-    ``env_id``, answering in protocol ``action`` (:data:`~physmani_ms.eval.actions.ACTIONS`)
+    ``env_id``, answering in protocol ``action`` (:data:`~physmani_ms.actions.ACTIONS`)
     with chunks of ``horizon`` waypoints."""
     if action not in ACTIONS:
         raise ValueError(f"invalid action {action!r}; allowed: {', '.join(ACTIONS)}")

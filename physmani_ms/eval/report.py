@@ -6,8 +6,11 @@ task, the mean and standard deviation over the ``best`` (3) by mean success of t
 
 Summary JSON: ``{"settings": {...}, "episodes": [{"env_id", "seed", "success", "steps",
 "failure", "decision_steps", "charged_latency_steps", "measured_latency_ms", "planning_s",
-"planning_failures", "wall_s"}], "success_rate": {env_id: rate}, "mean_success_rate": rate}``;
-episodes sorted by env id, then seed. Rates are fractions in [0, 1].
+"planning_failures", "planned_segments", "late_arrivals", "late_steps", "ik_steps",
+"ik_error_mm", "ik_error_deg", "executor_ms_per_step", "wall_s"} (``closed_loop.py``), plus
+``expert_success`` and ``expert_steps`` for the expert ceilings], "success_rate": {env_id:
+rate}, "mean_success_rate": rate}``; episodes sorted by env id, then seed. Rates are fractions in
+[0, 1].
 """
 
 from __future__ import annotations
@@ -28,20 +31,60 @@ def summarize(settings: dict, episodes: list[dict]) -> dict:
                 mean_success_rate=float(np.mean(list(rates.values()))) if rates else 0.0)
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95% Wilson score interval of a success rate of ``successes`` in ``n`` episodes."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def _rate(eps: list[dict], key: str = "success") -> str:
+    wins = sum(bool(e[key]) for e in eps)
+    low, high = wilson_interval(wins, len(eps))
+    return f"{100 * wins / len(eps):.1f}% [{100 * low:.0f}, {100 * high:.0f}]"
+
+
 def markdown_table(summary: dict) -> str:
+    """Success per task with its 95% interval (and the expert's own on the same seeds where the
+    records carry it), the executor's counts, the failure classes and the IK error."""
     s = summary["settings"]
-    lines = [f"# Closed-loop success: policy `{s['policy']}`, latency {s['latency']} ms, query every "
-             f"{s['query_every']} steps", "",
-             "| env id | episodes | success | mean steps | decisions / episode | planning failures | failed seeds |",
-             "|---|---|---|---|---|---|---|"]
-    for env_id, rate in summary["success_rate"].items():
-        eps = [e for e in summary["episodes"] if e["env_id"] == env_id]
+    episodes = summary["episodes"]
+    paired = bool(episodes) and all("expert_success" in e for e in episodes)
+    lines = [f"# Closed-loop success: policy `{s['policy']}`, action `{s.get('action', 'keypose')}`, latency "
+             f"{s['latency']} ms, query every {s['query_every']} steps", "",
+             "| env id | episodes | success [95%] |" + (" expert on the seeds [95%] |" if paired else "")
+             + " mean steps | planned segments | late arrivals | planning failures | failed seeds |",
+             "|---|---|---|" + ("---|" if paired else "") + "---|---|---|---|---|"]
+    for env_id in summary["success_rate"]:
+        eps = [e for e in episodes if e["env_id"] == env_id]
         failed = ", ".join(str(e["seed"]) for e in eps if not e["success"]) or "-"
-        lines.append(f"| {env_id} | {len(eps)} | {100 * rate:.1f}% | {np.mean([e['steps'] for e in eps]):.1f} "
-                     f"| {np.mean([len(e['decision_steps']) for e in eps]):.1f} "
-                     f"| {sum(e['planning_failures'] for e in eps)} | {failed} |")
-    lines.append(f"| **mean** | {len(summary['episodes'])} | **{100 * summary['mean_success_rate']:.1f}%** "
-                 "| | | | |")
+        count = lambda key: sum(e.get(key, 0) for e in eps)  # noqa: E731
+        lines.append(f"| {env_id} | {len(eps)} | {_rate(eps)} |" + (f" {_rate(eps, 'expert_success')} |" if paired else "")
+                     + f" {np.mean([e['steps'] for e in eps]):.1f} | {count('planned_segments')} "
+                     f"| {count('late_arrivals')} | {count('planning_failures')} | {failed} |")
+    lines.append(f"| **mean** | {len(episodes)} | **{100 * summary['mean_success_rate']:.1f}%** |"
+                 + (f" {100 * np.mean([e['expert_success'] for e in episodes]):.1f}% |" if paired else "")
+                 + " | | | | |")
+    failures = {}
+    for e in episodes:
+        if not e["success"]:
+            failures[e["failure"]] = failures.get(e["failure"], 0) + 1
+    if failures:
+        lines += ["", "Failures: " + ", ".join(f"{why} {n}" for why, n in sorted(failures.items()))]
+    tracked = [e for e in episodes if e.get("ik_error_mm")]
+    if tracked:
+        lines += ["", f"IK steps {sum(e['ik_steps'] for e in tracked)}; commanded TCP against its waypoint: median "
+                      f"{np.median([e['ik_error_mm'][0] for e in tracked]):.3f} mm, worst episode's 95th percentile "
+                      f"{max(e['ik_error_mm'][1] for e in tracked):.3f} mm, worst "
+                      f"{max(e['ik_error_mm'][2] for e in tracked):.3f} mm / "
+                      f"{max(e['ik_error_deg'][2] for e in tracked):.3f} deg"]
+    timed = [e["executor_ms_per_step"] for e in episodes if e.get("executor_ms_per_step") is not None]
+    if timed:
+        lines += ["", f"Executor (IK and bookkeeping, planning apart) per env step: median {np.median(timed):.2f} ms, "
+                      f"worst episode {max(timed):.2f} ms"]
     return "\n".join(lines)
 
 

@@ -10,9 +10,9 @@ Two sources (``PolicyConfig.dynamics``):
   attribute ``count``. Computed by replaying the recorded env states in a ``state``-mode env (no
   rendering), written atomically, rebuilt only when missing or made with another count.
 - ``world_model``: :class:`~physmani_ms.policy.dynamics.WorldModelDynamics` of a world-model
-  preset over every control step from reset up to the episode's last training keyframe, each
+  preset over every control step from reset up to the episode's last training frame, each
   frame rendered by replaying the recorded env state in ``pointcloud`` mode
-  (``RGBDFrame.from_maniskill_pointcloud``), exactly as the closed loop runs it; at each keyframe, its N Gaussians' centres and components. Cache
+  (``RGBDFrame.from_maniskill_pointcloud``), exactly as the closed loop runs it; at each training frame, its N Gaussians' centres and components. Cache
   (``physmani-ms wm-features``): ``<task dir>/dynamics_world_model_<preset>/traj_i.h5``, one file
   per episode, with ``step`` [F], ``gaussians`` [F, N, 3] and ``components`` [F, N, 6], and
   attributes ``config`` (the preset's ``WorldModelConfig`` as JSON), ``seconds`` (wall time of
@@ -106,11 +106,12 @@ def write_oracle_features(task_dir: Path, count: int, progress: bool = True) -> 
     return path
 
 
-def _needed_steps(trajs: h5py.File, name: str) -> np.ndarray:
-    """The env steps of an episode's training frames: the reset and each keypose but the last
-    (``KeyposeDataset``: sample j is observed where keypose j - 1 was reached)."""
-    steps = trajs[name]["keyposes"]["step"][:]
-    return np.unique(np.concatenate([[0], steps[:-1]])).astype(np.int64)
+def _needed_steps(trajs: h5py.File, frames: h5py.File, name: str) -> np.ndarray:
+    """The env steps of an episode's training frames (``DemoDataset``'s keypose samples): its
+    rendered frames before its last keypose."""
+    last = trajs[name]["keyposes"]["step"][-1]
+    steps = frames[name]["step"][:]
+    return steps[steps < last].astype(np.int64)
 
 
 def _wm_file_matches(path: Path, config_json: str) -> bool:
@@ -140,10 +141,10 @@ def write_world_model_features(task_dir: Path, preset_name: str, episode_ids: li
     out_dir.mkdir(parents=True, exist_ok=True)
     env = gym.make(meta["env_info"]["env_id"], obs_mode="pointcloud", control_mode="pd_joint_pos")
     try:
-        with h5py.File(task_dir / "trajectory.h5", "r") as trajs:
+        with h5py.File(task_dir / "trajectory.h5", "r") as trajs, h5py.File(task_dir / "observations.h5", "r") as frames:
             for episode in tqdm(todo, desc=f"{task_dir.name} world-model features", disable=not progress):
                 name = f"traj_{episode['episode_id']}"
-                needed = _needed_steps(trajs, name)
+                needed = _needed_steps(trajs, frames, name)
                 env.reset(seed=episode["episode_seed"])  # the scene's colours are drawn at reset, not in the state
                 dynamics = WorldModelDynamics(preset_name)
                 centres, comps, update_ms, rollbacks, render_s = [], [], [], 0, 0.0

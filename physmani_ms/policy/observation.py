@@ -11,7 +11,7 @@
 
 ManiSkill's ``obs_mode="pointcloud"`` gives ``pointcloud.xyzw/rgb/segmentation`` as the C
 cameras' H*W points, camera by camera, in pixel order, with ``w = 0`` where nothing was hit:
-:func:`from_pointcloud_obs` only reshapes them. A demo keyframe (``KeyposeDataset``) has
+:func:`from_pointcloud_obs` only reshapes them. A demo keyframe (``DemoDataset``) has
 depth in mm with OpenCV intrinsics/extrinsics: :func:`from_keyframe` unprojects each pixel's
 centre (u + 0.5, v + 0.5) at its depth, which matches the point cloud to the depth's 1 mm
 quantisation.
@@ -69,7 +69,7 @@ def from_pointcloud_obs(obs: dict, proprio_history: torch.Tensor | None = None) 
 
 
 def from_keyframe(sample: dict) -> PolicyObservation:
-    """From one ``KeyposeDataset`` sample (unbatched arrays; see ``data/dataset.py``), B = 1."""
+    """From one ``DemoDataset`` sample (unbatched arrays; see ``data/dataset.py``), B = 1."""
     depth = torch.as_tensor(np.asarray(sample["depth"]), dtype=torch.float64) / 1000  # [C, H, W] m
     world = unproject(depth, torch.as_tensor(np.asarray(sample["intrinsic_cv"])),
                       torch.as_tensor(np.asarray(sample["extrinsic_cv"])))

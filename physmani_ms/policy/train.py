@@ -15,8 +15,8 @@
   "val_keyposes": {position_cm, rotation_deg, openness_accuracy, ms_per_keyframe}}``, the last
   for ``best.pt`` on the val split once training ends) and ``loss.png``.
 
-Samples are ``KeyposeDataset`` keyframes (observation, proprioception history of 3, the next
-keypose) turned into :class:`PolicyObservation` by :func:`from_keyframe`. On CUDA the step runs
+Samples are ``DemoDataset``'s keypose samples (the observation at a rendered step t, the
+proprioception at t - 20, t - 10 and t, the next keypose) turned into :class:`PolicyObservation` by :func:`from_keyframe`. On CUDA the step runs
 under bf16 autocast; gradients are clipped to ``grad_clip`` everywhere. Under ``torchrun`` it is
 data-parallel (``distributed.py``): ``batch_size`` is the global batch, and rank 0 writes the run.
 """
@@ -34,7 +34,7 @@ import torch
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
-from physmani_ms.data.dataset import KeyposeDataset
+from physmani_ms.data.dataset import DemoDataset
 from physmani_ms.policy import distributed
 from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.features import load_features, write_oracle_features, write_world_model_features
@@ -53,7 +53,7 @@ class Batch:
     keyposes: torch.Tensor  # [B, 8]
 
 
-def make_batch(dataset: KeyposeDataset, indices: list[int], device: torch.device,
+def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
                config: PolicyConfig | None = None) -> Batch:
     """The samples ``indices`` as one batch; with ``config``'s dynamics their cached features."""
     samples = [dataset[i] for i in indices]
@@ -69,7 +69,7 @@ def make_batch(dataset: KeyposeDataset, indices: list[int], device: torch.device
 
 
 def write_features(config: PolicyConfig, samples: list[tuple[Path, str, int]], progress: bool = True) -> list[dict]:
-    """The dynamics feature caches of the episodes of ``samples`` (``KeyposeDataset.samples``),
+    """The dynamics feature caches of the episodes of ``samples`` (``DemoDataset.samples``),
     for ``config``'s source, where missing; returns the world-model cost per computed episode."""
     episodes: dict[Path, set[int]] = {}
     for task_dir, name, _ in samples:
@@ -123,7 +123,7 @@ def load_policy(path: Path | dict) -> KeyposePolicy:
     return model.eval()
 
 
-def validation_loss(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: int, device) -> float:
+def validation_loss(model: KeyposePolicy, dataset: DemoDataset, batch_size: int, device) -> float:
     """Mean loss over the whole split, with noise from a fixed seed (comparable across steps)."""
     generator = torch.Generator().manual_seed(VAL_SEED)
     total, count = 0.0, 0
@@ -136,7 +136,7 @@ def validation_loss(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: i
     return total / count
 
 
-def keypose_errors(model: KeyposePolicy, dataset: KeyposeDataset, batch_size: int, device) -> dict:
+def keypose_errors(model: KeyposePolicy, dataset: DemoDataset, batch_size: int, device) -> dict:
     """The predicted next keypose against the demo's over a split: mean position error (cm),
     mean rotation error (deg) and openness accuracy, with flow noise from a fixed seed; and the
     mean inference time per keyframe (ms, batched as ``batch_size``)."""
@@ -170,8 +170,8 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     run = Path(run)
     ranks = distributed.start(config.batch_size)
     device = ranks.device
-    train_set = KeyposeDataset(data, "train", env_ids or None, history=3, episodes=episodes[0])
-    val_set = KeyposeDataset(data, "val", env_ids or None, history=3, episodes=episodes[1])
+    train_set = DemoDataset(data, "train", env_ids or None, "keypose", episodes=episodes[0])
+    val_set = DemoDataset(data, "val", env_ids or None, "keypose", episodes=episodes[1])
     episodes = list(episodes)
     if len(train_set) == 0:
         raise ValueError(f"no training keyframes under {str(data)!r} for {env_ids or 'any task'}")

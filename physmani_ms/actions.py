@@ -1,7 +1,7 @@
-"""Timed actions: what a policy returns at a query and the closed loop executes on time.
+"""Timed actions: what a policy returns at a query, what the closed loop (``eval/closed_loop.py``)
+executes on time, and what the demo dataset's labels hold (``data/dataset.py``).
 
-Conventions (the one place they are stated; ``closed_loop.py``, the policies and the dataset's
-labels follow them):
+Conventions (the one place they are stated; the loop, the policies and the labels follow them):
 - **Steps.** "Step s" is the s-th ``env.step`` of an episode: its action takes the env from
   ``s - 1`` to ``s`` steps taken. A query "at step t" sees the observation after ``t`` steps
   (``t = 0`` is the reset) and is answered before the action of step ``t + 1``.
@@ -16,6 +16,8 @@ labels follow them):
     then (not the achieved pose, which trails it by about 2 steps through the joint PD).
   - ``keypose``: one waypoint, the next keypose, at the offset of the step it is to be reached
     (the paper's protocol, made timed); its gripper command applies from its arrival on.
+- **Proprioception** at a query at step t: the TCP pose and finger opening (m) after the steps
+  :func:`proprio_rows` names, oldest first, in the closed loop and the dataset alike.
 - A command queried at step t arrives at ``t + L`` for a latency of L steps: its waypoints of
   steps up to ``t + L`` are past, and the first one executed is that of step ``t + L + 1``.
 """
@@ -27,6 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 ACTIONS = ("chunk", "keypose")
+HISTORY = 3
+"""Proprioception rows a policy gets at a query: steps t - 2q, t - q and t."""
 DEFAULT_HORIZON = 16
 """J, the default chunk length: 800 ms, the 10-step query spacing plus up to 6 steps (300 ms, the
 paper's largest latency)."""
@@ -79,3 +83,9 @@ def check_action(action: str, horizon: int, query_every: int, latency_steps: int
         raise ValueError(f"invalid horizon {horizon} for query_every {query_every} and a latency of {latency_steps} "
                          f"steps; allowed: horizon >= {query_every + latency_steps}, so that a chunk lasts "
                          "until the next one arrives")
+
+
+def proprio_rows(step: int, query_every: int, history: int = HISTORY) -> list[int]:
+    """The steps of the proprioception history at a query at ``step``: t - (history - 1) q ...
+    t - q, t for the query spacing q, clamped at the episode's start, oldest first."""
+    return [max(0, step - k * query_every) for k in range(history - 1, -1, -1)]
