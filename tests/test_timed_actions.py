@@ -26,13 +26,25 @@ class ActionLog(gym.Wrapper):
 
     def __init__(self, env):
         super().__init__(env)
-        self.actions, self.solved = [], []
+        self.actions, self.solved, self.proprio = [], [], []
+
+    def reset(self, **kwargs):
+        out = super().reset(**kwargs)
+        self.proprio = [self._proprio()]
+        return out
 
     def step(self, action):
         self.actions.append(np.asarray(action, dtype=np.float64).reshape(-1))
         out = super().step(action)
         self.solved.append(bool(out[4]["success"][0]))
+        self.proprio.append(self._proprio())
         return out
+
+    def _proprio(self):
+        """The sim's TCP pose and finger opening after the steps taken so far."""
+        agent = self.env.unwrapped.agent
+        qpos = agent.robot.get_qpos()[0].numpy()
+        return np.concatenate([agent.tcp.pose.raw_pose[0].numpy(), [qpos[7] + qpos[8]]])
 
 
 def _env(env_id=ENV_ID, **kwargs):
@@ -80,7 +92,7 @@ class LineChunks(TimedPolicy):
         self.start, self.velocity, self.rise, self.open = np.asarray(start), np.asarray(velocity), rise, gripper_open
 
     def reset(self, seeds, env_id):
-        self.queries = []
+        self.queries, self.proprio = [], []
 
     def pose(self, s, k=0):
         p = self.start[:3] + s * DT * self.velocity + [0.0, 0.0, k * self.rise]
@@ -89,6 +101,7 @@ class LineChunks(TimedPolicy):
     def query(self, task, obs, env_ids, step, proprio):
         k = len(self.queries)
         self.queries.append(step)
+        self.proprio.append(proprio[0])
         poses = np.stack([self.pose(s, k) for s in range(step + 1, step + self.horizon + 1)])
         return [TimedAction.chunk(poses, [self.open] * self.horizon)]
 
@@ -117,7 +130,8 @@ def test_a_chunk_on_a_line_is_commanded_on_the_line(kinematics):
 def test_latency_delays_each_chunk_by_exactly_its_steps(kinematics, latency_ms):
     """Each chunk is raised 1 cm over the one before: with L steps of latency, a chunk queried
     at t commands from step t + L + 1, and the previous chunk's waypoints of steps t + 1 ...
-    t + L are executed until then (the arm holds before the first chunk arrives)."""
+    t + L are executed until then (the arm holds before the first chunk arrives). Each query
+    gets the sim's TCP pose and finger opening at steps t - 20, t - 10 and t (clamped at 0)."""
     lag = Latency.parse(str(latency_ms)).steps(0.0, DT)
     env = _env(max_episode_steps=45)
     try:
@@ -126,6 +140,9 @@ def test_latency_delays_each_chunk_by_exactly_its_steps(kinematics, latency_ms):
         policy = LineChunks(_start_pose(kinematics, env), [0.0, 0.1, 0.0], rise=0.01)
         run_closed_loop(env, policy, ENV_ID, [0], 10, Latency.parse(str(latency_ms)))
         assert policy.queries == [0, 10, 20, 30, 40]
+        for t, given in zip(policy.queries, policy.proprio):  # the history the dataset's samples have
+            np.testing.assert_allclose(given, np.stack([env.proprio[max(0, t - 20)], env.proprio[max(0, t - 10)],
+                                                        env.proprio[t]]), atol=1e-6)
         actions = np.stack(env.actions)
         np.testing.assert_allclose(actions[:lag, :7], np.tile(reset_target, (lag, 1)), atol=1e-6)
         for k, t in enumerate(policy.queries):

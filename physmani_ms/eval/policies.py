@@ -205,12 +205,12 @@ class CheckpointPolicy(TimedPolicy):
         from physmani_ms.policy.train import load_checkpoint, load_policy
 
         state = load_checkpoint(path)
+        if env_id not in state["tasks"]:
+            raise ValueError(f"checkpoint {path!r} was trained on {', '.join(state['tasks'])}, not {env_id!r}")
         if action != "keypose":
             raise ValueError(f"checkpoint {path!r} predicts untimed keyposes, not action {action!r}; "
                              "allowed: --action keypose")
         super().__init__(action, horizon)
-        if env_id not in state["tasks"]:
-            raise ValueError(f"checkpoint {path!r} was trained on {', '.join(state['tasks'])}, not {env_id!r}")
         self.name, self.model = path, load_policy(state)
         self.observes_every_step = self.model.config.dynamics == "world_model"
 
