@@ -1,5 +1,7 @@
 """Shared helpers for the CPU test-suite. Envs run on ManiSkill's CPU sim (num_envs = 1)."""
 
+import shutil
+
 import gymnasium as gym
 import pytest
 import torch
@@ -22,6 +24,24 @@ def make_env(env_id: str, **kwargs):
     if kwargs["obs_mode"] in ("state", "state_dict"):
         kwargs.setdefault("render_backend", "none")
     return gym.make(env_id, **kwargs)
+
+
+@pytest.fixture(scope="session")
+def pickcube_demos(tmp_path_factory):
+    """Three Pick Cube demos (``collect``, keypose frames), collected once for the whole suite.
+    Read-only: a module that writes beside them (feature caches, fixes) takes :func:`copy_demos`."""
+    from physmani_ms.data.collect import collect
+
+    root = tmp_path_factory.mktemp("pickcube_demos")
+    collect("PhysManiPickCube-v1", 3, root, observations="keyposes", progress=False)
+    return root
+
+
+def copy_demos(root, tmp_path_factory, name: str):
+    """A private copy of the demo root ``root``."""
+    copy = tmp_path_factory.mktemp(name) / "demos"
+    shutil.copytree(root, copy)
+    return copy
 
 
 @pytest.fixture

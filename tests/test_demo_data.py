@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from mani_skill.trajectory.utils import index_dict
 
+from conftest import copy_demos
 from physmani_ms.cli import main
 from physmani_ms.data import collect as collect_module
 from physmani_ms.data.collect import collect, split_seeds
@@ -25,10 +26,8 @@ NUM = 3
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("demos")
-    collect(ENV_ID, NUM, root, observations="keyposes", progress=False)
-    return root
+def dataset(pickcube_demos, tmp_path_factory):
+    return copy_demos(pickcube_demos, tmp_path_factory, "demos")
 
 
 def _h5_tree(path):

@@ -14,8 +14,8 @@ import torch
 from mani_skill.trajectory.utils import index_dict
 from scipy.spatial.transform import Rotation
 
+from conftest import copy_demos
 from physmani_ms.cli import main
-from physmani_ms.data.collect import collect
 from physmani_ms.data.dataset import DemoDataset
 from physmani_ms.policy.config import preset
 from physmani_ms.policy.layers import density_sample, rope_3d
@@ -29,10 +29,8 @@ TINY = dict(dim=12, heads=2, encoder_widths=(8, 8, 8), batch_size=2, val_every=2
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("policy_demos")
-    collect(ENV_ID, 3, root, observations="keyposes", progress=False)
-    return root
+def dataset(pickcube_demos, tmp_path_factory):
+    return copy_demos(pickcube_demos, tmp_path_factory, "policy_demos")
 
 
 def _wxyz(rotation: Rotation) -> np.ndarray:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from physmani_ms.data.collect import collect
+from conftest import copy_demos
 from physmani_ms.policy.train import load_checkpoint
 
 ENV_ID = "PhysManiPickCube-v1"
@@ -17,10 +17,8 @@ SCRIPT = Path(__file__).with_name("ddp_train.py")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ddp_demos")
-    collect(ENV_ID, 3, root, observations="keyposes", progress=False)
-    return root
+def dataset(pickcube_demos, tmp_path_factory):
+    return copy_demos(pickcube_demos, tmp_path_factory, "ddp_demos")
 
 
 def _run(dataset, run, steps, batch, ranks):

@@ -13,7 +13,7 @@ import pytest
 import torch
 from mani_skill.trajectory.utils import index_dict
 
-from physmani_ms.data.collect import collect
+from conftest import copy_demos
 from physmani_ms.world_model import online
 from physmani_ms.world_model.gaussians import RGBDFrame
 from physmani_ms.world_model.online import WorldModel, WorldModelConfig
@@ -29,10 +29,8 @@ def tiny_preset(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    root = tmp_path_factory.mktemp("wm_demos")
-    collect(ENV_ID, 2, root, observations="keyposes", progress=False)
-    return root
+def dataset(pickcube_demos, tmp_path_factory):
+    return copy_demos(pickcube_demos, tmp_path_factory, "wm_demos")
 
 
 def _episode(task_dir, name):

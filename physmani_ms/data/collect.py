@@ -23,12 +23,14 @@ Layout of ``OUT/<env_id>/``
 from __future__ import annotations
 
 import json
+import logging
 import tempfile
 import time
 from pathlib import Path
 
 import h5py
 import numpy as np
+from mani_skill.utils.logging_utils import logger as maniskill_logger
 from mani_skill.utils.wrappers.record import RecordEpisode
 from tqdm import tqdm
 
@@ -41,6 +43,24 @@ from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.planning import ArmPlanner
 from physmani_ms.experts.runner import make_expert_env
 from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
+
+GIT_WARNING = "mani_skill is not installed with git."
+"""What ManiSkill's ``RecordEpisode`` logs at every recording of a pip-installed ManiSkill."""
+
+
+class _FirstOnly(logging.Filter):
+    """Lets :data:`GIT_WARNING` through once per process, not once per demo."""
+
+    seen = False
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.getMessage() != GIT_WARNING:
+            return True
+        first, _FirstOnly.seen = not _FirstOnly.seen, True
+        return first
+
+
+maniskill_logger.addFilter(_FirstOnly())
 
 SPLIT_FRACTIONS = {"train": 100 / 160, "val": 20 / 160, "test": 40 / 160}
 SPLIT_SEED = 0

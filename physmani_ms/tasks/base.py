@@ -144,6 +144,9 @@ class PhysManiEnv(BaseEnv):
             raise ValueError(f"invalid speed_scale {speed_scale!r}; allowed: a finite number > 0")
         self.speed_scale = float(speed_scale)
         self.robot_init_qpos_noise = robot_init_qpos_noise
+        # ManiSkill's default render device is "sapien_cuda", from which it falls back with a
+        # warning at every env creation where no CUDA device exists: ask for the CPU one there.
+        kwargs.setdefault("render_backend", "gpu" if torch.cuda.is_available() else "cpu")
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # ------------------------------------------------------------------ configuration
