@@ -1,6 +1,6 @@
 """CLIP RN50 from a local OpenAI-format checkpoint: the policy's frozen 2D encoder and text
 encoder when the user has the weights (3DFA uses CLIP RN50 for vision and CLIP text for the
-instruction; NOTES.md section 4). Nothing is downloaded.
+instruction; docs/background.md section 3). Nothing is downloaded.
 
 The checkpoint is OpenAI's ``RN50.pt``: a TorchScript archive of the whole model, or the same
 state dict saved with ``torch.save``. Its keys: ``visual.*`` (the ModifiedResNet: a 3-conv stem,

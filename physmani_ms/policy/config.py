@@ -2,7 +2,7 @@
 every checkpoint) and its named presets.
 
 ``small`` (the default) trains a visibly learning policy on 2 CPU cores in minutes; ``paper``
-holds the 3DFA / PhysMani numbers (NOTES.md section 4): 120 channels, 8 heads, 3DFA's layer
+holds the 3DFA / PhysMani numbers (docs/background.md section 3): 120 channels, 8 heads, 3DFA's layer
 counts, 110k iterations of backbone training, batch 64.
 """
 

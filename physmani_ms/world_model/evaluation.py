@@ -49,7 +49,7 @@ from physmani_ms.world_model.streams import STREAM_KINDS, Stream, record_stream
 METHODS = ("ours", "static", "const_vel", "freegave_online", "ours_field")
 REPORT_HORIZONS = (1, 5, 10)
 IMAGE_METRICS = ("psnr", "ssim", "logrmse", "target_psnr")
-LPIPS_NOTE = "skipped: no --lpips-weights file given (its backbone weights cannot be fetched offline, NOTES.md Sec. 3)"
+LPIPS_NOTE = "skipped: no --lpips-weights file given (its backbone weights cannot be fetched offline, docs/background.md Sec. 2)"
 
 
 @dataclass

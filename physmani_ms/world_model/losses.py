@@ -34,7 +34,7 @@ def render_loss(rgb: torch.Tensor, depth: torch.Tensor, obs_rgb: torch.Tensor, o
 
 # ---- geometric terms of the online updates (ours, not the paper's Eq. 4) ---------------------
 # Positions are world metres. Neighbour indices are found without gradients (scipy's cKDTree,
-# NOTES.md Sec. 3) and the positions are gathered in torch, so gradients reach the means.
+# docs/background.md Sec. 2) and the positions are gathered in torch, so gradients reach the means.
 
 LABEL_GAP = 1000.0  # m: segmentation ids spread this far apart in x keep every match within a label
 

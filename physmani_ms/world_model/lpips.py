@@ -1,6 +1,6 @@
 """LPIPS (Zhang et al. 2018, AlexNet variant) in plain torch, from a local weights file.
 
-No weights ship with physmani-ms and none can be downloaded here (NOTES.md Sec. 3), so LPIPS is
+No weights ship with physmani-ms and none can be downloaded here (docs/background.md Sec. 2), so LPIPS is
 computed only when a user passes a file. The file is a torch state dict with the key layout of
 ``lpips.LPIPS(net="alex").state_dict()`` (lpips 0.1), which holds the AlexNet backbone and the
 linear heads together; on a machine with ``lpips`` and internet::
