@@ -6,11 +6,9 @@ Runs ``physmani-ms eval`` over every id on the test-split seeds of a 160-seed co
 - ``expert-keyposes`` (its keyposes with their recorded steps, the paper's protocol made timed);
 and tabulates them per id beside the expert's own success on the same seeds (recorded by the
 ceilings, which run the expert first), each with its 95% Wilson interval, plus the executor's
-planned segments, late arrivals and failure classes. ``--untimed JSON`` adds a column from an
-earlier ``expert-keyposes`` summary (the harness before keyposes had a time).
+planned segments, late arrivals and failure classes.
 
     .venv/bin/python benchmarks/closed_loop_ceilings.py [--workers 2] [--out outputs/eval/ceilings]
-        [--untimed outputs/eval/kp_untimed.json]
 
 Each run resumes from its episode files (``physmani-ms eval``'s), so a killed run loses only the
 episodes in flight. Writes one summary JSON + Markdown per run and ``ceilings.{json,md}``.
@@ -37,7 +35,7 @@ RUNS = {  # name: (policy, action, latency ms)
     "kp0": ("expert-keyposes", "keypose", "0"),
 }
 LABELS = {"expert": "expert", "traj0": "expert-trajectory, 0 ms", "traj250": "expert-trajectory, 250 ms",
-          "kp0": "expert-keyposes timed, 0 ms", "untimed": "expert-keyposes untimed, 0 ms"}
+          "kp0": "expert-keyposes timed, 0 ms"}
 
 
 def _cell(successes: list[bool]) -> str:
@@ -71,7 +69,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("outputs/eval/ceilings"))
-    parser.add_argument("--untimed", type=Path, default=None)
     args = parser.parse_args()
 
     seeds = ",".join(map(str, split_seeds(list(range(160)))["test"]))
@@ -79,8 +76,6 @@ def main() -> None:
     for name, (policy, action, latency) in RUNS.items():
         settings = EvalSettings(tuple(ALL_ENV_IDS), seeds, policy, action, latency=latency, workers=args.workers)
         summaries[name] = evaluate(settings, args.out / f"{name}.json")
-    if args.untimed is not None:
-        summaries["untimed"] = json.loads(args.untimed.read_text())
     by_id = lambda summary, key="success": {e: [bool(r[key]) for r in summary["episodes"] if r["env_id"] == e]  # noqa: E731
                                             for e in ALL_ENV_IDS}
     columns = {"expert": by_id(summaries["traj0"], "expert_success"), **{n: by_id(s) for n, s in summaries.items()}}
