@@ -102,6 +102,7 @@ class Expert:
             raise ValueError(f"experts act in control_mode 'pd_joint_pos'; got {self.task.control_mode!r}")
         self.arm = ArmPlanner(self.task)
         self.dt = self.task.control_timestep
+        self.actions: list[np.ndarray] = []  # every action sent (see the module docstring); run() starts it afresh
 
     # ------------------------------------------------------------------ episode
     def run(self) -> ExpertOutcome:
