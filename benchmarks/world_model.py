@@ -69,16 +69,16 @@ ABLATIONS = {
     "small, points at image_size": dict(native_points=False),
     "small + canonical registration": dict(register_canonical=True),
     "small, no turn cap": dict(max_spin=1e6),
-    "small as in round 4 (points at image_size, no registration, no turn cap, 5 mm, no points offset)":
-        dict(native_points=False, register_canonical=False, max_spin=1e6, relocate_error=0.005, offset_points=False,
-             native_init=False, collapse_error=0.01),
+    "small, points at image_size, no turn cap, relocation at 5 mm, no points offset, Gaussians at image_size, "
+    "collapse check at 1 cm": dict(native_points=False, register_canonical=False, max_spin=1e6, relocate_error=0.005,
+                                   offset_points=False, native_init=False, collapse_error=0.01),
     "small, no points offset": dict(offset_points=False),
     "small, no points offset + canonical registration": dict(offset_points=False, register_canonical=True),
     "small, relocation at 5 mm": dict(relocate_error=0.005),
-    "small as in round 6 (relocation at 5 mm, no points offset)": dict(relocate_error=0.005, offset_points=False,
-                                                                      native_init=False, collapse_error=0.01),
-    "small, Gaussians drawn at image_size (as until round 8)": dict(native_init=False),
-    "small, collapse check at 1 cm (as until round 9)": dict(collapse_error=0.01),
+    "small, relocation at 5 mm, no points offset, Gaussians at image_size, collapse check at 1 cm":
+        dict(relocate_error=0.005, offset_points=False, native_init=False, collapse_error=0.01),
+    "small, Gaussians drawn at image_size": dict(native_init=False),
+    "small, collapse check at 1 cm": dict(collapse_error=0.01),
 }
 
 

@@ -64,12 +64,12 @@ using the segmentation ids that the Gaussians keep from the frame they were made
 - ``register_canonical`` (off by default): the canonical Gaussians of each id are moved by the
   same ICP onto frame 0's points, so that the photometric fit's few-mm offset of a small body
   from its points is not taken out, later, as a motion;
-- ``offset_points`` (on by default since round 7): the other way round, each id's points are
+- ``offset_points`` (on by default): the other way round, each id's points are
   shifted by that offset (:meth:`WorldModel._point_offsets`, measured once at the canonical
   frame, and turned with the body since, :meth:`WorldModel._offsets_now`) before the point term
   and the ICP compare them with its Gaussians, which stay where the photometric fit put them;
-  with it, relocation runs at 1 mm (README, rounds 7 and 8);
-- ``native_init`` (on by default since round 9): the canonical Gaussians are drawn from the
+  with it, relocation runs at 1 mm (``docs/world_model/experiments.md``);
+- ``native_init`` (on by default): the canonical Gaussians are drawn from the
   frame's points at its own resolution, not at ``image_size``, so that a small body gets its
   ``min_per_label`` Gaussians (Place Cup's branch: 20 from its pixels at 64 px, 59 at 128 px);
   with 20, the ICP along the thin branch is nearly free over +-4 mm and it slid about 1 cm;
@@ -152,7 +152,7 @@ class WorldModelConfig:
     max_speed: float = 10.0  # m/s; an update that moves a Gaussian faster than this diverged
     forecast_velocity: str = "track"  # "track": each body's tracked motion (WorldModel.track_twists); "field": f_vel at the future times (the paper); "held": at the present
     collapse_static: float = 0.99  # a label's mean static-slot weight above this is saturated ...
-    collapse_error: float = 0.005  # m ... and collapsed if the ICP onto its points moves its Gaussians this far (mean; 0.01 until round 9)
+    collapse_error: float = 0.005  # m ... and collapsed if the ICP onto its points moves its Gaussians this far (mean)
     relocate_error: float = 0.001  # m; an id whose Gaussians the ICP moves this far (mean) onto its points is moved; 0 = off
     relocate_rotation: bool = True  # relocation fits a rigid motion (False: a translation)
     max_spin: float = 2.0  # rad/s; the ICP turns an id by at most this times frame_dt per update (a thin or symmetric body's points leave big turns open)
@@ -685,9 +685,9 @@ class WorldModel:
 
         After either, the committed present becomes the moved state, so that the track over the
         history has the catch-up in it, and f_vel is refitted to that track
-        (:meth:`_fit_history`). The history is kept: until round 9 a collapse emptied it, and
-        with it every other id's track forecast for the next updates (a robot link collapses a
-        few times in a Place Cup episode). An id on the static slot is never relocated: if it has
+        (:meth:`_fit_history`). The history is kept: emptying it would take every other id's
+        track forecast away for the next updates (a robot link collapses a few times in a Place
+        Cup episode). An id on the static slot is never relocated: if it has
         moved, that is a collapse, which relocation would hide, and if it has not, its shift is
         the nearest-point offsets' bias where the view of it changes.
 
