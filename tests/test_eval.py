@@ -76,8 +76,8 @@ def _pose(p):
     return np.array([*p, 0.0, 1.0, 0.0, 0.0])
 
 
-def _env():
-    return ActionLog(gym.make(ENV_ID, obs_mode="state", control_mode="pd_joint_pos", render_backend="none"))
+def _env(**kwargs):
+    return ActionLog(gym.make(ENV_ID, obs_mode="state", control_mode="pd_joint_pos", render_backend="none", **kwargs))
 
 
 def test_expert_policy_scores_as_physmani_ms_expert(tmp_path):
@@ -120,7 +120,7 @@ def test_keyposes_are_reached_after_the_charged_latency(latency_ms):
 
 def test_a_planning_failure_holds_the_arm_and_is_counted():
     far = _pose([1.5, 0.0, 0.2])  # 2 m from the robot's base: out of reach
-    env = _env()
+    env = _env(max_episode_steps=45)  # 5 queries, each a failed screw and RRT-Connect plan
     try:
         record = run_closed_loop(env, FixedKeyposes([(far, True, 10_000)]), ENV_ID, [0], 10, Latency.parse("0"))[0]
         actions = np.stack(env.actions)
