@@ -25,7 +25,7 @@ import numpy as np
 from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.data.collect import split_seeds
 from physmani_ms.eval.harness import evaluate
-from physmani_ms.eval.report import wilson_interval
+from physmani_ms.eval.report import rate_cell
 from physmani_ms.eval.settings import EvalSettings
 from physmani_ms.tasks.base import ALL_ENV_IDS
 
@@ -38,17 +38,12 @@ LABELS = {"expert": "expert", "traj0": "expert-trajectory, 0 ms", "traj250": "ex
           "kp0": "expert-keyposes timed, 0 ms"}
 
 
-def _cell(successes: list[bool]) -> str:
-    low, high = wilson_interval(sum(successes), len(successes))
-    return f"{100 * np.mean(successes):.1f} [{100 * low:.0f}, {100 * high:.0f}]"
-
-
 def table(columns: dict[str, dict[str, list[bool]]], summaries: dict[str, dict]) -> str:
     names = list(columns)
-    lines = ["# Closed-loop ceilings: success % [95% interval], 40 test-split seeds per id", "",
+    lines = ["# Closed-loop ceilings: success [95% interval, %], 40 test-split seeds per id", "",
              "| env id | " + " | ".join(LABELS[n] for n in names) + " |", "|---|" + "---|" * len(names)]
     for env_id in ALL_ENV_IDS:
-        lines.append(f"| {env_id} | " + " | ".join(_cell(columns[n][env_id]) for n in names) + " |")
+        lines.append(f"| {env_id} | " + " | ".join(rate_cell(columns[n][env_id]) for n in names) + " |")
     means = [f"**{100 * np.mean([np.mean(columns[n][e]) for e in ALL_ENV_IDS]):.1f}**" for n in names]
     lines.append("| **mean** | " + " | ".join(means) + " |")
     lines += ["", "| run | planned segments | late arrivals | planning failures | failures (unsolved episodes) |",

@@ -208,7 +208,7 @@ class _EnvLoop:
             return False
         available = due - t
         if len(rows) < available:
-            rows = np.tile(self.target, (available, 1)) if not len(rows) else _resampled(rows, available)
+            rows = np.tile(self.target, (available, 1)) if not len(rows) else JointPath(rows).resampled(available).positions
         if not len(rows):
             rows = self.target[None]  # already there and due: one step holding it, then the gripper
         late = t + len(rows) - due
@@ -243,10 +243,6 @@ class _EnvLoop:
 
 def _gripper(gripper_open) -> float:
     return OPEN if bool(gripper_open) else CLOSED
-
-
-def _resampled(rows: np.ndarray, num_steps: int) -> np.ndarray:
-    return JointPath(rows).resampled(num_steps).positions
 
 
 def run_closed_loop(env, policy: TimedPolicy, env_id: str, seeds: list[int], query_every: int,

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from physmani_ms.data.instructions import instruction_for
-from physmani_ms.actions import ACTIONS, TimedAction
+from physmani_ms.actions import ACTIONS, DEFAULT_HORIZON, TimedAction
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.base import down_pose
 from physmani_ms.experts.runner import make_expert_env
@@ -53,7 +53,7 @@ class TimedPolicy:
     obs_mode = "state"
     observes_every_step = False
 
-    def __init__(self, action: str = "chunk", horizon: int = 16):
+    def __init__(self, action: str = "chunk", horizon: int = DEFAULT_HORIZON):
         self.action, self.horizon = action, horizon
 
     def reset(self, seeds: list[int], env_id: str) -> None:
@@ -99,7 +99,7 @@ class ExpertPolicy(StepPolicy):
 
 class RandomPolicy(TimedPolicy):
     """One pose per query drawn uniformly in :data:`RANDOM_WORKSPACE`, pointing down at a
-    uniform yaw, the gripper open or closed with probability 1/2; a keypose due ``query_every``
+    uniform yaw, the gripper open or closed with probability 1/2; a keypose due ``horizon``
     steps later, or a chunk holding that pose. Each env's draws depend only on its seed."""
 
     name = "random"
@@ -132,7 +132,6 @@ class ExpertRecording:
     steps: int
     waypoints: np.ndarray  # [steps, 7]
     gripper_open: np.ndarray  # [steps] bool
-    actions: np.ndarray  # [steps, 8]
 
 
 def record_expert(env_id: str, seed: int) -> ExpertRecording:
@@ -145,8 +144,7 @@ def record_expert(env_id: str, seed: int) -> ExpertRecording:
         waypoints = expert.arm.tcp_poses(outcome.actions[:, :7])
     finally:
         env.close()
-    return ExpertRecording(outcome.keyposes, outcome.success, outcome.steps, waypoints, outcome.actions[:, 7] > 0,
-                           outcome.actions)
+    return ExpertRecording(outcome.keyposes, outcome.success, outcome.steps, waypoints, outcome.actions[:, 7] > 0)
 
 
 class ExpertTrajectoryPolicy(TimedPolicy):
@@ -201,7 +199,7 @@ class CheckpointPolicy(TimedPolicy):
 
     obs_mode = "pointcloud"
 
-    def __init__(self, path: str, env_id: str, action: str = "keypose", horizon: int = 16):
+    def __init__(self, path: str, env_id: str, action: str = "keypose", horizon: int = DEFAULT_HORIZON):
         from physmani_ms.policy.train import load_checkpoint, load_policy
 
         state = load_checkpoint(path)
@@ -244,7 +242,8 @@ class CheckpointPolicy(TimedPolicy):
         return [TimedAction.keypose(k[:7].astype(np.float64), bool(k[7] > 0.5), 1) for k in keyposes]
 
 
-def make_policy(name: str, env_id: str, action: str = "chunk", horizon: int = 16) -> TimedPolicy | StepPolicy:
+def make_policy(name: str, env_id: str, action: str = "chunk",
+                horizon: int = DEFAULT_HORIZON) -> TimedPolicy | StepPolicy:
     """The policy called ``name`` (one of :data:`POLICY_NAMES`, or a checkpoint file) for
     ``env_id``, answering in protocol ``action`` (:data:`~physmani_ms.actions.ACTIONS`)
     with chunks of ``horizon`` waypoints."""

@@ -41,10 +41,14 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return float(max(0.0, centre - half)), float(min(1.0, centre + half))
 
 
+def rate_cell(successes: list[bool]) -> str:
+    """A success rate in % with its 95% Wilson interval: ``"92.5% [80, 97]"``."""
+    low, high = wilson_interval(sum(successes), len(successes))
+    return f"{100 * sum(successes) / len(successes):.1f}% [{100 * low:.0f}, {100 * high:.0f}]"
+
+
 def _rate(eps: list[dict], key: str = "success") -> str:
-    wins = sum(bool(e[key]) for e in eps)
-    low, high = wilson_interval(wins, len(eps))
-    return f"{100 * wins / len(eps):.1f}% [{100 * low:.0f}, {100 * high:.0f}]"
+    return rate_cell([bool(e[key]) for e in eps])
 
 
 def markdown_table(summary: dict) -> str:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from physmani_ms.actions import DEFAULT_HORIZON
+
 RESULT_SETTINGS = ("policy", "action", "horizon", "latency", "query_every", "speed_scale", "variant")
 """The settings an episode's result depends on: a resumed run must have the same ones."""
 
@@ -20,7 +22,7 @@ class EvalSettings:
     action: str = "chunk"
     """The timed action protocol: chunk (J waypoints, one per step, tracked by IK) or keypose
     (the next keypose and its step, planned to arrive then)."""
-    horizon: int = 16
+    horizon: int = DEFAULT_HORIZON
     """J, the waypoints of a chunk (16 = 800 ms); at least query_every + the latency's steps."""
     latency: str = "0"
     """Milliseconds charged per policy query in sim time (ceil(L / 50) steps), or 'measured'."""
