@@ -32,9 +32,11 @@ import torch
 
 from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.data.dataset import DemoDataset
-from physmani_ms.policy.config import preset
+from physmani_ms.policy.config import policy_config
+from physmani_ms.world_model.config import world_model_config
 from physmani_ms.policy.features import cost_table, world_model_dir
-from physmani_ms.policy.train import keypose_errors, load_policy, train, write_features
+from physmani_ms.policy.checkpoint import load_policy
+from physmani_ms.policy.train import keypose_errors, train, write_features
 
 SOURCES = ("none", "oracle", "world_model")
 
@@ -53,7 +55,7 @@ def main() -> None:
     args = parser.parse_args()
 
     stage1 = args.runs / "stage1_none"
-    base = preset("small", world_model_preset=args.world_model_preset)
+    base = policy_config("small", world_model=world_model_config(args.world_model_preset))
     train(replace(base, steps=args.stage1_steps), args.data, args.env_ids, stage1, resume=True)
     episodes = (args.train_episodes, args.val_episodes)
     runs = {"stage 1 (none)": stage1}
@@ -84,11 +86,11 @@ def main() -> None:
                      f"{100 * row['openness_accuracy']:.1f}% | {row['ms_per_keyframe']:.0f} | "
                      f"{row['ms_per_keyframe'] / backbone_ms:.2f} |")
     lines += ["", "World-model features (the world model's own time, not in the ms / keyframe above):", "",
-              cost_table(task_dirs, args.world_model_preset)]
+              cost_table(task_dirs, base.world_model)]
     args.out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(args.out / "policy_dynamics.json", json.dumps(dict(
         vars(args) | dict(data=str(args.data), runs=str(args.runs), out=str(args.out)), machine=machine, rows=rows,
-        features=[str(world_model_dir(d, args.world_model_preset)) for d in task_dirs]), indent=2) + "\n")
+        features=[str(world_model_dir(d, base.world_model)) for d in task_dirs]), indent=2) + "\n")
     write_text_atomic(args.out / "policy_dynamics.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 

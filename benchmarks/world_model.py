@@ -14,7 +14,7 @@
    are); freegave-online's time per update over ours', from (3).
 5. **Bounds** (written first; ``--bounds-only`` stops there): extrapolations of the target's
    true centroid, and a spin-blind tracker where the target has a spin axis
-   (:mod:`physmani_ms.world_model.forecast_bounds`).
+   (:mod:`physmani_ms.world_model_eval.forecast_bounds`).
 
     .venv/bin/python benchmarks/world_model.py [--env-ids A B] [--episodes 3] [--frames 60]
 
@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -34,51 +33,52 @@ from mani_skill.utils.registration import REGISTERED_ENVS
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
-from physmani_ms.world_model import report
-from physmani_ms.world_model.evaluation import METHODS, EvalSettings, aggregate, cached_episodes, forecasters
-from physmani_ms.world_model.forecast_bounds import RULES, extrapolation_errors, spin_blind_errors, true_target_centroids
-from physmani_ms.world_model.online import PAPER_UPDATE, PRESETS, WorldModel, preset
-from physmani_ms.world_model.streams import record_stream
+from physmani_ms.config_overrides import config_to_dict, setting
+from physmani_ms.world_model.config import PAPER_UPDATE, world_model_config
+from physmani_ms.world_model.online import WorldModel
+from physmani_ms.world_model_eval import report
+from physmani_ms.world_model_eval.evaluation import METHODS, WorldModelEvalSettings, aggregate, cached_episodes, forecasters
+from physmani_ms.world_model_eval.forecast_bounds import RULES, extrapolation_errors, spin_blind_errors, true_target_centroids
+from physmani_ms.world_model_eval.streams import record_stream
 
 HORIZONS = (1, 5, 10)  # of the bounds (section 5)
 TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
 
 
 def paper_update_with(*names: str) -> dict:
-    """The paper's update with ``names`` (of ours' additions) set as ``small`` has them."""
-    return dict(PAPER_UPDATE, **{name: getattr(PRESETS["small"], name) for name in names})
+    """The paper's update with ``names`` (of ours' additions, dotted paths) set as ``small`` has them."""
+    return {**PAPER_UPDATE, **{name: setting(world_model_config("small"), name) for name in names}}
 
 
 ABLATIONS = {
     "paper's update (T=8, T'=2)": PAPER_UPDATE,
-    "+ label codes": paper_update_with("label_codes"),
-    "+ rigidity": paper_update_with("lambda_rigidity"),
-    "+ point term": paper_update_with("lambda_points"),
-    "+ history term": paper_update_with("velocity_window"),
-    "+ relocation": paper_update_with("relocate_error"),
-    "+ Gaussians drawn at the frame's resolution": paper_update_with("native_init"),
-    "all but the history term": dict(velocity_window=0),
-    "all but relocation": dict(relocate_error=0.0),
+    "+ label codes": paper_update_with("update.label_codes"),
+    "+ rigidity": paper_update_with("update.lambda_rigidity"),
+    "+ point term": paper_update_with("update.lambda_points"),
+    "+ history term": paper_update_with("update.velocity_window"),
+    "+ relocation": paper_update_with("recovery.relocate_error"),
+    "+ Gaussians drawn at the frame's resolution": paper_update_with("canonical.native_init"),
+    "all but the history term": {"update.velocity_window": 0},
+    "all but relocation": {"recovery.relocate_error": 0.0},
     "small (the default)": {},
-    "small, relocation by translation only": dict(relocate_rotation=False),
-    "small + known robot poses": dict(known_poses=True),
-    "small + known robot poses, relocation by translation only": dict(known_poses=True, relocate_rotation=False),
-    "small + known robot poses, no relocation": dict(known_poses=True, relocate_error=0.0),
-    "small at 128 px": dict(image_size=128),
-    "small, forecasts with the velocity held": dict(forecast_velocity="held"),
-    "small, points at image_size": dict(native_points=False),
-    "small + canonical registration": dict(register_canonical=True),
-    "small, no turn cap": dict(max_spin=1e6),
+    "small, relocation by translation only": {"recovery.relocate_rotation": False},
+    "small + known robot poses": {"known_poses": True},
+    "small + known robot poses, relocation by translation only": {"known_poses": True, "recovery.relocate_rotation": False},
+    "small + known robot poses, no relocation": {"known_poses": True, "recovery.relocate_error": 0.0},
+    "small at 128 px": {"image_size": 128},
+    "small, forecasts with the velocity held": {"forecast_velocity": "held"},
+    "small, points at image_size": {"native_points": False},
+    "small + canonical registration": {"canonical.register": True},
+    "small, no turn cap": {"recovery.max_spin": 1e6},
     "small, points at image_size, no turn cap, relocation at 5 mm, no points offset, Gaussians at image_size, "
-    "collapse check at 1 cm": dict(native_points=False, register_canonical=False, max_spin=1e6, relocate_error=0.005,
-                                   offset_points=False, native_init=False, collapse_error=0.01),
-    "small, no points offset": dict(offset_points=False),
-    "small, no points offset + canonical registration": dict(offset_points=False, register_canonical=True),
-    "small, relocation at 5 mm": dict(relocate_error=0.005),
+    "collapse check at 1 cm": {"native_points": False, "canonical.register": False, "recovery.max_spin": 1e6, "recovery.relocate_error": 0.005, "canonical.offset_points": False, "canonical.native_init": False, "recovery.collapse_error": 0.01},
+    "small, no points offset": {"canonical.offset_points": False},
+    "small, no points offset + canonical registration": {"canonical.offset_points": False, "canonical.register": True},
+    "small, relocation at 5 mm": {"recovery.relocate_error": 0.005},
     "small, relocation at 5 mm, no points offset, Gaussians at image_size, collapse check at 1 cm":
-        dict(relocate_error=0.005, offset_points=False, native_init=False, collapse_error=0.01),
-    "small, Gaussians drawn at image_size": dict(native_init=False),
-    "small, collapse check at 1 cm": dict(collapse_error=0.01),
+        {"recovery.relocate_error": 0.005, "canonical.offset_points": False, "canonical.native_init": False, "recovery.collapse_error": 0.01},
+    "small, Gaussians drawn at image_size": {"canonical.native_init": False},
+    "small, collapse check at 1 cm": {"recovery.collapse_error": 0.01},
 }
 
 
@@ -93,7 +93,7 @@ def cached_stream(out: Path, env_id: str, seed: int, frames: int):
     return stream
 
 
-def run(settings: EvalSettings, streams: dict, out: Path, tag: str, figures: bool = False) -> dict:
+def run(settings: WorldModelEvalSettings, streams: dict, out: Path, tag: str, figures: bool = False) -> dict:
     """Every task's summary (:func:`aggregate`) of ``settings`` over ``streams`` (per task, its
     streams of seeds ``settings.seed``, +1, ...), cached per episode under ``<out>/episodes/<tag>``."""
     fitted = sum(m.fitted for m in forecasters(settings.methods))
@@ -122,7 +122,7 @@ def cached_timing(args, stream, tasks: dict) -> dict:
     with the same arguments) and freegave-online / ours from ``tasks``."""
     key = dict(env_id=stream.env_id, seed=stream.seed, frames=args.timing_frames, paper_frames=args.paper_frames,
                paper_canonical_iters=args.paper_canonical_iters, paper_torch=args.paper_torch,
-               presets={name: asdict(preset(name)) for name in ("small", "paper")})
+               presets={name: config_to_dict(world_model_config(name)) for name in ("small", "paper")})
     path = args.out / "timing.json"
     if path.exists() and json.loads(path.read_text())["key"] == key:
         timing = json.loads(path.read_text())["timing"]
@@ -130,13 +130,13 @@ def cached_timing(args, stream, tasks: dict) -> dict:
         mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
         cut = lambda n: type(stream)(**{**stream.__dict__, "frames": stream.frames[:n]})  # noqa: E731
         small = cut(args.timing_frames)
-        runs = {"small, native": update_ms(small, preset("small", rasterizer="native")),
-                "small, torch": update_ms(small, preset("small", rasterizer="torch")),
-                "small, native, compile=True": update_ms(small, preset("small", rasterizer="native", compile=True))}
-        short = {"canonical_iters": args.paper_canonical_iters, "densify_at": args.paper_canonical_iters * 6 // 7}
-        runs["paper, native"] = update_ms(cut(args.paper_frames), preset("paper", rasterizer="native", **short))
+        runs = {"small, native": update_ms(small, world_model_config("small", {"rasterizer": "native"})),
+                "small, torch": update_ms(small, world_model_config("small", {"rasterizer": "torch"})),
+                "small, native, compile=True": update_ms(small, world_model_config("small", {"rasterizer": "native", "compile": True}))}
+        short = {"canonical.iters": args.paper_canonical_iters, "canonical.densify_at": args.paper_canonical_iters * 6 // 7}
+        runs["paper, native"] = update_ms(cut(args.paper_frames), world_model_config("paper", {"rasterizer": "native", **short}))
         if args.paper_torch:
-            runs["paper, torch"] = update_ms(cut(args.paper_frames), preset("paper", rasterizer="torch", **short))
+            runs["paper, torch"] = update_ms(cut(args.paper_frames), world_model_config("paper", {"rasterizer": "torch", **short}))
         timing = {
             "device": "cuda" if torch.cuda.is_available() else f"cpu ({torch.get_num_threads()} threads)",
             "env_id": stream.env_id, "seed": stream.seed, "paper_canonical_iters": args.paper_canonical_iters,
@@ -248,29 +248,29 @@ def main() -> None:
                for env_id in tqdm(args.env_ids, desc="streams")}
     base = dict(env_ids=tuple(args.env_ids), episodes=args.episodes, seed=args.seed, frames=args.frames)
 
-    window = preset("small").velocity_window
+    window = world_model_config("small").update.velocity_window
     bound = bounds(streams, window)
     write_text_atomic(args.out / "bounds.md", bounds_table(bound, window))
     if args.bounds_only:
         print(bounds_table(bound, window))
         return
 
-    tasks = run(EvalSettings(**base, methods=tuple(args.methods)), streams, args.out, "table2", figures=True)
+    tasks = run(WorldModelEvalSettings(**base, methods=tuple(args.methods)), streams, args.out, "table2", figures=True)
     combined = {"tasks": tasks}
     write_text_atomic(args.out / "wm_eval.json", json.dumps(combined, indent=2))
-    write_text_atomic(args.out / "wm_eval.md", report.markdown_table(combined))
+    write_text_atomic(args.out / "wm_eval.md", report.forecast_table(combined))
     for env_id, summary in tasks.items():
         report.psnr_over_time_png(args.out / env_id / "psnr_over_time.png", summary)
 
     few = {env_id: s[:args.ablation_episodes] for env_id, s in streams.items()}
-    ablation = {name: run(EvalSettings(**dict(base, episodes=args.ablation_episodes), methods=("ours", "static"),
+    ablation = {name: run(WorldModelEvalSettings(**dict(base, episodes=args.ablation_episodes), methods=("ours", "static"),
                                        overrides=ABLATIONS[name]), few, args.out, f"ablation_{i}")
                 for i, name in enumerate(ABLATIONS) if name in args.ablations}
     if ablation:
         write_text_atomic(args.out / "ablation.md", ablation_table(ablation))
 
     timing = None if args.no_timing else cached_timing(args, streams[args.env_ids[0]][0], tasks)
-    lines = [report.markdown_table(combined), "## Ablation (ours and static on the same streams)\n"]
+    lines = [report.forecast_table(combined), "## Ablation (ours and static on the same streams)\n"]
     lines.append(ablation_table(ablation) if ablation else "(not run)\n")
     lines += ["## Bounds: forecasts from the true past motion\n", bounds_table(bound, window)]
     lines.append("## Time per update\n")

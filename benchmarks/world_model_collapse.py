@@ -26,18 +26,19 @@ import torch
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
-from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
-from physmani_ms.world_model.online import PAPER_UPDATE, WorldModel, preset
+from physmani_ms.world_model_eval.ground_truth import BodyAttachment, traj_err
+from physmani_ms.world_model.config import PAPER_UPDATE, world_model_config
+from physmani_ms.world_model.online import WorldModel
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the synthetic scene lives with the tests
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene  # noqa: E402
 
-CONFIGS = {"small": {}, "small, f_code alone (no label codes)": {"label_codes": False},
+CONFIGS = {"small": {}, "small, f_code alone (no label codes)": {"update.label_codes": False},
            "the paper's update (none of ours' additions)": PAPER_UPDATE}
 
 
 def episode(scene: RigidScene, seed: int, updates: int, overrides: dict) -> dict:
-    cfg = preset("small", **SYNTHETIC, **overrides, seed=seed)
+    cfg = world_model_config("small", {**SYNTHETIC, **overrides, "seed": seed})
     model = WorldModel(cfg)
     model.fit_canonical(scene.frame(0.0))
     target = model.gaussians.labels == TARGET_ID
@@ -49,7 +50,7 @@ def episode(scene: RigidScene, seed: int, updates: int, overrides: dict) -> dict
         detected += TARGET_ID in report.collapsed
         error = traj_err(model.gaussians.means[target], truth.at(scene.pose(k * DT).expand(n, 7)))
         static = float(model.codes().detach()[target, -1].mean())
-        left += static > cfg.collapse_static and error > cfg.collapse_error
+        left += static > cfg.recovery.collapse_static and error > cfg.recovery.collapse_error
         errors.append(error)
     return dict(seed=seed, detected=detected, left_collapsed=left, final_error=errors[-1], max_error=max(errors))
 

@@ -26,9 +26,10 @@ import torch
 
 from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.world_model.losses import render_loss
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.rasterizer import render
-from physmani_ms.world_model.streams import record_stream
+from physmani_ms.world_model_eval.streams import record_stream
 
 
 def mean_ms(fn, repeats: int) -> float:
@@ -58,7 +59,7 @@ def main() -> None:
     args = parser.parse_args()
 
     stream = record_stream(args.env_id, args.seed, args.warm_updates + 3)
-    model = WorldModel(preset(args.preset, rasterizer=args.rasterizer))
+    model = WorldModel(world_model_config(args.preset, {"rasterizer": args.rasterizer}))
     model.fit_canonical(stream.frames[0])
     k = args.warm_updates + 1
     for j in range(1, k):
@@ -109,7 +110,7 @@ def main() -> None:
     for j in range(k, len(stream.frames)):
         update_ms.append(model.update(stream.frames[j], j * stream.dt).ms)
     update = sum(update_ms) / len(update_ms)
-    iterations = cfg.velocity_iters + cfg.refine_iters
+    iterations = cfg.update.velocity_iters + cfg.update.refine_iters
     device = "cuda" if g.means.is_cuda else f"cpu ({torch.get_num_threads()} threads)"
     rows = [f"| {name} | {ms:.1f} | {100 * ms / iteration_ms:.0f}% |" for name, ms in parts.items()]
     text = "\n".join([
@@ -118,7 +119,7 @@ def main() -> None:
         f"forward + backward, mean of {args.repeats}.", "",
         "| part | ms | share of an iteration |", "|---|---:|---:|", *rows,
         f"| **iteration** | **{iteration_ms:.1f}** | 100% |", "",
-        f"- one update (T = {cfg.velocity_iters} iterations as above, then T' = {cfg.refine_iters} without the "
+        f"- one update (T = {cfg.update.velocity_iters} iterations as above, then T' = {cfg.update.refine_iters} without the "
         f"field), mean of {len(update_ms)}: {update:.0f} ms",
     ]) + "\n"
     print(text)

@@ -3,7 +3,8 @@ their centroid against the simulator's, its error, the spread of the Gaussians, 
 static-slot weight (and every Gaussian's), for ``small`` with any settings over it.
 
     .venv/bin/python benchmarks/world_model_tracking.py --env-id PhysManiPickCube-v1 --seed 0 \\
-        --frames 16 --set label_codes=false lambda_points=0 lambda_rigidity=0 velocity_window=0 relocate_error=0
+        --frames 16 --set update.label_codes=false update.lambda_points=0 update.lambda_rigidity=0 update.velocity_window=0 \\
+        recovery.relocate_error=0
 
 This is how the issue's diagnosis was made (README, world-model section): with the paper's
 update alone, Pick Cube's cube Gaussians sink into the table (their centroid goes 5.6 cm down
@@ -14,10 +15,11 @@ from __future__ import annotations
 
 import argparse
 
-from physmani_ms.cli import parse_settings
-from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
-from physmani_ms.world_model.online import WorldModel, preset
-from physmani_ms.world_model.streams import record_stream
+from physmani_ms.config_overrides import parse_overrides
+from physmani_ms.world_model_eval.ground_truth import BodyAttachment, traj_err
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
+from physmani_ms.world_model_eval.streams import record_stream
 
 
 def main() -> None:
@@ -26,10 +28,10 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=16)
     parser.add_argument("--every", type=int, default=5, help="print every N-th update (and the last)")
-    parser.add_argument("--set", nargs="*", default=[], help="KEY=VALUE world-model settings over small")
+    parser.add_argument("--set", nargs="*", default=[], help="KEY=VALUE world-model settings over small, by dotted path")
     args = parser.parse_args()
     stream = record_stream(args.env_id, args.seed, args.frames)
-    model = WorldModel(preset("small", **parse_settings(args.set)))
+    model = WorldModel(world_model_config("small", parse_overrides(args.set, "update.label_codes=false")))
     model.fit_canonical(stream.frames[0], stream.known_poses(0, model.config))
     target = model.gaussians.labels == stream.target_id
     ids = model.gaussians.labels[target]

@@ -7,10 +7,15 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import tyro
 
 from physmani_ms.eval.settings import EvalSettings
+
+WORLD_MODEL_PRESET_HELP = "The world model's preset: small (CPU-sized default) or paper."
+WORLD_MODEL_SET_HELP = ("World-model settings over the preset, KEY=VALUE by dotted path with JSON values, "
+                        "e.g. update.velocity_iters=50 recovery.relocate_error=0 (docs/world_model.md lists them).")
 
 
 @dataclass
@@ -46,35 +51,19 @@ class WmEval:
     seed: int = 0
     horizon: int = 10
     """Forecast steps (50 ms each)."""
-    preset: str = "small"
-    """World-model preset: small (CPU-sized default) or paper."""
+    world_model_preset: Annotated[str, tyro.conf.arg(aliases=("--preset",), help=WORLD_MODEL_PRESET_HELP)] = "small"
+    world_model_set: Annotated[tuple[str, ...], tyro.conf.arg(aliases=("--set",), help=WORLD_MODEL_SET_HELP)] = ()
     frames: int = 60
     """Frames streamed per episode (60 = 3 s)."""
     stream: str = "expert"
     """expert (the task's expert, rendered as ManiSkill point clouds) or scripted (an arm sway)."""
     methods: tuple[str, ...] = ("ours", "static", "const_vel", "freegave_online", "ours_field")
-    set: tuple[str, ...] = ()
-    """World-model settings over the preset, as KEY=VALUE (JSON values), e.g. label_codes=false."""
     compile: bool = False
     """torch.compile the fixed-shape part of each iteration (CUDA graphs on CUDA)."""
     json: Path = Path("outputs/wm_eval/wm_eval.json")
     """Output JSON; the .md table, per-task figures and per-episode results go beside it."""
     lpips_weights: Path | None = None
     """A local lpips.LPIPS(net='alex') state-dict file; without it LPIPS is skipped (and said so)."""
-
-
-def parse_settings(pairs) -> dict:
-    """``("KEY=VALUE", ...)`` with JSON values (a bare word is a string) -> a dict."""
-    out = {}
-    for pair in pairs:
-        key, sep, value = pair.partition("=")
-        if not sep or not key:
-            raise ValueError(f"invalid setting {pair!r}; allowed: KEY=VALUE, e.g. lambda_points=3")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
 
 
 @dataclass
@@ -134,8 +123,8 @@ class Train:
     """none (the 3DFA backbone alone), or through the future-aware module: world_model (the
     online world model's Gaussians; features cached as wm-features does, computed if missing) or
     oracle (the simulator's velocities)."""
-    world_model_preset: str = "small"
-    """world_model: the world model's preset."""
+    world_model_preset: Annotated[str, tyro.conf.arg(help="world_model: " + WORLD_MODEL_PRESET_HELP)] = "small"
+    world_model_set: Annotated[tuple[str, ...], tyro.conf.arg(help="world_model: " + WORLD_MODEL_SET_HELP)] = ()
     train_episodes: int | None = None
     """Train on the first N train-split episodes per task (default: all)."""
     val_episodes: int | None = None
@@ -165,7 +154,8 @@ class WmFeatures:
     data: Path = Path("outputs/demos")
     env_ids: tuple[str, ...] = ()
     """Tasks; empty means every task in the dataset."""
-    world_model_preset: str = "small"
+    world_model_preset: Annotated[str, tyro.conf.arg(help=WORLD_MODEL_PRESET_HELP)] = "small"
+    world_model_set: Annotated[tuple[str, ...], tyro.conf.arg(help=WORLD_MODEL_SET_HELP)] = ()
     splits: tuple[str, ...] = ("train", "val")
     episodes: int | None = None
     """The first N episodes per task of each split (default: all)."""
@@ -208,6 +198,17 @@ class BuildNative:
     """Show the compiler's commands and output."""
 
 
+SET_EXAMPLE = "update.velocity_iters=50"
+
+
+def world_model_from_flags(preset: str, pairs):
+    """The world-model config of ``--world-model-preset`` and ``--world-model-set``."""
+    from physmani_ms.config_overrides import parse_overrides
+    from physmani_ms.world_model.config import world_model_config
+
+    return world_model_config(preset, parse_overrides(pairs, SET_EXAMPLE))
+
+
 def _tasks(_: Tasks) -> None:
     from physmani_ms.tasks import ALL_ENV_IDS
     from mani_skill.utils.registration import REGISTERED_ENVS
@@ -229,17 +230,18 @@ def _demo(args: Demo) -> None:
 
 
 def _wm_eval(args: WmEval) -> None:
-    from physmani_ms.world_model.evaluation import EvalSettings, run_wm_eval
-    from physmani_ms.world_model.report import markdown_table
-
+    from physmani_ms.config_overrides import parse_overrides
     from physmani_ms.tasks import ALL_ENV_IDS
+    from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, run_wm_eval
+    from physmani_ms.world_model_eval.report import forecast_table
 
-    settings = EvalSettings(tuple(ALL_ENV_IDS) if args.all_tasks else tuple(args.env_ids), args.episodes, args.seed,
-                            args.horizon, args.preset, args.frames, tuple(args.methods), args.compile,
-                            str(args.lpips_weights) if args.lpips_weights else None, args.stream,
-                            parse_settings(args.set))
+    settings = WorldModelEvalSettings(
+        tuple(ALL_ENV_IDS) if args.all_tasks else tuple(args.env_ids), args.episodes, args.seed, args.horizon,
+        args.world_model_preset, args.frames, tuple(args.methods), args.compile,
+        str(args.lpips_weights) if args.lpips_weights else None, args.stream,
+        parse_overrides(args.world_model_set, SET_EXAMPLE))
     summary = run_wm_eval(settings, args.json)
-    print(markdown_table(summary))
+    print(forecast_table(summary))
     print(f"results: {args.json} (+ .md; per task: <env_id>/psnr_over_time.png, future_frames.png, velocity.png)")
 
 
@@ -251,21 +253,21 @@ def _expert(args: Expert) -> None:
 
 def _eval(args: Eval) -> None:
     from physmani_ms.eval.harness import evaluate
-    from physmani_ms.eval.report import markdown_table
+    from physmani_ms.eval.report import success_table
     from physmani_ms.tasks import ALL_ENV_IDS
 
     fields = {f.name: getattr(args, f.name) for f in dataclasses.fields(EvalSettings)}
     settings = EvalSettings(**dict(fields, env_ids=tuple(ALL_ENV_IDS) if args.all_tasks else tuple(args.env_ids)))
-    print(markdown_table(evaluate(settings, args.json)))
+    print(success_table(evaluate(settings, args.json)))
     print(f"results: {args.json} (+ .md, {args.json.stem}_episodes/)")
 
 
 def _eval_merge(args: EvalMerge) -> None:
-    from physmani_ms.eval.report import markdown_table, merge_summaries, write_summary
+    from physmani_ms.eval.report import merge_summaries, success_table, write_summary
 
     summary = merge_summaries(list(args.inputs))
     write_summary(summary, args.json)
-    print(markdown_table(summary))
+    print(success_table(summary))
 
 
 def _eval_checkpoints(args: EvalCheckpoints) -> None:
@@ -280,13 +282,13 @@ def _eval_checkpoints(args: EvalCheckpoints) -> None:
 
 
 def _train(args: Train) -> None:
-    from physmani_ms.policy.config import preset
+    from physmani_ms.policy.config import policy_config
     from physmani_ms.policy.train import train
 
-    overrides = dict(dynamics=args.dynamics, head=args.head, world_model_preset=args.world_model_preset,
-                     clip_weights=args.clip_weights, clip_vocab=args.clip_vocab)
+    overrides = dict(dynamics=args.dynamics, head=args.head, clip_weights=args.clip_weights, clip_vocab=args.clip_vocab,
+                     world_model=world_model_from_flags(args.world_model_preset, args.world_model_set))
     overrides |= {} if args.steps is None else dict(steps=args.steps)
-    log = train(preset(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume,
+    log = train(policy_config(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume,
                 init=args.init, episodes=(args.train_episodes, args.val_episodes))
     val = log["val"][-1]["loss"] if log["val"] else float("nan")
     print(f"trained {log['train'][-1]['step'] if log['train'] else 0} steps; last val loss {val:.4f}; run: {args.out}")
@@ -298,16 +300,17 @@ def _train(args: Train) -> None:
 
 def _wm_features(args: WmFeatures) -> None:
     from physmani_ms.data.dataset import DemoDataset
-    from physmani_ms.policy.config import preset
+    from physmani_ms.policy.config import policy_config
     from physmani_ms.policy.features import cost_table
     from physmani_ms.policy.train import write_features
 
-    config = preset("small", dynamics="world_model", world_model_preset=args.world_model_preset)
+    config = policy_config("small", dynamics="world_model",
+                           world_model=world_model_from_flags(args.world_model_preset, args.world_model_set))
     samples = [s for split in args.splits
                for s in DemoDataset(args.data, split, list(args.env_ids) or None, episodes=args.episodes).samples]
     costs = write_features(config, samples)
     print(f"computed {len(costs)} episodes ({len({s[:2] for s in samples}) - len(costs)} were cached)")
-    print(cost_table(sorted({task_dir for task_dir, _, _ in samples}), args.world_model_preset))
+    print(cost_table(sorted({task_dir for task_dir, _, _ in samples}), config.world_model))
 
 
 def _collect(args: Collect) -> None:

@@ -11,13 +11,13 @@ import torch
 
 from physmani_ms.world_model.gaussians import RGBDFrame
 from physmani_ms.world_model.rasterizer import rasterize
-from physmani_ms.world_model.streams import Stream
+from physmani_ms.world_model_eval.streams import Stream
 
 TARGET_ID = 1
 DT = 0.05  # s between the scene's frames
 # The small preset's settings over which the world-model tests and the collapse benchmark fit
 # this scene: its frames' own 48 px, fewer Gaussians and a shorter canonical stage.
-SYNTHETIC = dict(image_size=None, num_gaussians=800, densify_to=900, canonical_iters=100, densify_at=80)
+SYNTHETIC = {"image_size": None, "canonical.num_gaussians": 800, "canonical.densify_to": 900, "canonical.iters": 100, "canonical.densify_at": 80}
 
 
 def look_at(eye, target=(0.0, 0.0, 0.05)) -> torch.Tensor:

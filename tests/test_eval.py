@@ -24,7 +24,6 @@ from physmani_ms.eval.harness import evaluate, jobs
 from physmani_ms.eval.settings import EvalSettings
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import TimedPolicy
-from physmani_ms.eval.report import merge_summaries
 from physmani_ms.experts.runner import evaluate_expert
 
 ENV_ID = "PhysManiPickCube-v1"

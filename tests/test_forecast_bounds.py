@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.forecast_bounds import extrapolation_errors, without_spin
+from physmani_ms.world_model_eval.forecast_bounds import extrapolation_errors, without_spin
 
 DT, FRAMES = 0.05, 40
 

@@ -9,7 +9,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.ground_truth import BodyAttachment, quat_wxyz_to_matrix, traj_err, track_err
+from physmani_ms.rotations import quat_to_matrix
+from physmani_ms.world_model_eval.ground_truth import BodyAttachment, traj_err, track_err
 
 
 def pose(p, rot: Rotation) -> torch.Tensor:
@@ -20,7 +21,7 @@ def pose(p, rot: Rotation) -> torch.Tensor:
 def test_quaternion_matrix_is_scipys():
     rots = Rotation.random(50, random_state=0)
     quats = torch.tensor(np.roll(rots.as_quat(), 1, axis=1))  # xyzw -> wxyz
-    torch.testing.assert_close(quat_wxyz_to_matrix(quats), torch.tensor(rots.as_matrix()), atol=1e-12, rtol=0)
+    torch.testing.assert_close(quat_to_matrix(quats), torch.tensor(rots.as_matrix()), atol=1e-12, rtol=0)
 
 
 def test_attached_points_follow_a_turning_body():

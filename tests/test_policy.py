@@ -17,12 +17,13 @@ from scipy.spatial.transform import Rotation
 from conftest import copy_demos
 from physmani_ms.cli import main
 from physmani_ms.data.dataset import DemoDataset
-from physmani_ms.policy.config import preset
+from physmani_ms.policy.config import policy_config
 from physmani_ms.policy.layers import density_sample, rope_3d
 from physmani_ms.policy.model import KeyposePolicy
 from physmani_ms.policy.observation import from_keyframe, from_pointcloud_obs
-from physmani_ms.policy.rotation import matrix_to_quat, quat_to_6d, sixd_to_quat
-from physmani_ms.policy.train import load_checkpoint, make_batch, train
+from physmani_ms.rotations import matrix_to_quat, quat_to_6d, sixd_to_quat
+from physmani_ms.policy.checkpoint import load_checkpoint
+from physmani_ms.policy.train import make_batch, train
 
 ENV_ID = "PhysManiPickCube-v1"
 TINY = dict(dim=12, heads=2, encoder_widths=(8, 8, 8), batch_size=2, val_every=2, checkpoint_every=2)
@@ -121,7 +122,7 @@ def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch):
     """With the velocity of the straight path from a known x_0 (v = (x_t - x_0) / t, which is
     eps - x_0 along x_t = (1 - t) x_0 + t eps), ten Euler steps from noise end at x_0: the
     keypose comes back at its world position and rotation."""
-    model = KeyposePolicy(preset("small", **TINY))
+    model = KeyposePolicy(policy_config("small", **TINY))
     rotation = Rotation.from_euler("xyz", [0.3, -0.5, 2.0])
     keypose = torch.tensor([[0.1, -0.2, 0.15, *_wxyz(rotation), 1.0]], dtype=torch.float32)
     x0 = model.encode_action(keypose)
@@ -143,7 +144,7 @@ def _weights(path):
 
 
 def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tmp_path):
-    config = preset("small", steps=4, **TINY)
+    config = policy_config("small", steps=4, **TINY)
     train(config, dataset, [ENV_ID], tmp_path / "whole", progress=False)
     train(config, dataset, [ENV_ID], tmp_path / "killed", progress=False, stop_after=3)  # last.pt at step 2
     assert load_checkpoint(tmp_path / "killed" / "last.pt")["step"] == 2
@@ -156,7 +157,7 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tm
     assert [e["step"] for e in log["train"]] == [1, 2, 3, 4] and (tmp_path / "killed" / "loss.png").exists()
     assert sorted(p.name for p in (tmp_path / "killed" / "checkpoints").glob("*.pt")) == ["step_0000002.pt", "step_0000004.pt"]
     with pytest.raises(ValueError, match="trained with another dim"):
-        train(preset("small", steps=4, **dict(TINY, dim=24)), dataset, [ENV_ID], tmp_path / "killed", resume=True,
+        train(policy_config("small", steps=4, **dict(TINY, dim=24)), dataset, [ENV_ID], tmp_path / "killed", resume=True,
               progress=False)
 
 
@@ -165,7 +166,7 @@ def test_training_fits_a_batch(dataset, head):
     """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
     either head over the same trunk."""
     torch.manual_seed(0)
-    model = KeyposePolicy(preset("small", head=head, **TINY))
+    model = KeyposePolicy(policy_config("small", head=head, **TINY))
     batch = make_batch(DemoDataset(dataset, "train", history=3), [0, 1, 2, 3], torch.device("cpu"))
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
 
@@ -186,7 +187,7 @@ def test_training_fits_a_batch(dataset, head):
     (["--preset", "huge"], "invalid preset 'huge'; allowed: small, paper"),
     (["--dynamics", "psychic"], "invalid dynamics 'psychic'; allowed: none, oracle, world_model"),
     (["--head", "gan"], "invalid head 'gan'; allowed: flow, ddpm"),
-    (["--world-model-preset", "huge"], "invalid world_model_preset 'huge'; allowed: small, paper"),
+    (["--world-model-preset", "huge"], "unknown world-model preset 'huge'; allowed: small, paper"),
     (["--data", "/nonexistent/demos"], "dataset folder '/nonexistent/demos' does not exist"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):
@@ -202,7 +203,7 @@ def test_a_task_not_in_the_dataset_is_one_line(dataset, tmp_path, capsys):
 
 
 def test_a_checkpoint_is_refused_for_a_task_it_was_not_trained_on(dataset, tmp_path, capsys):
-    train(preset("small", steps=2, **TINY), dataset, [], tmp_path / "run", progress=False)
+    train(policy_config("small", steps=2, **TINY), dataset, [], tmp_path / "run", progress=False)
     assert load_checkpoint(tmp_path / "run" / "last.pt")["tasks"] == [ENV_ID]
     checkpoint = str(tmp_path / "run" / "last.pt")
     assert main(["eval", "--policy", checkpoint, "--env-ids", "PhysManiInsertPeg-v1",
@@ -238,7 +239,7 @@ def test_keypose_errors_are_the_closed_form_offsets(dataset, monkeypatch):
         return batch
 
     monkeypatch.setattr(train_module, "make_batch", spy)
-    model = type("Stub", (), dict(select_action=staticmethod(answer), config=preset("small", **TINY)))()
+    model = type("Stub", (), dict(select_action=staticmethod(answer), config=policy_config("small", **TINY)))()
     errors = train_module.keypose_errors(model, val, 2, torch.device("cpu"))
     assert errors["keyframes"] == len(val)
     assert errors["position_cm"] == pytest.approx(3.0, abs=1e-4)
@@ -304,9 +305,9 @@ def test_oracle_features_follow_the_sled(dataset):
 
 
 def test_stage_two_starts_from_the_backbone_with_the_inherited_at_a_tenth(dataset, tmp_path):
-    config = preset("small", steps=2, **TINY)
+    config = policy_config("small", steps=2, **TINY)
     train(config, dataset, [ENV_ID], tmp_path / "stage1", progress=False)
-    stage2 = preset("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY)
+    stage2 = policy_config("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY)
     train(stage2, dataset, [ENV_ID], tmp_path / "stage2", progress=False, init=tmp_path / "stage1" / "last.pt")
     state = load_checkpoint(tmp_path / "stage2" / "last.pt")
     groups = state["optimizer"]["param_groups"]
@@ -315,7 +316,7 @@ def test_stage_two_starts_from_the_backbone_with_the_inherited_at_a_tenth(datase
     backbone = load_checkpoint(tmp_path / "stage1" / "last.pt")["model"]
     assert any(k.startswith("future.") for k in state["model"]) and not any(k.startswith("future.") for k in backbone)
     with pytest.raises(ValueError, match="stage 2 starts from a dynamics='none' backbone; it is dynamics='oracle'"):
-        train(preset("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY), dataset, [ENV_ID],
+        train(policy_config("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY), dataset, [ENV_ID],
               tmp_path / "stage3", progress=False, init=tmp_path / "stage2" / "last.pt")
 
 
@@ -336,7 +337,7 @@ def test_a_corrupt_feature_cache_is_one_line(dataset, tmp_path):
 def test_select_action_takes_the_pointcloud_observation_dict_as_it_is():
     """``gym.make(id, obs_mode="pointcloud")``'s dict goes straight in, and gives the keypose of
     its ``PolicyObservation`` (current TCP as the history) under the same noise."""
-    model = KeyposePolicy(preset("small", **TINY)).eval()
+    model = KeyposePolicy(policy_config("small", **TINY)).eval()
     env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
     try:
         obs, _ = env.reset(seed=0)

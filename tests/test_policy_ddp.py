@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from conftest import copy_demos
-from physmani_ms.policy.train import load_checkpoint
+from physmani_ms.policy.checkpoint import load_checkpoint
 
 ENV_ID = "PhysManiPickCube-v1"
 SCRIPT = Path(__file__).with_name("ddp_train.py")

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from physmani_ms.policy.config import preset
+from physmani_ms.policy.config import policy_config
 from physmani_ms.policy.heads import DDPM
 
 T = 100
@@ -66,4 +66,4 @@ def test_the_sampler_draws_the_posterior_of_the_exact_noise():
 
 def test_an_unknown_head_is_one_line():
     with pytest.raises(ValueError, match="invalid head 'diffusion'; allowed: flow, ddpm"):
-        preset("small", head="diffusion")
+        policy_config("small", head="diffusion")

@@ -10,9 +10,9 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from physmani_ms.tasks import InsertPegEnv
-from physmani_ms.world_model.evaluation import EpisodeTruth
-from physmani_ms.world_model.forecast_bounds import true_target_centroids
-from physmani_ms.world_model.streams import record_stream
+from physmani_ms.world_model_eval.evaluation import EpisodeTruth
+from physmani_ms.world_model_eval.forecast_bounds import true_target_centroids
+from physmani_ms.world_model_eval.streams import record_stream
 
 ENV_ID, SEED, FRAMES = "PhysManiInsertPeg-v1", 0, 16
 

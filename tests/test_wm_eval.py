@@ -9,8 +9,8 @@ import torch
 from PIL import Image
 
 from physmani_ms.cli import main
-from physmani_ms.world_model import evaluation
-from physmani_ms.world_model.evaluation import EvalSettings, evaluate_stream
+from physmani_ms.world_model_eval import evaluation
+from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, evaluate_stream
 from synthetic_scene import TARGET_ID, RigidScene
 
 TASKS = ["PhysManiPickCube-v1", "PhysManiInsertPeg-v1"]
@@ -22,7 +22,7 @@ def test_const_vel_recovers_a_constant_velocity_through_the_harness():
     of frame 0's block pixels at +5 (15 cm away): the stream's timing, the centre measurement
     and the truth's attachment together."""
     scene = RigidScene(velocity=(0.6, 0.0, 0.0), size=64)
-    result = evaluate_stream(scene.stream(8), EvalSettings(("synthetic",), horizon=5, frames=8, methods=("const_vel",)))
+    result = evaluate_stream(scene.stream(8), WorldModelEvalSettings(("synthetic",), horizon=5, frames=8, methods=("const_vel",)))
     h5 = result.samples["const_vel"]["5"]["traj_err"]
     assert len(h5) == 2  # k = 1, 2 have a frame 5 steps later
     assert max(h5) < 0.005
@@ -103,8 +103,11 @@ def test_wm_eval_resumes_from_finished_episodes(wm_eval_run, monkeypatch):
 @pytest.mark.parametrize("argv, line", [
     (["--methods", "ours", "oracle"], "unknown method 'oracle'; allowed: ours, static, const_vel, freegave_online, ours_field"),
     (["--stream", "replayed"], "unknown stream 'replayed'; allowed: expert, scripted"),
-    (["--set", "lambda_pointz=3"], "unknown world-model setting(s) ['lambda_pointz']; allowed: the fields of WorldModelConfig"),
-    (["--set", "lambda_points"], "invalid setting 'lambda_points'; allowed: KEY=VALUE, e.g. lambda_points=3"),
+    (["--world-model-set", "update.lambda_pointz=3"],
+     "unknown setting 'update.lambda_pointz'; allowed: image_size, frame_dt, native_points, lambda_ssim, "),
+    (["--set", "lambda_points=3"], "unknown setting 'lambda_points'; allowed: image_size, frame_dt, "),
+    (["--set", "update.lambda_points"], "invalid setting 'update.lambda_points'; allowed: KEY=VALUE, e.g. update.velocity_iters=50"),
+    (["--preset", "huge"], "unknown world-model preset 'huge'; allowed: small, paper"),
     (["--env-ids", "PhysManiPickCube-v1", "PickCube-v1"], None),
 ])
 def test_wm_eval_bad_input_is_one_line(capsys, tmp_path, monkeypatch, argv, line):
@@ -112,7 +115,12 @@ def test_wm_eval_bad_input_is_one_line(capsys, tmp_path, monkeypatch, argv, line
     assert main(["wm-eval", *argv, "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1
-    assert err[0] == f"physmani-ms: error: {line}" if line else "PickCube-v1" in err[0]
+    if line is None:
+        assert "PickCube-v1" in err[0]
+    elif line.endswith(" "):  # the allowed settings go on: every dotted path of WorldModelConfig
+        assert err[0].startswith(f"physmani-ms: error: {line}") and "update.velocity_iters" in err[0]
+    else:
+        assert err[0] == f"physmani-ms: error: {line}"
 
 
 def test_wm_eval_bad_lpips_file_fails_before_any_streaming(capsys, tmp_path, monkeypatch):

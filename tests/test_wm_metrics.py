@@ -6,10 +6,10 @@ import math
 import pytest
 import torch
 
-from physmani_ms.world_model import metrics
+from physmani_ms.world_model_eval import metrics
 from physmani_ms.world_model.gaussians import RGBDFrame
 from physmani_ms.world_model.losses import render_loss
-from physmani_ms.world_model.lpips import LPIPS
+from physmani_ms.world_model_eval.lpips import LPIPS
 from synthetic_scene import TARGET_ID, RigidScene
 
 
@@ -56,7 +56,7 @@ def test_downsampled_frame_backprojects_onto_the_same_surfaces():
     assert small.size == (24, 24) and small.Ks[0, 0, 0] == pytest.approx(frame.Ks[0, 0, 0] / 2)
     full_pts = frame.backproject(frame.segmentation == TARGET_ID)[0]
     small_pts = small.backproject(small.segmentation == TARGET_ID)[0]
-    assert metrics.traj_err(metrics.target_centre(small_pts), metrics.target_centre(full_pts)) < 0.01
+    assert float(torch.linalg.norm(metrics.target_centre(small_pts) - metrics.target_centre(full_pts))) < 0.01
     with pytest.raises(ValueError, match="does not divide"):
         frame.downsample(5)
 

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from physmani_ms.world_model import metrics
-from physmani_ms.world_model.freegave import FreeGaveOnline
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model_eval.freegave import FreeGaveOnline
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.velocity_field import VelocityField, velocity
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
 
@@ -38,7 +38,7 @@ def translated(scene):
     try:
         runs = []
         for seed in SEEDS:
-            model = WorldModel(preset("small", **SYNTHETIC, seed=seed))
+            model = WorldModel(world_model_config("small", {**SYNTHETIC, "seed": seed}))
             runs.append((model, *_stream(model, scene, updates=6)))
     finally:
         torch.set_num_threads(threads)
@@ -63,8 +63,8 @@ def test_forecast_of_a_translating_block_beats_holding_it_still(scene, translate
         t = model.time
         future = model.predict(10, velocity=forecast)
         assert future[-1].time == pytest.approx(t + 10 * DT)
-        ours = metrics.traj_err(future[-1].means[target].mean(0), scene.centre(t + 10 * DT))
-        static = metrics.traj_err(model.current().means[target].mean(0), scene.centre(t + 10 * DT))
+        ours = float(torch.linalg.norm(future[-1].means[target].mean(0) - scene.centre(t + 10 * DT)))
+        static = float(torch.linalg.norm(model.current().means[target].mean(0) - scene.centre(t + 10 * DT)))
         assert static > 0.12
         ratios.append(ours / static)
         # The velocity components of the target Gaussians carry the motion along +x.
@@ -75,9 +75,9 @@ def test_forecast_of_a_translating_block_beats_holding_it_still(scene, translate
 
 
 def test_gaussian_count_is_fixed_after_the_canonical_stage(scene):
-    model = WorldModel(preset("small", **dict(SYNTHETIC, canonical_iters=10, densify_at=5)))
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "canonical.iters": 10, "canonical.densify_at": 5}))
     model.fit_canonical(scene.frame(0.0))
-    assert len(model.gaussians) == SYNTHETIC["densify_to"]
+    assert len(model.gaussians) == SYNTHETIC["canonical.densify_to"]
     shapes = [p.shape for p in model.gaussians.parameters()]
     for k in (1, 2):
         model.update(scene.frame(k * DT), k * DT)
@@ -86,7 +86,7 @@ def test_gaussian_count_is_fixed_after_the_canonical_stage(scene):
 
 @pytest.mark.parametrize("cls", [WorldModel, FreeGaveOnline])
 def test_a_diverging_update_rolls_back_to_the_last_good_state(scene, cls):
-    model = cls(preset("small", **dict(SYNTHETIC, canonical_iters=10, densify_at=5)))
+    model = cls(world_model_config("small", {**SYNTHETIC, "canonical.iters": 10, "canonical.densify_at": 5}))
     model.fit_canonical(scene.frame(0.0))
     assert not model.update(scene.frame(DT), DT).rolled_back
     before = {k: v.clone() for k, v in model.gaussians.state_dict().items()}
@@ -109,10 +109,10 @@ def test_an_update_that_moves_gaussians_faster_than_max_speed_rolls_back(scene):
     """The block jumps 0.6 m in one frame and a strong point term pulls its Gaussians after it:
     with max_speed = 0.05 m/s (2.5 mm in the interval) the update is rolled back and nothing has
     moved; with a bound it cannot reach, the same update is kept and the Gaussians did move."""
-    settings = dict(SYNTHETIC, canonical_iters=10, densify_at=5, divergence_factor=1e9, lambda_points=300.0)
+    settings = {**SYNTHETIC, "canonical.iters": 10, "canonical.densify_at": 5, "update.divergence_factor": 1e9, "update.lambda_points": 300.0}
     far = RigidScene(velocity=(12.0, 0.0, 0.0))
     for max_speed, rolled_back in [(0.05, True), (1e3, False)]:
-        model = WorldModel(preset("small", **settings, max_speed=max_speed))
+        model = WorldModel(world_model_config("small", {**settings, "update.max_speed": max_speed}))
         model.fit_canonical(scene.frame(0.0))
         before = model.gaussians.means.detach().clone()
         report = model.update(far.frame(DT), DT)
@@ -125,7 +125,7 @@ def test_an_update_that_moves_gaussians_faster_than_max_speed_rolls_back(scene):
 
 
 def test_update_needs_a_canonical_fit_and_a_later_time(scene):
-    model = WorldModel(preset("small", **dict(SYNTHETIC, canonical_iters=2, densify_at=1)))
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "canonical.iters": 2, "canonical.densify_at": 1}))
     with pytest.raises(RuntimeError, match="fit_canonical"):
         model.update(scene.frame(DT), DT)
     model.fit_canonical(scene.frame(0.0))
@@ -135,19 +135,20 @@ def test_update_needs_a_canonical_fit_and_a_later_time(scene):
 
 def test_unknown_preset_is_one_clear_line():
     with pytest.raises(ValueError, match=r"unknown world-model preset 'huge'; allowed: small, paper"):
-        preset("huge")
+        world_model_config("huge")
 
 
 def test_paper_preset_has_the_papers_numbers():
-    cfg = preset("paper")
-    assert (cfg.num_gaussians, cfg.densify_to, cfg.canonical_iters, cfg.densify_at) == (25_000, 30_000, 3500, 3000)
-    assert (cfg.velocity_iters, cfg.refine_iters, cfg.init_scale, cfg.image_size) == (50, 7, 0.04, None)
+    cfg = world_model_config("paper")
+    canonical = cfg.canonical
+    assert (canonical.num_gaussians, canonical.densify_to, canonical.iters, canonical.densify_at) == (25_000, 30_000, 3500, 3000)
+    assert (cfg.update.velocity_iters, cfg.update.refine_iters, canonical.init_scale, cfg.image_size) == (50, 7, 0.04, None)
     assert cfg.velocity.num_codes == 16 and 3 + 6 * cfg.velocity.position_freqs == 51
 
 
 def test_compiled_integration_matches_eager():
     torch.manual_seed(0)
-    model = WorldModel(preset("small"))
+    model = WorldModel(world_model_config("small"))
     model.field = VelocityField()  # random weights, so that the field is far from zero
     model.canonical_means = torch.randn(300, 3)
     quats = torch.nn.functional.normalize(torch.randn(300, 4), dim=-1)

@@ -7,8 +7,9 @@ not hide the collapse. Truth: the scene's closed-form block pose (tests/syntheti
 import pytest
 import torch
 
-from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model_eval.ground_truth import BodyAttachment, traj_err
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
 
 UPDATES = 8
@@ -29,9 +30,9 @@ def force_collapse(model: WorldModel) -> None:
             model.field.code_head[-1].bias[-1] += 30.0
 
 
-def run(scene, recover: bool, **settings):
+def run(scene, settings: dict, recover: bool):
     # Held: no recovery, and no relocation, which would move the block back onto its points.
-    cfg = preset("small", **SYNTHETIC, **settings, **({} if recover else {"collapse_static": 2.0, "relocate_error": 0.0}))
+    cfg = world_model_config("small", {**SYNTHETIC, **settings, **({} if recover else {"recovery.collapse_static": 2.0, "recovery.relocate_error": 0.0})})
     model = WorldModel(cfg)
     model.fit_canonical(scene.frame(0.0))
     force_collapse(model)
@@ -45,7 +46,7 @@ def run(scene, recover: bool, **settings):
 
 @pytest.mark.parametrize("label_codes", [True, False], ids=["label codes", "f_code alone"])
 def test_a_forced_collapse_is_detected_counted_and_recovered(scene, label_codes):
-    model, reports, static, error = run(scene, recover=True, label_codes=label_codes)
+    model, reports, static, error = run(scene, {"update.label_codes": label_codes}, recover=True)
     # The ICP's move sees the block's shift once it is over collapse_error (5 mm; the block moves
     # 1.5 cm a frame): measured at the first update.
     detected = [k for k, r in enumerate(reports, start=1) if r.collapsed]
@@ -53,7 +54,7 @@ def test_a_forced_collapse_is_detected_counted_and_recovered(scene, label_codes)
     assert all(r.collapsed in ([], [TARGET_ID]) for r in reports)
     assert model.collapses == sum(len(r.collapsed) for r in reports) >= 1
     assert static < 0.9  # the static slot no longer holds the block
-    _, held_reports, held_static, held_error = run(scene, recover=False, label_codes=label_codes)
+    _, held_reports, held_static, held_error = run(scene, {"update.label_codes": label_codes}, recover=False)
     assert not any(r.collapsed for r in held_reports) and held_static > 0.99
     moved = 0.3 * UPDATES * DT  # 12 cm
     assert held_error > 0.8 * moved  # unrecovered, the block's Gaussians stay where they were
@@ -64,7 +65,7 @@ def test_a_recovered_collapse_keeps_the_track(scene):
     # Right after the recovery, the block's track over the kept history has the catch-up in it,
     # so its track forecast carries it on at about the scene's closed-form 0.3 m/s along x (an
     # emptied history, as until round 9, leaves no track: every id is held still).
-    model = WorldModel(preset("small", **SYNTHETIC))
+    model = WorldModel(world_model_config("small", SYNTHETIC))
     model.fit_canonical(scene.frame(0.0))
     force_collapse(model)
     for k in range(1, 4):

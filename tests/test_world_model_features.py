@@ -14,18 +14,15 @@ import torch
 from mani_skill.trajectory.utils import index_dict
 
 from conftest import copy_demos
-from physmani_ms.world_model import online
+from physmani_ms.config_overrides import apply_overrides
+from physmani_ms.world_model.config import world_model_config
 from physmani_ms.world_model.gaussians import RGBDFrame
-from physmani_ms.world_model.online import WorldModel, WorldModelConfig
+from physmani_ms.world_model.online import WorldModel
 
 ENV_ID = "PhysManiPickCube-v1"
-TINY = WorldModelConfig(num_gaussians=120, densify_to=120, canonical_iters=4, densify_at=4, velocity_iters=2,
-                        refine_iters=1, update_views=2, image_size=32)
-
-
-@pytest.fixture(autouse=True)
-def tiny_preset(monkeypatch):
-    monkeypatch.setitem(online.PRESETS, "tiny", TINY)
+TINY = world_model_config("small", {"canonical.num_gaussians": 120, "canonical.densify_to": 120, "canonical.iters": 4,
+                                    "canonical.densify_at": 4, "update.velocity_iters": 2, "update.refine_iters": 1,
+                                    "update.views": 2, "image_size": 32})
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +89,7 @@ def test_the_cache_is_the_world_model_over_the_recorded_states_and_resumes(datas
     from physmani_ms.policy.features import load_features, world_model_dir, write_world_model_features
 
     task_dir = dataset / ENV_ID
-    costs = write_world_model_features(task_dir, "tiny", [0], progress=False)
+    costs = write_world_model_features(task_dir, TINY, [0], progress=False)
     assert [c["episode"] for c in costs] == ["traj_0"]
     states, keyposes, seed = _episode(task_dir, "traj_0")
     needed = sorted({0, *keyposes[:-1].tolist()})
@@ -108,25 +105,27 @@ def test_the_cache_is_the_world_model_over_the_recorded_states_and_resumes(datas
         env.close()
     reference = _world_model_run(frames, set(needed))
     for step in needed:
-        gaussians, components = load_features(task_dir, "traj_0", step, "world_model", "tiny")
+        gaussians, components = load_features(task_dir, "traj_0", step, "world_model", TINY)
         torch.testing.assert_close(gaussians, reference[step][0].float(), rtol=0, atol=1e-5)
         torch.testing.assert_close(components, reference[step][1].float(), rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="no traj_0"):
-        load_features(task_dir, "traj_0", next(s for s in range(1, 1000) if s not in needed), "world_model", "tiny")
+        load_features(task_dir, "traj_0", next(s for s in range(1, 1000) if s not in needed), "world_model", TINY)
 
-    first = world_model_dir(task_dir, "tiny") / "traj_0.h5"
+    first = world_model_dir(task_dir, TINY) / "traj_0.h5"
     stamp = first.stat().st_mtime_ns
-    assert [c["episode"] for c in write_world_model_features(task_dir, "tiny", [0, 1], progress=False)] == ["traj_1"]
+    assert [c["episode"] for c in write_world_model_features(task_dir, TINY, [0, 1], progress=False)] == ["traj_1"]
     assert first.stat().st_mtime_ns == stamp  # resumed: the cached episode is kept
-    online.PRESETS["tiny"] = WorldModelConfig(**{**TINY.__dict__, "velocity_iters": 3})
-    assert len(write_world_model_features(task_dir, "tiny", [0], progress=False)) == 1  # another config: recomputed
+    other = apply_overrides(TINY, {"update.velocity_iters": 3})
+    assert world_model_dir(task_dir, other) != world_model_dir(task_dir, TINY)
+    assert len(write_world_model_features(task_dir, other, [0], progress=False)) == 1  # another config: recomputed
+    assert first.stat().st_mtime_ns == stamp
 
 
 def test_missing_world_model_features_name_the_command(dataset):
     from physmani_ms.policy.features import load_features
 
     with pytest.raises(ValueError, match=r"^no world-model features .*; run physmani-ms wm-features --data") as err:
-        load_features(dataset / ENV_ID, "traj_0", 0, "world_model", "paper")
+        load_features(dataset / ENV_ID, "traj_0", 0, "world_model", world_model_config("paper"))
     assert "\n" not in str(err.value)
 
 
@@ -137,11 +136,10 @@ def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):
     from physmani_ms.eval.closed_loop import run_closed_loop
     from physmani_ms.eval.latency import Latency
     from physmani_ms.eval.policies import CheckpointPolicy
-    from physmani_ms.policy.config import preset
+    from physmani_ms.policy.config import policy_config
     from physmani_ms.policy.model import KeyposePolicy
 
-    config = preset("small", dim=12, heads=2, encoder_widths=(8, 8, 8), dynamics="world_model",
-                    world_model_preset="tiny")
+    config = policy_config("small", dim=12, heads=2, encoder_widths=(8, 8, 8), dynamics="world_model", world_model=TINY)
     torch.save(dict(config=config.to_dict(), model=KeyposePolicy(config).state_dict(), tasks=[ENV_ID]),
                tmp_path / "policy.pt")
     policy = CheckpointPolicy(str(tmp_path / "policy.pt"), ENV_ID)

@@ -7,18 +7,20 @@ velocity; the reference is the closed-form velocity."""
 import pytest
 import torch
 
-from physmani_ms.world_model.online import Forecast, WorldModel, preset
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.forecast import Forecast
+from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.velocity_field import velocity
 from synthetic_scene import TARGET_ID, RigidScene
 
 DT = 0.05
-SYNTHETIC = dict(image_size=None, num_gaussians=500, densify_to=550, canonical_iters=20, densify_at=10)
+SYNTHETIC = {"image_size": None, "canonical.num_gaussians": 500, "canonical.densify_to": 550, "canonical.iters": 20, "canonical.densify_at": 10}
 
 
 @pytest.mark.parametrize("window", [2, 5])
 def test_history_term_fits_f_vel_to_the_recent_track(window):
     torch.manual_seed(0)
-    model = WorldModel(preset("small", **SYNTHETIC, velocity_window=window))
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "update.velocity_window": window}))
     model.fit_canonical(RigidScene().frame(0.0))
     g, codes = model.gaussians, model.label_codes
     block = g.labels == TARGET_ID

@@ -8,12 +8,13 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
 from synthetic_scene import TARGET_ID, RigidScene
 
 DT = 0.05
 # refine_iters=0: no property refinement after the move, so the carried Gaussians are exact.
-SYNTHETIC = dict(image_size=None, num_gaussians=500, densify_to=550, canonical_iters=20, densify_at=10, refine_iters=0)
+SYNTHETIC = {"image_size": None, "canonical.num_gaussians": 500, "canonical.densify_to": 550, "canonical.iters": 20, "canonical.densify_at": 10, "update.refine_iters": 0}
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def expected(points: np.ndarray, pose0: torch.Tensor, pose1: torch.Tensor) -> np
 
 
 def test_known_bodies_move_with_their_poses_and_are_held_in_forecasts(scene):
-    model = WorldModel(preset("small", **SYNTHETIC, known_poses=True))
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "known_poses": True}))
     model.fit_canonical(scene.frame(0.0), known_poses=known(scene, 0.0))
     block = model.gaussians.labels == TARGET_ID
     start = model.gaussians.means[block].detach().numpy().astype(np.float64)
@@ -59,10 +60,10 @@ def test_known_bodies_move_with_their_poses_and_are_held_in_forecasts(scene):
 def test_known_poses_bad_input_is_one_clear_line(scene):
     frame = scene.frame(0.0)
     with pytest.raises(ValueError, match="known_poses=True in the config"):
-        WorldModel(preset("small", **SYNTHETIC, known_poses=True)).fit_canonical(frame)
+        WorldModel(world_model_config("small", {**SYNTHETIC, "known_poses": True})).fit_canonical(frame)
     with pytest.raises(ValueError, match="config has known_poses=False"):
-        WorldModel(preset("small", **SYNTHETIC)).fit_canonical(frame, known_poses=known(scene, 0.0))
-    model = WorldModel(preset("small", **SYNTHETIC, known_poses=True))
+        WorldModel(world_model_config("small", SYNTHETIC)).fit_canonical(frame, known_poses=known(scene, 0.0))
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "known_poses": True}))
     model.fit_canonical(frame, known_poses=known(scene, 0.0))
     with pytest.raises(ValueError, match=r"lack segmentation ids \[1\]"):
         model.update(scene.frame(DT), DT, known_poses={7: scene.pose(DT)})

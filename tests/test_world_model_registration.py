@@ -9,7 +9,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
 from synthetic_scene import SYNTHETIC, TARGET_ID, RigidScene
 
 
@@ -30,8 +31,8 @@ def frame():
     return RigidScene(size=96).frame(0.0)
 
 
-def block_shift(frame, **settings) -> float:
-    model = WorldModel(preset("small", **dict(SYNTHETIC, image_size=48), **settings))
+def block_shift(frame, settings=None) -> float:
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "image_size": 48, **(settings or {})}))
     model.fit_canonical(frame)
     block = model.gaussians.labels == TARGET_ID
     points, _, labels = frame.backproject()  # the 96 px frame's own points
@@ -40,13 +41,13 @@ def block_shift(frame, **settings) -> float:
 
 def test_registered_gaussians_sit_where_an_icp_onto_frame_0_leaves_them(frame):
     # Measured: 2.0 mm registered (the model's ICP takes 5 steps, this one 10), 5.5 mm without.
-    registered, fitted = block_shift(frame, register_canonical=True), block_shift(frame, register_canonical=False)
+    registered, fitted = block_shift(frame, {"canonical.register": True}), block_shift(frame, {"canonical.register": False})
     assert registered < 0.5 * fitted, (registered, fitted)
 
 
 def test_seen_points_come_at_the_frames_own_resolution(frame):
-    native = WorldModel(preset("small", **dict(SYNTHETIC, image_size=48))).seen_points(frame)
-    coarse = WorldModel(preset("small", **dict(SYNTHETIC, image_size=48), native_points=False)).seen_points(frame)
+    native = WorldModel(world_model_config("small", {**SYNTHETIC, "image_size": 48})).seen_points(frame)
+    coarse = WorldModel(world_model_config("small", {**SYNTHETIC, "image_size": 48, "native_points": False})).seen_points(frame)
     torch.testing.assert_close(native[0], frame.backproject()[0])
     assert len(native[0]) == pytest.approx(4 * len(coarse[0]), rel=0.05)
 
@@ -70,8 +71,8 @@ def test_canonical_gaussians_are_drawn_from_the_frames_own_pixels(native_init):
     # it has fewer than min_per_label (64). No canonical iterations and no split, so the
     # Gaussians are where they were drawn.
     frame = RigidScene(size=96, half_size=(0.01, 0.01, 0.01)).frame(0.0)
-    settings = dict(SYNTHETIC, image_size=48, canonical_iters=0, densify_to=SYNTHETIC["num_gaussians"], native_init=native_init)
-    model = WorldModel(preset("small", **settings))
+    settings = {**SYNTHETIC, "image_size": 48, "canonical.iters": 0, "canonical.densify_to": SYNTHETIC["canonical.num_gaussians"], "canonical.native_init": native_init}
+    model = WorldModel(world_model_config("small", settings))
     model.fit_canonical(frame)
     drawn = model.gaussians.means[model.gaussians.labels == TARGET_ID].detach().double().numpy()
     native, coarse = pinhole_points(frame, TARGET_ID), pinhole_points(model.prepare(frame), TARGET_ID)

@@ -9,15 +9,16 @@ Truth: the scene's closed-form block pose (tests/synthetic_scene.py), against a 
 relocation off, or in translation only, on the same frames."""
 
 import copy
-from dataclasses import replace
 
 import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.ground_truth import BodyAttachment, track_err, traj_err
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.config_overrides import apply_overrides
+from physmani_ms.world_model_eval.ground_truth import BodyAttachment, track_err, traj_err
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.velocity_field import velocity
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
 
@@ -29,8 +30,8 @@ def scene():
     return RigidScene(velocity=(0.6, 0.0, 0.0))
 
 
-def track(scene, **settings):
-    model = WorldModel(preset("small", **SYNTHETIC, **settings))
+def track(scene, settings=None):
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, **(settings or {})}))
     model.fit_canonical(scene.frame(0.0))
     target = model.gaussians.labels == TARGET_ID
     n = int(target.sum())
@@ -46,7 +47,7 @@ def track(scene, **settings):
 
 def test_relocation_keeps_a_fast_block_on_its_points(scene):
     model, reports, errors, v = track(scene)
-    _, held_reports, held_errors, _ = track(scene, relocate_error=0.0)
+    _, held_reports, held_errors, _ = track(scene, {"recovery.relocate_error": 0.0})
     assert not any(r.relocated for r in held_reports)
     # At 1 mm the table (id 0), whose view the block changes as it crosses it, is relocated too.
     assert all(set(r.relocated) <= {0, TARGET_ID} and not r.collapsed for r in reports)
@@ -63,10 +64,10 @@ def test_relocation_keeps_a_fast_block_on_its_points(scene):
 TURN = 0.4  # rad in one frame interval: 8 rad/s
 
 
-def fitted(scene, **settings):
+def fitted(scene, settings=None):
     """The model (``settings`` over the preset) fitted to the scene's first frame, the per-point
     closed-form truth of its target's Gaussians one frame interval later, and the points seen then."""
-    model = WorldModel(preset("small", **SYNTHETIC, **settings))
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, **(settings or {})}))
     model.fit_canonical(scene.frame(0.0))
     rows = model.gaussians.labels == TARGET_ID
     n = int(rows.sum())
@@ -85,16 +86,16 @@ def creeping():
     """A block that moves 3 mm in one frame interval (6 cm/s), at 96 px, its canonical Gaussians
     registered onto their points: this scene's photometric fit leaves them 3-5 mm off (the ICP
     moves a still block that far), which would hide a lag of 3 mm."""
-    return fitted(RigidScene(velocity=(0.06, 0.0, 0.0), size=96), register_canonical=True, offset_points=False)
+    return fitted(RigidScene(velocity=(0.06, 0.0, 0.0), size=96), {"canonical.register": True, "canonical.offset_points": False})
 
 
-def relocate(case, **settings):
+def relocate(case, settings=None):
     """The target's Gaussians of a :func:`fitted` ``case`` before and after recover_lost with
     ``settings`` over the model's, the ids relocated, and the rotation (scipy's least-squares
     fit) that carried its means."""
     model, rows, _, seen = case
     moved = copy.deepcopy(model)
-    moved.config = replace(model.config, **settings)
+    moved.config = apply_overrides(model.config, settings or {})
     _, relocated = moved.recover_lost(seen)
     before = model.gaussians.means[rows].detach(), model.gaussians.quats[rows].detach()
     after = moved.gaussians.means[rows].detach(), moved.gaussians.quats[rows].detach()
@@ -109,8 +110,8 @@ def test_relocation_turns_a_turning_bar_back_onto_its_points(bar):
     relocation in translation only cannot, since the bar's centre has not moved. Measured at
     96 px: 3.2 cm before, 1.5 cm after the rigid ICP, 3.2 cm after the translation-only one."""
     truth = bar[2]
-    before, after, relocated, carried = relocate(bar, relocate_rotation=True, max_spin=20.0)
-    _, slid, _, _ = relocate(bar, relocate_rotation=False, max_spin=20.0)
+    before, after, relocated, carried = relocate(bar, {"recovery.relocate_rotation": True, "recovery.max_spin": 20.0})
+    _, slid, _, _ = relocate(bar, {"recovery.relocate_rotation": False, "recovery.max_spin": 20.0})
     initial, error, slid_error = track_err(before[0], truth), track_err(after[0], truth), track_err(slid[0], truth)
     assert relocated == [TARGET_ID]
     assert error < 0.6 * initial and slid_error > 0.9 * initial, (initial, error, slid_error)
@@ -124,7 +125,7 @@ def test_the_icp_turns_a_body_at_most_max_spin_per_frame_interval(bar):
     """The default cap, 2 rad/s, allows 0.1 rad per 50 ms update: the ICP, which turns the bar by
     more than that without it (above), turns it by exactly the cap with it."""
     model = bar[0]
-    cap = model.config.max_spin * model.config.frame_dt
+    cap = model.config.recovery.max_spin * model.config.frame_dt
     assert cap < 0.3 * TURN
     _, _, _, carried = relocate(bar)
     assert carried.magnitude() == pytest.approx(cap, abs=2e-3)
@@ -135,8 +136,8 @@ def test_relocate_error_is_the_lag_that_relocation_takes_out(creeping):
     default since round 7) and left where it is with round 6's 5 mm. Measured: 3.0 mm before,
     1.1 mm after."""
     truth = creeping[2]
-    before, after, relocated, _ = relocate(creeping, relocate_error=0.001)
-    _, kept, kept_relocated, _ = relocate(creeping, relocate_error=0.005)
+    before, after, relocated, _ = relocate(creeping, {"recovery.relocate_error": 0.001})
+    _, kept, kept_relocated, _ = relocate(creeping, {"recovery.relocate_error": 0.005})
     initial, error = traj_err(before[0], truth), traj_err(after[0], truth)
     assert relocated == [TARGET_ID] and kept_relocated == []
     assert torch.equal(kept[0], before[0])
@@ -148,7 +149,7 @@ def still():
     """A block that does not move, at 96 px: this scene's photometric fit leaves its Gaussians
     3-5 mm off its points (as in ``creeping``)."""
     scene = RigidScene(velocity=(0.0, 0.0, 0.0), size=96)
-    return fitted(scene, offset_points=False), fitted(scene, offset_points=True)
+    return fitted(scene, {"canonical.offset_points": False}), fitted(scene, {"canonical.offset_points": True})
 
 
 def test_offset_points_keep_a_still_bodys_centre_where_the_fit_put_it(still):
@@ -159,8 +160,8 @@ def test_offset_points_keep_a_still_bodys_centre_where_the_fit_put_it(still):
     3.8 mm off against 0.8 mm."""
     raw, offset = still
     truth = raw[2]  # the block has not moved: the truth is where its Gaussians are
-    before, moved, relocated, _ = relocate(raw, relocate_error=0.001)
-    _, kept, _, _ = relocate(offset, relocate_error=0.001)
+    before, moved, relocated, _ = relocate(raw, {"recovery.relocate_error": 0.001})
+    _, kept, _, _ = relocate(offset, {"recovery.relocate_error": 0.001})
     assert traj_err(before[0], truth) < 1e-6
     assert TARGET_ID in relocated and traj_err(moved[0], truth) > 0.002
     assert traj_err(kept[0], offset[2]) < 0.3 * traj_err(moved[0], truth)
@@ -194,9 +195,9 @@ def test_offset_points_leave_a_lag_to_be_taken_out():
     """With the offset taken out of the points instead of the Gaussians moved onto them
     (``creeping`` is registered), a block 3 mm behind is still moved onto where it should be
     at 1 mm: the offset hides no lag. Measured: 3.0 mm before, 1.0 mm after."""
-    case = fitted(RigidScene(velocity=(0.06, 0.0, 0.0), size=96), offset_points=True)
+    case = fitted(RigidScene(velocity=(0.06, 0.0, 0.0), size=96), {"canonical.offset_points": True})
     truth = case[2]
-    before, after, relocated, _ = relocate(case, relocate_error=0.001)
+    before, after, relocated, _ = relocate(case, {"recovery.relocate_error": 0.001})
     initial, error = traj_err(before[0], truth), traj_err(after[0], truth)
     assert relocated == [TARGET_ID]
     assert 0.0025 < initial < 0.0035 and error < 0.4 * initial, (initial, error)

@@ -11,14 +11,15 @@ gather by plain indexing, and did not fail with only the point term's or only ``
 
 import torch
 
-from physmani_ms.world_model.online import WorldModel, preset
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
 from synthetic_scene import DT, SYNTHETIC, RigidScene
 
 UPDATES = 5
 
 
 def run(scene) -> list[torch.Tensor]:
-    model = WorldModel(preset("small", **dict(SYNTHETIC, num_gaussians=1500, densify_to=1800)))
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "canonical.num_gaussians": 1500, "canonical.densify_to": 1800}))
     model.fit_canonical(scene.frame(0.0))
     states = []
     for k in range(1, UPDATES + 1):

@@ -11,10 +11,11 @@ from scipy.spatial.transform import Rotation
 
 import physmani_ms.tasks  # noqa: F401  (registers the envs)
 from physmani_ms.experts import expert_for
-from physmani_ms.world_model.forecast_bounds import true_target_centroids
-from physmani_ms.world_model.ground_truth import BodyAttachment, traj_err
-from physmani_ms.world_model.online import WorldModel, preset
-from physmani_ms.world_model.streams import record_stream
+from physmani_ms.world_model_eval.forecast_bounds import true_target_centroids
+from physmani_ms.world_model_eval.ground_truth import BodyAttachment, traj_err
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.online import WorldModel
+from physmani_ms.world_model_eval.streams import record_stream
 
 ENV_ID, SEED, FRAMES = "PhysManiPickCube-v1", 0, 14
 
@@ -116,7 +117,7 @@ def test_the_small_world_model_tracks_the_cube(stream, known_poses):
     runs are not bit-reproducible): 0.7-0.8 cm mean and 0.9-1.3 cm worst over two runs; the
     paper's update alone (``--set label_codes=false lambda_points=0 lambda_rigidity=0
     velocity_window=0 relocate_error=0``) 2.4 cm mean and 3.7 cm worst, which this test fails."""
-    model = WorldModel(preset("small", known_poses=known_poses))
+    model = WorldModel(world_model_config("small", {"known_poses": known_poses}))
     known = (lambda k: {"known_poses": stream.robot_poses(k)}) if known_poses else (lambda k: {})  # noqa: E731
     model.fit_canonical(stream.frames[0], **known(0))
     target = model.gaussians.labels == stream.target_id

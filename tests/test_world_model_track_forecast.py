@@ -4,14 +4,15 @@ history to the newest. Truth: a closed-form screw motion (a constant turn about 
 through the body's centroid plus a constant centroid velocity) written into the history, and
 extrapolated by scipy's ``Rotation``, with no helper of the model's."""
 
-import math
 
 import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.online import Forecast, WorldModel, preset
+from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.forecast import Forecast
+from physmani_ms.world_model.online import WorldModel
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
 
 OMEGA = np.array([0.3, -0.5, 1.2])  # rad/s, world frame
@@ -20,7 +21,7 @@ VELOCITY = np.array([0.2, -0.1, 0.05])  # m/s of the centroid
 
 @pytest.fixture(scope="module")
 def model():
-    model = WorldModel(preset("small", **dict(SYNTHETIC, canonical_iters=5, densify_at=4)))
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "canonical.iters": 5, "canonical.densify_at": 4}))
     model.fit_canonical(RigidScene().frame(0.0))
     return model
 

@@ -42,11 +42,16 @@ VIDEO_SIZE = 256  # px, side of the --video frames (the tasks' human camera)
 CONTROL_TIMESTEP = 0.05  # s, one env step of every task (tasks/base.py: 20 Hz control)
 
 
+def world_model_of(settings: EvalSettings):
+    """``settings.world_model`` where a world-model flag is given, else None (the checkpoint's)."""
+    return settings.world_model if settings.world_model_preset is not None or settings.world_model_set else None
+
+
 def check_settings(settings: EvalSettings) -> None:
     """One-line ValueErrors for bad values, before any env is built."""
     check_env_ids(list(settings.env_ids))
     for env_id in settings.env_ids:
-        make_policy(settings.policy, env_id, settings.action, settings.horizon)
+        make_policy(settings.policy, env_id, settings.action, settings.horizon, world_model_of(settings))
     parse_seeds(settings.seeds)
     latency = Latency.parse(settings.latency)
     parse_shard(settings.shard)
@@ -127,7 +132,7 @@ def make_eval_env(env_id: str, obs_mode: str, settings: EvalSettings, video_dir:
 
 def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_dir: Path | None) -> list[dict]:
     """Evaluate ``seeds`` of ``env_id`` in one env (one seed per sub-env); their records."""
-    policy = make_policy(settings.policy, env_id, settings.action, settings.horizon)
+    policy = make_policy(settings.policy, env_id, settings.action, settings.horizon, world_model_of(settings))
     start = time.perf_counter()
     env = make_eval_env(env_id, "state", settings, video_dir)
     rendered = not isinstance(policy, StepPolicy) and policy.obs_mode != "state"

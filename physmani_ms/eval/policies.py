@@ -25,6 +25,7 @@ that executes on time replays the expert's interaction; what it loses is the exe
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -199,8 +200,9 @@ class CheckpointPolicy(TimedPolicy):
 
     obs_mode = "pointcloud"
 
-    def __init__(self, path: str, env_id: str, action: str = "keypose", horizon: int = DEFAULT_HORIZON):
-        from physmani_ms.policy.train import load_checkpoint, load_policy
+    def __init__(self, path: str, env_id: str, action: str = "keypose", horizon: int = DEFAULT_HORIZON,
+                 world_model: Callable | None = None):
+        from physmani_ms.policy.checkpoint import load_checkpoint, load_policy
 
         state = load_checkpoint(path)
         if env_id not in state["tasks"]:
@@ -211,12 +213,17 @@ class CheckpointPolicy(TimedPolicy):
         super().__init__(action, horizon)
         self.name, self.model = path, load_policy(state)
         self.observes_every_step = self.model.config.dynamics == "world_model"
+        if world_model is not None and not self.observes_every_step:
+            raise ValueError(f"--world-model-preset and --world-model-set apply to a world_model checkpoint; {path!r} has "
+                             f"dynamics {self.model.config.dynamics!r}")
+        saved = self.model.config.world_model
+        self.world_model = saved if world_model is None else world_model(saved)
 
     def reset(self, seeds: list[int], env_id: str) -> None:
         self.seeds = seeds
         self.instructions = [instruction_for(env_id, seed) for seed in seeds]
         self.generator = torch.Generator().manual_seed(seeds[0])  # the flow noise: one stream per episode batch
-        self.world_models = ([WorldModelDynamics(self.model.config.world_model_preset) for _ in seeds]
+        self.world_models = ([WorldModelDynamics(self.world_model) for _ in seeds]
                              if self.observes_every_step else [])
 
     def observe(self, task, obs: dict, step: int) -> None:
@@ -242,17 +249,20 @@ class CheckpointPolicy(TimedPolicy):
         return [TimedAction.keypose(k[:7].astype(np.float64), bool(k[7] > 0.5), 1) for k in keyposes]
 
 
-def make_policy(name: str, env_id: str, action: str = "chunk",
-                horizon: int = DEFAULT_HORIZON) -> TimedPolicy | StepPolicy:
+def make_policy(name: str, env_id: str, action: str = "chunk", horizon: int = DEFAULT_HORIZON,
+                world_model: Callable | None = None) -> TimedPolicy | StepPolicy:
     """The policy called ``name`` (one of :data:`POLICY_NAMES`, or a checkpoint file) for
     ``env_id``, answering in protocol ``action`` (:data:`~physmani_ms.actions.ACTIONS`)
-    with chunks of ``horizon`` waypoints."""
+    with chunks of ``horizon`` waypoints. ``world_model`` (a world_model checkpoint only) maps
+    the checkpoint's saved world-model config to the one the loop runs (``EvalSettings.world_model``)."""
     if action not in ACTIONS:
         raise ValueError(f"invalid action {action!r}; allowed: {', '.join(ACTIONS)}")
+    if world_model is not None and not name.endswith(".pt"):
+        raise ValueError(f"--world-model-preset and --world-model-set apply to a world_model checkpoint, not policy {name!r}")
     if name == "expert":
         return ExpertPolicy(env_id)
     if name.endswith(".pt"):
-        return CheckpointPolicy(name, env_id, action, horizon)
+        return CheckpointPolicy(name, env_id, action, horizon, world_model)
     policies = {"random": RandomPolicy, "expert-trajectory": ExpertTrajectoryPolicy,
                 "expert-keyposes": ExpertKeyposePolicy}
     if name not in policies:

@@ -51,7 +51,7 @@ def _rate(eps: list[dict], key: str = "success") -> str:
     return rate_cell([bool(e[key]) for e in eps])
 
 
-def markdown_table(summary: dict) -> str:
+def success_table(summary: dict) -> str:
     """Success per task with its 95% interval (and the expert's own on the same seeds where the
     records carry it), the executor's counts, the failure classes and the IK error."""
     s = summary["settings"]
@@ -97,7 +97,7 @@ def write_summary(summary: dict, json_path: Path) -> None:
     json_path = Path(json_path)
     json_path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(json_path, json.dumps(summary, indent=2) + "\n")
-    write_text_atomic(json_path.with_suffix(".md"), markdown_table(summary) + "\n")
+    write_text_atomic(json_path.with_suffix(".md"), success_table(summary) + "\n")
 
 
 def merge_summaries(paths: list[Path]) -> dict:

@@ -6,7 +6,8 @@ from dataclasses import asdict, dataclass
 
 from physmani_ms.actions import DEFAULT_HORIZON
 
-RESULT_SETTINGS = ("policy", "action", "horizon", "latency", "query_every", "speed_scale", "variant")
+RESULT_SETTINGS = ("policy", "action", "horizon", "latency", "query_every", "speed_scale", "variant", "world_model_preset",
+                   "world_model_set")
 """The settings an episode's result depends on: a resumed run must have the same ones."""
 
 
@@ -40,6 +41,22 @@ class EvalSettings:
     """'i/n': evaluate every n-th (task, seed) from the i-th; join shards with eval-merge."""
     video: bool = False
     """Save an MP4 per episode (ManiSkill's RecordEpisode) beside the JSON."""
+    world_model_preset: str | None = None
+    """A world_model checkpoint: run this world-model preset in the loop instead of the config
+    saved in the checkpoint (small or paper; default: the checkpoint's)."""
+    world_model_set: tuple[str, ...] = ()
+    """A world_model checkpoint: settings over its world-model config (or over --world-model-preset),
+    KEY=VALUE by dotted path with JSON values, e.g. known_poses=true."""
+
+    def world_model(self, saved):
+        """The world-model config the loop runs, given the checkpoint's ``saved`` one."""
+        from physmani_ms.config_overrides import apply_overrides, parse_overrides
+        from physmani_ms.world_model.config import world_model_config
+
+        base = saved if self.world_model_preset is None else world_model_config(self.world_model_preset)
+        config = apply_overrides(base, parse_overrides(self.world_model_set, "known_poses=true"))
+        config.check()
+        return config
 
     def result_settings(self) -> dict:
         return {k: v for k, v in asdict(self).items() if k in RESULT_SETTINGS}

@@ -8,7 +8,13 @@ counts, 110k iterations of backbone training, batch 64.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+import logging
+from dataclasses import dataclass, field, replace
+
+from physmani_ms.config_overrides import config_from_dict, config_to_dict
+from physmani_ms.world_model.config import WorldModelConfig, world_model_config
+
+log = logging.getLogger(__name__)
 
 HEADS = ("flow", "ddpm")
 DYNAMICS = ("none", "oracle", "world_model")
@@ -61,8 +67,9 @@ class PolicyConfig:
     dynamics_points: int = 2048
     """oracle: points per observation (world_model: the world-model preset's Gaussian count;
     PhysMani: 30000)."""
-    world_model_preset: str = "small"
-    """world_model: the world model's preset (world_model/online.py)."""
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    """world_model: the world model's config (world_model/config.py), saved with the policy and
+    used as saved, in training features and in the closed loop."""
     future_neighbours: int = 8
     """K nearest Gaussians per scene token (PhysMani: 16; the small preset halves the module's cost)."""
     future_radius: float = 0.1
@@ -88,27 +95,28 @@ class PolicyConfig:
         for name, allowed in (("head", HEADS), ("dynamics", DYNAMICS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"invalid {name} {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
-        from physmani_ms.world_model.online import PRESETS as WORLD_MODEL_PRESETS
-
-        if self.world_model_preset not in WORLD_MODEL_PRESETS:
-            raise ValueError(f"invalid world_model_preset {self.world_model_preset!r}; allowed: "
-                             f"{', '.join(WORLD_MODEL_PRESETS)}")
+        self.world_model.check()
         if self.clip_vocab is not None and self.clip_weights is None:
             raise ValueError(f"clip_vocab {self.clip_vocab!r} needs clip_weights, the checkpoint with the text weights")
         if self.dim % self.heads or self.dim % 6 or (self.dim // 6) % 2:
             raise ValueError(f"invalid dim {self.dim}; allowed: a multiple of heads ({self.heads}) and of 12 (3D RoPE)")
 
     def to_dict(self) -> dict:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, values: dict) -> PolicyConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(values) - names)
-        if unknown:
-            raise ValueError(f"checkpoint config has unknown fields {unknown}; it is from another version")
-        return cls(**{k: tuple(map(tuple, v)) if k == "workspace" else tuple(v) if isinstance(v, list) else v
-                      for k, v in values.items()})
+        """The config of :meth:`to_dict`. A checkpoint from before world-model configs were saved
+        holds a preset name (``world_model_preset``): it loads with that preset's config as it is
+        now, and says so in one line."""
+        values = dict(values)
+        if "world_model_preset" in values:
+            name = values.pop("world_model_preset")
+            if values.get("dynamics") == "world_model":
+                log.warning("the checkpoint names world-model preset %r but not its config; using %r as defined now",
+                            name, name)
+            values["world_model"] = config_to_dict(world_model_config(name))
+        return config_from_dict(cls, values)
 
 
 PRESETS = {
@@ -121,7 +129,7 @@ PRESETS = {
 }
 
 
-def preset(name: str, **overrides) -> PolicyConfig:
+def policy_config(name: str, **overrides) -> PolicyConfig:
     if name not in PRESETS:
         raise ValueError(f"invalid preset {name!r}; allowed: {', '.join(PRESETS)}")
     config = replace(PRESETS[name], **overrides)

@@ -27,7 +27,8 @@ import torch
 
 from physmani_ms.tasks.base import RotatingPhysManiEnv
 from physmani_ms.world_model.gaussians import RGBDFrame
-from physmani_ms.world_model.online import UpdateReport, WorldModel, preset
+from physmani_ms.world_model.config import WorldModelConfig
+from physmani_ms.world_model.online import UpdateReport, WorldModel
 
 
 def _components(v: np.ndarray, w: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -90,8 +91,8 @@ class WorldModelDynamics:
     step from reset (step 0 fits the canonical Gaussians, each later step is one update at
     ``step * frame_dt`` s), then :meth:`features` at any step."""
 
-    def __init__(self, preset_name: str, device: str | torch.device | None = None):
-        self.config = preset(preset_name)
+    def __init__(self, config: WorldModelConfig, device: str | torch.device | None = None):
+        self.config = config
         self.device = device
         self.model: WorldModel | None = None
 

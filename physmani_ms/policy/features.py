@@ -10,12 +10,12 @@ Two sources (``PolicyConfig.dynamics``):
   attribute ``count``. Computed by replaying the recorded env states in a ``state``-mode env (no
   rendering), written atomically, rebuilt only when missing or made with another count.
 - ``world_model``: :class:`~physmani_ms.policy.dynamics.WorldModelDynamics` of a world-model
-  preset over every control step from reset up to the episode's last training frame, each
+  config over every control step from reset up to the episode's last training frame, each
   frame rendered by replaying the recorded env state in ``pointcloud`` mode
   (``RGBDFrame.from_maniskill_pointcloud``), exactly as the closed loop runs it; at each training frame, its N Gaussians' centres and components. Cache
-  (``physmani-ms wm-features``): ``<task dir>/dynamics_world_model_<preset>/traj_i.h5``, one file
+  (``physmani-ms wm-features``): ``<task dir>/dynamics_world_model_<config hash>/traj_i.h5``, one file
   per episode, with ``step`` [F], ``gaussians`` [F, N, 3] and ``components`` [F, N, 6], and
-  attributes ``config`` (the preset's ``WorldModelConfig`` as JSON), ``seconds`` (wall time of
+  attributes ``config`` (the ``WorldModelConfig`` as JSON), ``seconds`` (wall time of
   the episode), ``render_seconds``, ``update_ms`` (mean per update), ``updates`` and
   ``rollbacks``. Each file is written atomically, so a killed run resumes at its episode; a file
   made with another config is recomputed.
@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import gymnasium as gym
@@ -36,19 +35,21 @@ from mani_skill.trajectory.utils import index_dict
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import atomic_path
+from physmani_ms.config_overrides import config_key, config_to_dict
 from physmani_ms.data.observations import batched_state
 from physmani_ms.experts.runner import make_expert_env
 from physmani_ms.policy.dynamics import WorldModelDynamics, oracle_components
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
 from physmani_ms.world_model.gaussians import RGBDFrame
-from physmani_ms.world_model.online import preset as world_model_preset
+from physmani_ms.world_model.config import WorldModelConfig
 
 CACHE = "dynamics_oracle.h5"
 SOURCES = ("oracle", "world_model")
 
 
-def world_model_dir(task_dir: Path, preset_name: str) -> Path:
-    return Path(task_dir) / f"dynamics_world_model_{preset_name}"
+def world_model_dir(task_dir: Path, config: WorldModelConfig) -> Path:
+    """The feature folder of one world-model config: named by its settings' hash (:func:`config_key`)."""
+    return Path(task_dir) / f"dynamics_world_model_{config_key(config)}"
 
 
 def oracle_dynamics(task, obs: PolicyObservation, count: int, seeds: list[int], step: int) -> PolicyObservation:
@@ -122,18 +123,18 @@ def _wm_file_matches(path: Path, config_json: str) -> bool:
         return False
 
 
-def write_world_model_features(task_dir: Path, preset_name: str, episode_ids: list[int] | None = None,
+def write_world_model_features(task_dir: Path, config: WorldModelConfig, episode_ids: list[int] | None = None,
                                progress: bool = True) -> list[dict]:
     """World-model features of ``episode_ids`` (default: every episode of ``task_dir``), one
-    file each (see the module docstring), skipping those already there with this preset's
+    file each (see the module docstring), skipping those already there with this
     config; returns each computed episode's cost (``episode``, ``seconds``, ``render_seconds``,
     ``update_ms``, ``updates``, ``rollbacks``)."""
     task_dir = Path(task_dir)
     meta = json.loads((task_dir / "trajectory.json").read_text())
     ids = None if episode_ids is None else set(episode_ids)
     wanted = [e for e in meta["episodes"] if ids is None or e["episode_id"] in ids]
-    out_dir = world_model_dir(task_dir, preset_name)
-    config_json = json.dumps(asdict(world_model_preset(preset_name)), sort_keys=True)
+    out_dir = world_model_dir(task_dir, config)
+    config_json = json.dumps(config_to_dict(config), sort_keys=True)
     todo = [e for e in wanted if not _wm_file_matches(out_dir / f"traj_{e['episode_id']}.h5", config_json)]
     costs = []
     if not todo:
@@ -146,7 +147,7 @@ def write_world_model_features(task_dir: Path, preset_name: str, episode_ids: li
                 name = f"traj_{episode['episode_id']}"
                 needed = _needed_steps(trajs, frames, name)
                 env.reset(seed=episode["episode_seed"])  # the scene's colours are drawn at reset, not in the state
-                dynamics = WorldModelDynamics(preset_name)
+                dynamics = WorldModelDynamics(config)
                 centres, comps, update_ms, rollbacks, render_s = [], [], [], 0, 0.0
                 start = time.perf_counter()
                 for step in range(int(needed[-1]) + 1):
@@ -180,17 +181,18 @@ def write_world_model_features(task_dir: Path, preset_name: str, episode_ids: li
 
 
 def load_features(task_dir: Path, episode: str, step: int, source: str = "oracle",
-                  preset_name: str = "small") -> tuple[torch.Tensor, torch.Tensor]:
-    """Cached ``(gaussians [M, 3], components [M, 6])`` of one keyframe of ``source``; a
-    one-line error if the cache is corrupt or lacks it."""
+                  world_model: WorldModelConfig | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Cached ``(gaussians [M, 3], components [M, 6])`` of one keyframe of ``source`` (with
+    ``world_model``, of that config's features); a one-line error if the cache is corrupt or lacks it."""
     if source not in SOURCES:
         raise ValueError(f"invalid dynamics source {source!r}; allowed: {', '.join(SOURCES)}")
     task_dir = Path(task_dir)
     path, key = ((task_dir / CACHE, episode) if source == "oracle"
-                 else (world_model_dir(task_dir, preset_name) / f"{episode}.h5", None))
+                 else (world_model_dir(task_dir, world_model) / f"{episode}.h5", None))
     if source == "world_model" and not path.exists():
         raise ValueError(f"no world-model features {str(path)!r}; run physmani-ms wm-features --data "
-                         f"{str(task_dir.parent)!r} --env-ids {task_dir.name} --world-model-preset {preset_name}")
+                         f"{str(task_dir.parent)!r} --env-ids {task_dir.name} with this world-model config's "
+                         f"--world-model-preset and --world-model-set")
     try:
         with h5py.File(path, "r") as f:
             group = f[key] if key else f
@@ -202,7 +204,7 @@ def load_features(task_dir: Path, episode: str, step: int, source: str = "oracle
         raise ValueError(f"corrupt feature cache {str(path)!r}: no {episode} ({err}); delete it to rebuild") from None
 
 
-def cost_table(task_dirs: list[Path], preset_name: str) -> str:
+def cost_table(task_dirs: list[Path], config: WorldModelConfig) -> str:
     """Markdown: per task, the world-model feature cost over its cached episodes (from their
     files' attributes): episodes, mean seconds per episode, of which rendering, mean updates per
     episode, mean ms per update, rollbacks."""
@@ -210,7 +212,7 @@ def cost_table(task_dirs: list[Path], preset_name: str) -> str:
              "|---|---|---|---|---|---|---|"]
     for task_dir in task_dirs:
         attrs = []
-        for path in sorted(world_model_dir(task_dir, preset_name).glob("traj_*.h5")):
+        for path in sorted(world_model_dir(task_dir, config).glob("traj_*.h5")):
             with h5py.File(path, "r") as f:
                 attrs.append(dict(f.attrs))
         if not attrs:

@@ -37,7 +37,7 @@ from physmani_ms.policy.future_aware import FutureAwareModule
 from physmani_ms.policy.heads import make_head
 from physmani_ms.policy.layers import AttentionLayer, density_sample, sinusoids
 from physmani_ms.policy.observation import PolicyObservation, from_pointcloud_obs
-from physmani_ms.policy.rotation import quat_to_6d, sixd_to_quat
+from physmani_ms.rotations import quat_to_6d, sixd_to_quat
 
 ACTION_DIM = 9  # normalised xyz + 6D rotation
 STRIDE = 8

@@ -24,7 +24,6 @@ data-parallel (``distributed.py``): ``batch_size`` is the global batch, and rank
 from __future__ import annotations
 
 import json
-import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,9 +32,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from physmani_ms.atomic_io import atomic_path, write_text_atomic
+from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.data.dataset import DemoDataset
+from physmani_ms.figures import pyplot, save_png
 from physmani_ms.policy import distributed
+from physmani_ms.policy.checkpoint import load_checkpoint, load_policy, save_checkpoint
 from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.features import load_features, write_oracle_features, write_world_model_features
 from physmani_ms.policy.model import KeyposePolicy
@@ -59,7 +60,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
     samples = [dataset[i] for i in indices]
     obs = PolicyObservation.stack([from_keyframe(s) for s in samples])
     if config is not None and config.dynamics != "none":
-        feats = [load_features(*dataset.samples[i][:2], s["step"], config.dynamics, config.world_model_preset)
+        feats = [load_features(*dataset.samples[i][:2], s["step"], config.dynamics, config.world_model)
                  for i, s in zip(indices, samples)]
         obs.gaussians = torch.stack([g for g, _ in feats]).float()
         obs.components = torch.stack([c for _, c in feats]).float()
@@ -79,7 +80,7 @@ def write_features(config: PolicyConfig, samples: list[tuple[Path, str, int]], p
         if config.dynamics == "oracle":
             write_oracle_features(task_dir, config.dynamics_points, progress)
         elif config.dynamics == "world_model":
-            costs += write_world_model_features(task_dir, config.world_model_preset, sorted(ids), progress)
+            costs += write_world_model_features(task_dir, config.world_model, sorted(ids), progress)
     return costs
 
 
@@ -92,35 +93,6 @@ def _param_groups(model: torch.nn.Module, lr: float, inherited: set[str] = froze
         groups.setdefault((param.ndim < 2 or "norm" in name, name in inherited), []).append(param)
     return [dict(params=params, weight_decay=0.0 if plain else 5e-4, lr=lr * (inherited_scale if old else 1.0))
             for (plain, old), params in sorted(groups.items())]
-
-
-def _save(path: Path, state: dict) -> None:
-    with atomic_path(path) as tmp:
-        torch.save(state, tmp)
-
-
-def load_checkpoint(path: Path) -> dict:
-    """A checkpoint dict; a one-line ValueError if the file is missing or not one."""
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"checkpoint {str(path)!r} does not exist")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        PolicyConfig.from_dict(state["config"])
-        missing = sorted({"model", "tasks"} - set(state))
-    except (KeyError, TypeError, RuntimeError, EOFError, OSError, pickle.UnpicklingError) as err:
-        raise ValueError(f"{str(path)!r} is not a physmani-ms policy checkpoint ({type(err).__name__})") from None
-    if missing:
-        raise ValueError(f"{str(path)!r} is not a physmani-ms policy checkpoint (no {', '.join(missing)})")
-    return state
-
-
-def load_policy(path: Path | dict) -> KeyposePolicy:
-    """The model of a checkpoint file, or of a checkpoint dict already loaded, in eval mode."""
-    state = load_checkpoint(path) if not isinstance(path, dict) else path
-    model = KeyposePolicy(PolicyConfig.from_dict(state["config"]))
-    model.load_state_dict(state["model"])
-    return model.eval()
 
 
 def validation_loss(model: KeyposePolicy, dataset: DemoDataset, batch_size: int, device) -> float:
@@ -248,11 +220,11 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
                 log["val"].append(dict(step=step, loss=val))
                 if val < best_val:
                     best_val = val
-                    _save(run / "best.pt", checkpoint())
+                    save_checkpoint(run / "best.pt", checkpoint())
             if step % config.checkpoint_every == 0 or step == config.steps:
                 state = checkpoint()
-                _save(last, state)
-                _save(run / "checkpoints" / f"step_{step:07d}.pt", state)
+                save_checkpoint(last, state)
+                save_checkpoint(run / "checkpoints" / f"step_{step:07d}.pt", state)
                 for old in sorted((run / "checkpoints").glob("step_*.pt"))[:-KEEP_CHECKPOINTS]:
                     old.unlink()
                 write_log(run, log)
@@ -269,10 +241,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
 def write_log(run: Path, log: dict) -> None:
     """``log.json`` and ``loss.png`` (train loss per step, validation loss), atomically."""
     write_text_atomic(Path(run) / "log.json", json.dumps(log, indent=1) + "\n")
-    from physmani_ms.world_model.report import _pyplot  # matplotlib on Agg, imported on use
-
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = pyplot().subplots(figsize=(6, 3.5))
     ax.plot([e["step"] for e in log["train"]], [e["loss"] for e in log["train"]], lw=0.8, label="train")
     if log["val"]:
         ax.plot([e["step"] for e in log["val"]], [e["loss"] for e in log["val"]], "o-", label="val")
@@ -280,6 +249,4 @@ def write_log(run: Path, log: dict) -> None:
     ax.set_ylabel("loss (30 L1 pos + 10 L1 rot + BCE open)")
     ax.set_yscale("log")
     ax.legend()
-    with atomic_path(Path(run) / "loss.png") as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    save_png(fig, Path(run) / "loss.png")

@@ -14,7 +14,7 @@ Conventions (all tasks)
   id is ``moving_target.per_scene_id``. The ``state``/``state_dict`` obs include its pose and
   velocity. ``moving_target_spin_axis`` (body frame) is the axis about which it is a solid of
   revolution, so that no camera sees it turn about it, or None (the world model's bounds,
-  ``world_model/forecast_bounds.py``).
+  ``world_model_eval/forecast_bounds.py``).
 - Batched: tensors have a leading env dim; step code has no per-env Python loops, so the GPU sim
   with ``num_envs > 1`` runs the same code as the CPU sim.
 """
@@ -366,12 +366,6 @@ def uniform_xyz(b: int, region, z: float) -> torch.Tensor:
     xyz[:, 1] = torch.empty(b).uniform_(y_lo, y_hi)
     xyz[:, 2] = z
     return xyz
-
-
-def yaw_quaternions(yaw: torch.Tensor) -> torch.Tensor:
-    """[b, 4] wxyz quaternions of rotations by ``yaw`` [b] (rad) about the world z axis."""
-    zeros = torch.zeros_like(yaw)
-    return torch.stack([torch.cos(yaw / 2), zeros, zeros, torch.sin(yaw / 2)], dim=1)
 
 
 def in_local_box(actor_pose: Pose, frame: Pose, low, high) -> torch.Tensor:

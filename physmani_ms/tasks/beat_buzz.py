@@ -6,7 +6,8 @@ import sapien
 import torch
 from mani_skill.utils.structs.pose import Pose
 
-from physmani_ms.tasks.base import RotatingPhysManiEnv, register_speed_variants, uniform_xyz, yaw_quaternions
+from physmani_ms.rotations import yaw_quaternions
+from physmani_ms.tasks.base import RotatingPhysManiEnv, register_speed_variants, uniform_xyz
 from physmani_ms.tasks.shapes import add_box, add_polyline, add_ring, add_z_cylinder, circle_points, segment_distance
 
 WIRE_METAL = [0.75, 0.72, 0.3, 1.0]

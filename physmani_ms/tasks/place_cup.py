@@ -3,7 +3,8 @@ from typing import Any
 import torch
 from mani_skill.utils.structs.pose import Pose
 
-from physmani_ms.tasks.base import register_speed_variants, uniform_xyz, yaw_quaternions
+from physmani_ms.rotations import yaw_quaternions
+from physmani_ms.tasks.base import register_speed_variants, uniform_xyz
 from physmani_ms.tasks.cup_rack import CUP_HEIGHT, CupRackEnv
 
 

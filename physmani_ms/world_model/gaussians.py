@@ -146,6 +146,22 @@ class RGBDFrame:
         return unproject(self.depth, self.Ks, self.viewmats)[valid], self.rgb[valid], labels
 
 
+def as_frame(frame: RGBDFrame | dict) -> RGBDFrame:
+    """``frame`` as an :class:`RGBDFrame`: as it is, or built from ManiSkill's
+    ``obs_mode="pointcloud"`` observation dict of one env (env 0 of the batch)."""
+    return RGBDFrame.from_maniskill_pointcloud(frame) if isinstance(frame, dict) else frame
+
+
+def resample(frame: RGBDFrame, image_size: int | None) -> RGBDFrame:
+    """``frame`` at ``image_size`` x ``image_size`` px (None: as it is)."""
+    if image_size is None:
+        return frame
+    width, height = frame.size
+    if width != height or width % image_size:
+        raise ValueError(f"image_size={image_size} must divide the square frame side; the frame is {width}x{height}")
+    return frame.downsample(width // image_size)
+
+
 class Gaussians(nn.Module):
     """A fixed-size set of 3D Gaussians (see the module docstring for conventions)."""
 

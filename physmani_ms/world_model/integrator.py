@@ -20,21 +20,10 @@ from typing import Callable
 
 import torch
 
+from physmani_ms.rotations import quat_multiply
 from physmani_ms.world_model.velocity_field import velocity
 
 Components = Callable[[float], torch.Tensor]
-
-
-def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Hamilton product of wxyz quaternions [..., 4]."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], dim=-1)
 
 
 def rotation_quat(omega: torch.Tensor, dt: float) -> torch.Tensor:

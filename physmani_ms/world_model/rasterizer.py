@@ -41,6 +41,7 @@ from typing import NamedTuple
 
 import torch
 
+from physmani_ms.rotations import quat_to_matrix
 from physmani_ms.world_model import native_rasterizer
 
 ALPHA_MIN = 1.0 / 255.0
@@ -113,16 +114,6 @@ def render(gaussians, viewmats, Ks, width: int, height: int, mode: str = "RGB+ED
     return Render(colors[..., :3], depth, alpha)
 
 
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """[N, 4] wxyz quaternions (normalised here) -> [N, 3, 3] rotation matrices."""
-    w, x, y, z = torch.nn.functional.normalize(quats, dim=-1).unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(*quats.shape[:-1], 3, 3)
-
-
 def clamp_to_frustum(x, y, z, Ks, width: int, height: int):
     """gsplat's guard for the EWA Jacobian: camera-space x, y [C, N] clamped to 1.3x the field
     of view at depth z, so Gaussians far outside the image do not blow up to cover it."""
@@ -144,7 +135,7 @@ def project(means, quats, scales, viewmats, Ks, width: int, height: int, eps2d: 
     M = J R_cam R diag(s), without [C, N, 3, 3] batches of tiny matmuls (slow on CPU).
     """
     N = means.shape[0]
-    RS = quat_to_rotmat(quats) * scales[:, None, :]  # [N, 3, 3]: rotation with scaled columns
+    RS = quat_to_matrix(quats) * scales[:, None, :]  # [N, 3, 3]: rotation with scaled columns
     R, t = viewmats[:, :3, :3], viewmats[:, :3, 3]  # [C, 3, 3], [C, 3]
     x, y, z = (R @ means.T + t[:, :, None]).unbind(1)  # camera coordinates, [C, N] each
     fx, fy = Ks[:, 0, 0, None], Ks[:, 1, 1, None]

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import torch
 
-from physmani_ms.world_model.ground_truth import quat_wxyz_to_matrix
+from physmani_ms.rotations import quat_to_matrix
 
 
 def rigid_fit(source: torch.Tensor, target: torch.Tensor, damping: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
@@ -40,4 +40,4 @@ def rigid_fit(source: torch.Tensor, target: torch.Tensor, damping: float = 1e-3)
     N[0, 0] += damping * float((a.square().sum() + b.square().sum()) / 2)
     q = torch.linalg.eigh(N).eigenvectors[:, -1]
     q = q if q[0] >= 0 else -q
-    return q.float(), (ct - quat_wxyz_to_matrix(q) @ cs).float()
+    return q.float(), (ct - quat_to_matrix(q) @ cs).float()

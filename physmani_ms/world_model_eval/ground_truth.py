@@ -16,15 +16,7 @@ from __future__ import annotations
 
 import torch
 
-
-def quat_wxyz_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """[..., 4] quaternions (w, x, y, z; normalised here) -> [..., 3, 3] rotation matrices."""
-    w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
-    return torch.stack([
-        torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        torch.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        torch.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
+from physmani_ms.rotations import quat_to_matrix
 
 
 class BodyAttachment:
@@ -33,13 +25,13 @@ class BodyAttachment:
 
     def __init__(self, points: torch.Tensor, poses: torch.Tensor):
         points, poses = points.detach().double().cpu(), poses.double().cpu()
-        R = quat_wxyz_to_matrix(poses[:, 3:])
+        R = quat_to_matrix(poses[:, 3:])
         self.local = torch.einsum("nji,nj->ni", R, points - poses[:, :3])  # R^T (x - p)
 
     def at(self, poses: torch.Tensor) -> torch.Tensor:
         """[N, 3] the points' true world positions when their bodies are at ``poses`` [N, 7]."""
         poses = poses.double().cpu()
-        return (torch.einsum("nij,nj->ni", quat_wxyz_to_matrix(poses[:, 3:]), self.local) + poses[:, :3]).float()
+        return (torch.einsum("nij,nj->ni", quat_to_matrix(poses[:, 3:]), self.local) + poses[:, :3]).float()
 
 
 def traj_err(predicted: torch.Tensor, true: torch.Tensor) -> float:

@@ -39,12 +39,14 @@ from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.tasks import check_env_ids
-from physmani_ms.world_model import ground_truth, metrics
-from physmani_ms.world_model.freegave import FreeGaveOnline
-from physmani_ms.world_model.lpips import LPIPS
-from physmani_ms.world_model.online import WorldModel, WorldModelConfig, preset, resample
+from physmani_ms.world_model.config import WorldModelConfig, world_model_config
+from physmani_ms.world_model.gaussians import resample
+from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.rasterizer import Render
-from physmani_ms.world_model.streams import STREAM_KINDS, Stream, record_stream
+from physmani_ms.world_model_eval import ground_truth, metrics
+from physmani_ms.world_model_eval.freegave import FreeGaveOnline
+from physmani_ms.world_model_eval.lpips import LPIPS
+from physmani_ms.world_model_eval.streams import STREAM_KINDS, Stream, record_stream
 
 METHODS = ("ours", "static", "const_vel", "freegave_online", "ours_field")
 REPORT_HORIZONS = (1, 5, 10)
@@ -53,7 +55,7 @@ LPIPS_NOTE = "skipped: no --lpips-weights file given (its backbone weights canno
 
 
 @dataclass
-class EvalSettings:
+class WorldModelEvalSettings:
     env_ids: tuple[str, ...] = ("PhysManiPickCube-v1",)
     episodes: int = 3
     seed: int = 0
@@ -62,9 +64,9 @@ class EvalSettings:
     frames: int = 60  # per episode: frame 0 for the canonical fit, then one update per frame
     methods: tuple[str, ...] = METHODS
     compile: bool = False
-    lpips_weights: str | None = None  # an lpips.LPIPS(net="alex") state dict, see world_model/lpips.py
+    lpips_weights: str | None = None  # an lpips.LPIPS(net="alex") state dict, see world_model_eval/lpips.py
     stream: str = "expert"
-    overrides: dict = field(default_factory=dict)  # WorldModelConfig fields over the preset's
+    overrides: dict = field(default_factory=dict)  # WorldModelConfig settings over the preset's, by dotted path
 
     def validate(self) -> None:
         check_env_ids(list(self.env_ids))
@@ -80,11 +82,7 @@ class EvalSettings:
             raise ValueError(f"frames={self.frames} must be at least horizon + 2 = {self.horizon + 2}")
 
     def config(self) -> WorldModelConfig:
-        try:
-            return preset(self.preset, compile=self.compile, **self.overrides)
-        except TypeError:
-            bad = sorted(set(self.overrides) - set(WorldModelConfig.__dataclass_fields__))
-            raise ValueError(f"unknown world-model setting(s) {bad}; allowed: the fields of WorldModelConfig") from None
+        return world_model_config(self.preset, {"compile": self.compile, **self.overrides})
 
 
 @dataclass
@@ -303,19 +301,19 @@ class Figures:
             return
         self.views[method.name] = [forecasts[h - 1].view.rgb[0].cpu() for h in self.shown]
         if method.name == "ours":
-            from physmani_ms.world_model import report
+            from physmani_ms.world_model_eval import report
 
             report.velocity_png(self.out / "velocity.png", method.model, self.truth.stream.env_id, k * self.truth.stream.dt)
 
     def write(self) -> None:
-        from physmani_ms.world_model import report
+        from physmani_ms.world_model_eval import report
 
         stream = self.truth.stream
         report.future_frames_png(self.out / "future_frames.png", self.views, [self.truth.masks[self.k + h][0] for h in self.shown],
                                  self.shown, stream.env_id, self.k * stream.dt, stream.dt)
 
 
-def evaluate_stream(stream: Stream, settings: EvalSettings, figure_dir: Path | None = None,
+def evaluate_stream(stream: Stream, settings: WorldModelEvalSettings, figure_dir: Path | None = None,
                     progress: tqdm | None = None) -> EpisodeResult:
     """Run every selected method over one stream; with ``figure_dir``, also write the
     episode's figures there."""
@@ -365,7 +363,7 @@ def _nanmean(values: list[float]) -> float | None:
     return sum(finite) / len(finite) if finite else None
 
 
-def aggregate(settings: EvalSettings, env_id: str, episodes: list[EpisodeResult]) -> dict:
+def aggregate(settings: WorldModelEvalSettings, env_id: str, episodes: list[EpisodeResult]) -> dict:
     """One task's summary: ``{"methods": {NAME: {"h0": {...}, "h1": {METRIC: value}, ...,
     "ms_per_update", "collapses", "relocations"}}}`` (``h0``: tracking after each update, with its worst
     ``traj_err_max``) plus the settings, the LPIPS note and episode 0's ``psnr_over_time``."""
@@ -400,7 +398,7 @@ def aggregate(settings: EvalSettings, env_id: str, episodes: list[EpisodeResult]
     }
 
 
-def _cache_key(settings: EvalSettings) -> dict:
+def _cache_key(settings: WorldModelEvalSettings) -> dict:
     """What an episode's result depends on: the settings and the world-model config they resolve
     to (so that a changed default is not read back from an older run's cache)."""
     key = {k: v for k, v in asdict(settings).items() if k not in ("episodes", "seed", "env_ids")}
@@ -409,7 +407,7 @@ def _cache_key(settings: EvalSettings) -> dict:
     return key
 
 
-def cached_episodes(settings: EvalSettings, env_id: str, stream_of: Callable[[int], Stream], cache_dir: Path,
+def cached_episodes(settings: WorldModelEvalSettings, env_id: str, stream_of: Callable[[int], Stream], cache_dir: Path,
                     figure_dir: Path | None, bar: tqdm) -> list[EpisodeResult]:
     """Episodes ``settings.seed``, +1, ... of ``env_id``: each read back from
     ``<cache_dir>/<env_id>_seed<S>.json`` if that holds these settings, else evaluated on
@@ -435,23 +433,23 @@ def cached_episodes(settings: EvalSettings, env_id: str, stream_of: Callable[[in
     return episodes
 
 
-def evaluate_task(settings: EvalSettings, env_id: str, out: Path, bar: tqdm) -> dict:
+def evaluate_task(settings: WorldModelEvalSettings, env_id: str, out: Path, bar: tqdm) -> dict:
     """One task's episodes (resumed from ``<out>/../episodes``), figures in ``out``."""
     episodes = cached_episodes(settings, env_id, lambda seed: record_stream(env_id, seed, settings.frames, settings.stream),
                                out.parent / "episodes", out, bar)
     summary = aggregate(settings, env_id, episodes)
-    from physmani_ms.world_model import report
+    from physmani_ms.world_model_eval import report
 
     out.mkdir(parents=True, exist_ok=True)
     report.psnr_over_time_png(out / "psnr_over_time.png", summary)
     return summary
 
 
-def run_wm_eval(settings: EvalSettings, json_path: Path, progress: bool = True) -> dict:
+def run_wm_eval(settings: WorldModelEvalSettings, json_path: Path, progress: bool = True) -> dict:
     """Evaluate every task, resuming from finished episodes under ``<json dir>/episodes``, and
     write the JSON ``{"tasks": {ENV_ID: summary}}``, its Markdown Table 2 beside it, and each
     task's figures in ``<json dir>/<ENV_ID>/``."""
-    from physmani_ms.world_model import report
+    from physmani_ms.world_model_eval import report
 
     settings.validate()
     if settings.lpips_weights:
@@ -467,5 +465,5 @@ def run_wm_eval(settings: EvalSettings, json_path: Path, progress: bool = True) 
     bar.close()
     combined = {"tasks": tasks}
     write_text_atomic(json_path, json.dumps(combined, indent=2))
-    write_text_atomic(json_path.with_suffix(".md"), report.markdown_table(combined))
+    write_text_atomic(json_path.with_suffix(".md"), report.forecast_table(combined))
     return combined

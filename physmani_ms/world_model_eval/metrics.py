@@ -8,8 +8,8 @@ moving target's pixels from the observation's segmentation.
 - ``ssim``: mean SSIM of the views (``pytorch_msssim``, 11-px window, data range 1).
 - ``log_rmse``: sqrt(mean((log d^ - log d)^2)) over pixels where both depths are > 0.
 - ``target_psnr``: PSNR over the target's pixels only; NaN where the target is not visible.
-- ``target_centre``: the target's centre as the mean of its points, and ``traj_err`` the
-  Euclidean distance (m) between two centres.
+- ``target_centre``: the target's centre as the mean of its points (``ground_truth.traj_err``
+  compares a model's points with their truth).
 
 LPIPS needs weights that cannot be obtained offline; :mod:`lpips` computes it from a local file.
 """
@@ -51,6 +51,3 @@ def target_centre(points: torch.Tensor) -> torch.Tensor:
         return torch.full((3,), math.nan)
     return points.mean(0)
 
-
-def traj_err(pred_centre: torch.Tensor, true_centre: torch.Tensor) -> float:
-    return float(torch.linalg.norm(pred_centre - true_centre))

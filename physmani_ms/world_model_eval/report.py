@@ -1,6 +1,6 @@
 """What ``wm-eval`` shows people: the Table-2 Markdown, and three figures.
 
-- ``markdown_table(combined)``: Table 2 across the run's tasks, one row per task, method and
+- ``forecast_table(combined)``: Table 2 across the run's tasks, one row per task, method and
   horizon (+1/+5/+10 steps = 50/250/500 ms), then the tracking table (each method's state after
   every update against the truth, and the static-slot collapses it recovered from);
 - ``psnr_over_time.png``: for episode 0, each method's PSNR at every frame, averaged over the
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from physmani_ms.atomic_io import atomic_path
+from physmani_ms.figures import pyplot, save_png
 
 COLUMNS = (("psnr", "PSNR ↑", "{:.2f}"), ("logrmse", "logRMSE ↓", "{:.3f}"), ("ssim", "SSIM ↑", "{:.3f}"),
            ("lpips", "LPIPS ↓", "{:.3f}"), ("target_psnr", "target PSNR ↑", "{:.2f}"),
@@ -32,7 +32,7 @@ def _fmt(value, pattern: str) -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else pattern.format(value)
 
 
-def markdown_table(combined: dict) -> str:
+def forecast_table(combined: dict) -> str:
     tasks = combined["tasks"]
     first = next(iter(tasks.values()))
     lines = [f"# World-model forecasts (preset `{first['preset']}`, {first['stream']} streams)", "",
@@ -59,24 +59,8 @@ def markdown_table(combined: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _save(fig, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    _pyplot().close(fig)
-
-
-def _pyplot():
-    """matplotlib's pyplot on the file-only Agg backend (imported when a figure is drawn)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _figure(rows: int, cols: int, size: float = 2.2):
-    fig, axes = _pyplot().subplots(rows, cols, figsize=(size * cols, size * rows), squeeze=False)
+    fig, axes = pyplot().subplots(rows, cols, figsize=(size * cols, size * rows), squeeze=False)
     for ax in axes.flat:
         ax.set_xticks([])
         ax.set_yticks([])
@@ -84,7 +68,7 @@ def _figure(rows: int, cols: int, size: float = 2.2):
 
 
 def psnr_over_time_png(path: Path, summary: dict) -> None:
-    fig, ax = _pyplot().subplots(figsize=(6, 3.2))
+    fig, ax = pyplot().subplots(figsize=(6, 3.2))
     dt = summary["dt"]
     for name, series in summary["psnr_over_time"].items():
         ax.plot([(k + 1) * dt for k in range(len(series))], series, marker=".", label=name)
@@ -93,7 +77,7 @@ def psnr_over_time_png(path: Path, summary: dict) -> None:
     ax.set_title(f"{summary['env_id']}, seed {summary['seeds'][0]}")
     ax.grid(alpha=0.3)
     ax.legend()
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def outlined(rgb: torch.Tensor, mask: torch.Tensor) -> np.ndarray:
@@ -116,7 +100,7 @@ def future_frames_png(path: Path, views: dict, outlines: list, horizons: list, e
                 axes[r, c].set_title(f"+{horizons[c]} ({horizons[c] * dt * 1000:.0f} ms)")
         axes[r, 0].set_ylabel(name)
     fig.suptitle(f"{env_id}: front camera, forecasts made at t = {t:.2f} s")
-    _save(fig, path)
+    save_png(fig, path)
 
 
 def velocity_png(path: Path, model, env_id: str, t: float) -> None:
@@ -135,4 +119,4 @@ def velocity_png(path: Path, model, env_id: str, t: float) -> None:
         unit = "m/s" if i < 3 else "rad/s"
         ax.set_title(f"{name} (±{scale:.3g} {unit})")
     fig.suptitle(f"{env_id}: basic velocity components at t = {t:.2f} s")
-    _save(fig, path)
+    save_png(fig, path)

@@ -21,13 +21,15 @@ The canonical stage, presets, rollback and outputs are :class:`WorldModel`'s.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import replace
 
 import torch
 from torch import nn
 
 from physmani_ms.world_model.gaussians import RGBDFrame
-from physmani_ms.world_model.online import PAPER_UPDATE, Forecast, WorldModel, WorldModelConfig
+from physmani_ms.config_overrides import apply_overrides
+from physmani_ms.world_model.config import PAPER_UPDATE, WorldModelConfig
+from physmani_ms.world_model.forecast import Forecast
+from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.velocity_field import positional_encoding
 
 
@@ -63,8 +65,8 @@ class FreeGaveOnline(WorldModel):
                  lr_deformation: float = 5e-3, device: str | torch.device | None = None):
         config = config or WorldModelConfig()
         # FreeGave as published: none of ours' additions (PAPER_UPDATE), and no known poses.
-        super().__init__(replace(config, velocity=replace(config.velocity, static_slot=False), known_poses=False,
-                                 **PAPER_UPDATE), device)
+        super().__init__(apply_overrides(config, {**PAPER_UPDATE, "velocity.static_slot": False, "known_poses": False}),
+                         device)
         self.window, self.velocity_weight = window, velocity_weight
         self.deformation = DeformationField(self.config.velocity.position_freqs, self.config.velocity.time_freqs,
                                             self.config.velocity.width).to(self.device)
@@ -77,7 +79,7 @@ class FreeGaveOnline(WorldModel):
         self.frames.append((0.0, self.prepare(frame)))
         self._joint_optimizer = torch.optim.Adam([
             {"params": self.deformation.parameters(), "lr": self.lr_deformation},
-            {"params": self.field.parameters(), "lr": self.config.lr_velocity},
+            {"params": self.field.parameters(), "lr": self.config.update.lr_velocity},
         ])
         return loss
 
@@ -93,7 +95,7 @@ class FreeGaveOnline(WorldModel):
 
     def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried, seen) -> str | None:
         """FreeGave's joint step over the window; it has no known poses (``carried``) and no point term (``seen``)."""
-        cfg = self.config
+        cfg = self.config.update
         window = [*self.frames, (t, frame)]
         views = torch.arange(len(frame.viewmats), device=self.device)
         (t_prev, _), (t_now, _) = window[-2], window[-1]

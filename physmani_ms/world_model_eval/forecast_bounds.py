@@ -34,12 +34,11 @@ from __future__ import annotations
 
 import torch
 
-from physmani_ms.world_model.evaluation import EpisodeTruth
-from physmani_ms.world_model.integrator import quat_multiply
-from physmani_ms.world_model.streams import Stream
+from physmani_ms.rotations import quat_conjugate, quat_multiply
+from physmani_ms.world_model_eval.evaluation import EpisodeTruth
+from physmani_ms.world_model_eval.streams import Stream
 
 RULES = ("static", "const_vel_1", "const_vel_w", "const_acc")
-_CONJUGATE = torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=torch.float64)  # q * this: q's conjugate (inverse)
 
 
 def _start_frames(frames: int, horizons, window: int) -> torch.Tensor:
@@ -86,12 +85,12 @@ def without_spin(q0: torch.Tensor, q: torch.Tensor, axis: torch.Tensor) -> torch
     its own frame, Q = q0^-1 q, is split as swing * twist with the twist about ``axis`` (swing-twist
     decomposition), and the result is q0 * swing."""
     axis = axis.double() / axis.double().norm()
-    relative = quat_multiply(q0.double() * _CONJUGATE, q.double())
+    relative = quat_multiply(quat_conjugate(q0.double()), q.double())
     twist = torch.cat([relative[:1], (relative[1:] @ axis) * axis])
     norm = twist.norm()
     if norm < 1e-12:  # a half turn about an axis normal to ``axis``: no twist to take out
         return q.double()
-    return quat_multiply(q.double(), twist / norm * _CONJUGATE)
+    return quat_multiply(q.double(), quat_conjugate(twist / norm))
 
 
 def true_target_centroids(stream: Stream, image_size: int | None = 64, spin_axis=None) -> torch.Tensor:

@@ -1,0 +1,118 @@
+"""What the world model says of the present and the future: the Gaussians' current state, their
+velocity components, forecasts, and renders of either.
+
+A stage of :class:`~physmani_ms.world_model.online.WorldModel` (a mixin over its state).
+Forecasts move the Gaussians by ``forecast_velocity``: ``"track"`` (ours, the default) moves each
+segmentation id at the constant rigid velocity of its own committed track over the history, which
+forecast better than ``f_vel`` on every expert stream measured (``docs/world_model.md``);
+``"field"`` (the paper) integrates ``f_vel`` at the future times; ``"held"`` integrates its
+components at the present time, held constant. The Gaussians of known poses are held.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from physmani_ms.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
+from physmani_ms.world_model.config import FORECAST_VELOCITIES
+from physmani_ms.world_model.integrator import integrate
+from physmani_ms.world_model.rasterizer import Render, render
+from physmani_ms.world_model.rigid_fit import rigid_fit
+
+Twists = dict[int, tuple[torch.Tensor, torch.Tensor]]  # id -> (angular velocity [3] rad/s, velocity [3] m/s)
+
+
+class Forecast(NamedTuple):
+    """The Gaussians' pose at ``time`` (s): ``means`` [N, 3] (m) and ``quats`` [N, 4] wxyz."""
+
+    time: float
+    means: torch.Tensor
+    quats: torch.Tensor
+
+
+def track_twists(first: Forecast, last: Forecast, labels: torch.Tensor) -> Twists:
+    """Per segmentation id of ``labels`` [N], the constant rigid velocity that carries its
+    Gaussians from ``first`` to ``last`` (:func:`rigid_fit` of one onto the other, over the time
+    between them): angular velocity [3] (a world-frame rotation vector per second, about the id's
+    centroid) and the centroid's velocity [3] (m/s). Empty if no time passed between them."""
+    span = last.time - first.time
+    if span <= 0:
+        return {}
+    twists = {}
+    for label in labels.unique().tolist():
+        mine = labels == label
+        before, after = first.means[mine].cpu(), last.means[mine].cpu()
+        twists[label] = (quat_to_rotvec(rigid_fit(before, after)[0]) / span, (after.mean(0) - before.mean(0)) / span)
+    return twists
+
+
+def apply_twists(twists: Twists, labels: torch.Tensor, means: torch.Tensor, quats: torch.Tensor,
+                 dt: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``means`` [N, 3] / ``quats`` [N, 4] (wxyz) of the ids (``labels`` [N]) in ``twists``
+    moved ``dt`` s at their twists: turned about the id's centroid by angular velocity x dt, and
+    carried by its centroid's velocity x dt."""
+    means, quats = means.clone(), quats.clone()
+    for label, (omega, velocity) in twists.items():
+        mine = labels == label
+        q = rotvec_to_quat(omega * dt).to(means)
+        centre = means[mine].mean(0)
+        means[mine] = (means[mine] - centre) @ quat_to_matrix(q).T + centre + velocity.to(means) * dt
+        quats[mine] = quat_multiply(q.expand(int(mine.sum()), 4), quats[mine])
+    return means, quats
+
+
+class ForecastStage:
+    @torch.no_grad()
+    def current(self) -> Forecast:
+        return Forecast(self.time, self.gaussians.means.detach().clone(), self.gaussians.quats.detach().clone())
+
+    @torch.no_grad()
+    def velocity_components(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Current positions [N, 3] (m) and basic velocity components V_t [N, 6]
+        ([v_x, v_y, v_z, w_z, w_y, w_x], m/s and rad/s); zero for the Gaussians of known poses,
+        whose motion the model does not forecast."""
+        components = self.field.from_codes(self.codes(), self.time)
+        return self.gaussians.means.detach().clone(), components.masked_fill(self.known.mask[:, None], 0.0)
+
+    @torch.no_grad()
+    def track_twists(self) -> Twists:
+        """:func:`track_twists` from the oldest committed state of :attr:`history` to the newest."""
+        return track_twists(self.history[0], self.history[-1], self.gaussians.labels)
+
+    @torch.no_grad()
+    def predict(self, horizon_steps: int, dt: float | None = None, velocity: str | None = None) -> list[Forecast]:
+        """The Gaussians 1 ... ``horizon_steps`` intervals of ``dt`` (default ``frame_dt``) ahead,
+        by ``velocity`` (default ``forecast_velocity``; see the module docstring)."""
+        dt = self.config.frame_dt if dt is None else dt
+        mode = self.config.forecast_velocity if velocity is None else velocity
+        if mode not in FORECAST_VELOCITIES:
+            raise ValueError(f"unknown forecast velocity {mode!r}; allowed: {', '.join(FORECAST_VELOCITIES)}")
+        state = self.current()
+        held = self.field.from_codes(self.codes(), self.time) if mode == "held" else None
+        twists = self.track_twists() if mode == "track" else None
+        known = self.known.mask[:, None]
+        out = []
+        for _ in range(horizon_steps):
+            if mode == "track":
+                means, quats = apply_twists(twists, self.gaussians.labels, state.means, state.quats, dt)
+            elif mode == "held":
+                means, quats = integrate(lambda t: held, state.means, state.quats, state.time, state.time + dt,
+                                         self._steps(state.time, state.time + dt))
+            else:
+                means, quats = self._integrate(state.means, state.quats, state.time, state.time + dt)
+            state = Forecast(state.time + dt, torch.where(known, state.means, means), torch.where(known, state.quats, quats))
+            out.append(state)
+        return out
+
+    @torch.no_grad()
+    def render(self, state: Forecast | None = None, viewmats=None, Ks=None, width: int | None = None,
+               height: int | None = None, colors: torch.Tensor | None = None) -> Render:
+        """Render ``state`` (default: the current one) with the given cameras (default: the
+        canonical frame's, at the model's resolution)."""
+        state = self.current() if state is None else state
+        viewmats = self.viewmats if viewmats is None else viewmats
+        Ks = self.Ks if Ks is None else Ks
+        return render(self.gaussians, viewmats, Ks, width or self.width, height or self.height, means=state.means,
+                      quats=state.quats, colors=colors, backend=self.config.rasterizer)

@@ -1,0 +1,187 @@
+"""After each update, Gaussians that have lost what is seen of their body are moved back onto its
+points: collapse recovery and relocation (ours over the paper; ``docs/world_model.md``).
+
+A stage of :class:`~physmani_ms.world_model.online.WorldModel` (a mixin over its state; settings
+``config.recovery``). Both run an ICP of each id's Gaussians onto the frame's points of that id
+(:meth:`RecoveryStage._icp`), which turns an id by at most ``max_spin`` x ``frame_dt`` per
+update: a thin or symmetric body's few points leave big turns about its axes open.
+
+- collapse: an id whose Gaussians sit on ``f_vel``'s static slot while the ICP moves them more
+  than ``collapse_error`` has its codes reset and its Gaussians moved onto its points;
+- relocation (``relocate_error`` > 0): any other id that the ICP moves more than
+  ``relocate_error`` (a grasped cube lifted faster than ``f_vel`` follows) is left where the ICP
+  moved it.
+
+After either, the moved state becomes the committed present and ``f_vel`` is refitted to the
+history with the catch-up in it, so that it holds the track's velocity.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+
+from physmani_ms.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
+from physmani_ms.world_model.losses import nearest_same_label
+from physmani_ms.world_model.rigid_fit import rigid_fit
+
+log = logging.getLogger(__name__)
+
+
+def clamp_turn(q: torch.Tensor, budget: float) -> tuple[torch.Tensor, float]:
+    """The rotation q [4] (wxyz, w >= 0) shortened about its own axis to at most ``budget`` rad,
+    and the budget left after it."""
+    rotvec = quat_to_rotvec(q)
+    angle = float(rotvec.norm())
+    if angle <= budget:
+        return q, budget - angle
+    return rotvec_to_quat(rotvec * (budget / angle)), 0.0
+
+
+class RecoveryStage:
+    @torch.no_grad()
+    def recover_lost(self, seen) -> tuple[list[int], list[int]]:
+        """After an update, with the frame's back-projected points ``seen``: the ids (other than
+        those of known poses) whose Gaussians have lost what is seen of them, each moved back
+        onto its points by the ICP (:meth:`_icp`). Returns two lists:
+
+        - collapsed: ids on the static slot (:meth:`on_static_slot`) whose Gaussians the steps
+          move more than ``collapse_error`` in the mean. Their code logits are also set back to
+          their initial pattern (with :class:`LabelCodes`, the id's row; without, the whole of
+          ``f_code`` is re-initialised); ``collapses`` counts them;
+        - relocated (with ``relocate_error`` > 0): ids not on the static slot whose Gaussians the
+          steps move more than ``relocate_error`` in the mean; ``relocations`` counts them.
+
+        After either, the committed present becomes the moved state and f_vel is refitted to the
+        track (:meth:`_fit_history`). The history is kept: emptying it would take every other id's
+        track forecast away for the next updates (a robot link collapses a few times in a Place
+        Cup episode). An id on the static slot is never relocated: if it has moved, that is a
+        collapse, which relocation would hide, and if it has not, its shift is the nearest-point
+        offsets' bias where the view of it changes.
+
+        Both take the whole ICP's move, since one step underestimates a motion: most of a body's
+        points still lie near some of its Gaussians. The other ids are left where they were."""
+        cfg, g = self.config.recovery, self.gaussians
+        known = set(self.known.ids.tolist())
+        matches = {label: m for label, m in self.label_matches(seen).items() if label not in known}
+        static = self.on_static_slot(matches)
+        moving = [label for label in matches if label in static or cfg.relocate_error > 0]
+        if not moving:
+            return [], []
+        mine = {label: g.labels == label for label in moving}
+        means, quats = self._icp(seen, mine, matches)
+        moved = {label: float(torch.linalg.norm(means[m] - g.means[m], dim=-1).mean()) for label, m in mine.items()}
+        collapsed = [label for label in moving if label in static and moved[label] > cfg.collapse_error]
+        relocated = [label for label in moving if label not in static and moved[label] > cfg.relocate_error]
+        for label in collapsed + relocated:
+            g.means[mine[label]] = means[mine[label]]
+            g.quats[mine[label]] = quats[mine[label]]
+        if collapsed and self.label_codes is None:
+            self._reinit_code_net()
+        elif collapsed:
+            self._reset_label_codes(collapsed)
+        if collapsed:
+            log.warning("world model at t=%.3f s: ids %s had collapsed onto the static slot; recovered", self.time, collapsed)
+        if collapsed or relocated:
+            self.history[-1] = self.current()
+            self._fit_history()
+        self.collapses += len(collapsed)
+        self.relocations += len(relocated)
+        return collapsed, relocated
+
+    @torch.no_grad()
+    def label_matches(self, seen, means: torch.Tensor | None = None) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
+        """Per segmentation id of the Gaussians, over the frame's points of that id (``seen``:
+        :meth:`seen_points`): the rows [m] of ``means`` [N, 3] (default: the current ones) of
+        the nearest Gaussian of that id to each point, and the points [m, 3] (on the CPU), each
+        pulled to within 5 cm of its Gaussian, so that a few stray points cannot drag a body."""
+        points, _, labels = seen
+        means = (self.gaussians.means.detach() if means is None else means).cpu()
+        own = self.gaussians.labels
+        keep = torch.isin(labels, own.cpu())
+        points, labels = points[keep], labels[keep]
+        if len(points) == 0:
+            return {}
+        rows = nearest_same_label(points, labels, means, own.cpu()).cpu()
+        offset = points - means[rows]
+        norm = torch.linalg.norm(offset, dim=-1, keepdim=True)
+        targets = means[rows] + offset * (0.05 / norm.clamp_min(0.05))
+        return {label: (rows[labels == label], targets[labels == label]) for label in labels.unique().tolist()}
+
+    def on_static_slot(self, labels) -> set[int]:
+        """Of the ids ``labels``, those whose Gaussians sit on the static slot (mean weight over
+        ``collapse_static``): with :class:`LabelCodes`, the id's own Gaussians; without, every
+        Gaussian, since f_code can then only collapse and recover as a whole. None of them with a
+        field that has no static slot."""
+        threshold = self.config.recovery.collapse_static
+        if not self.field.config.static_slot:
+            return set()
+        static = self.codes().detach()[:, -1]
+        if self.label_codes is None:
+            return set(labels) if float(static.mean()) > threshold else set()
+        return {label for label in labels if float(static[self.gaussians.labels == label].mean()) > threshold}
+
+    @torch.no_grad()
+    def _icp(self, seen, mine: dict[int, torch.Tensor], matches=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``icp_steps`` ICP steps of each id's Gaussians (``mine``: id -> [N] bool mask) onto the
+        frame's points of it (``seen``; ``matches``: its :meth:`label_matches` for the current
+        Gaussians, if already made): each step matches every point to the id's nearest Gaussian
+        and applies the rigid motion (:func:`rigid_fit`; with ``relocate_rotation=False`` its
+        translation alone, the mean offset) that carries the matched Gaussians onto their points.
+        Returns all the Gaussians' moved means [N, 3] and quats [N, 4] (wxyz); the Gaussians
+        themselves are left as they are."""
+        cfg, g = self.config.recovery, self.gaussians
+        means, quats = g.means.detach().clone(), g.quats.detach().clone()
+        budget = dict.fromkeys(mine, cfg.max_spin * self.config.frame_dt)  # rad each id may still turn
+        for step in range(cfg.icp_steps):
+            matches = matches if step == 0 and matches is not None else self.label_matches(seen, means)
+            on_cpu = means.cpu()  # the ids' rows are disjoint, so one copy serves the whole step
+            for label, rows_of_label in mine.items():
+                if label not in matches:
+                    continue
+                rows, targets = matches[label]
+                matched = on_cpu[rows]
+                q = rigid_fit(matched, targets)[0] if cfg.relocate_rotation else torch.tensor([1.0, 0.0, 0.0, 0.0])
+                q, budget[label] = clamp_turn(q, budget[label])
+                t = targets.mean(0) - quat_to_matrix(q) @ matched.mean(0)
+                q, t = q.to(means), t.to(means)
+                means[rows_of_label] = means[rows_of_label] @ quat_to_matrix(q).T + t
+                quats[rows_of_label] = quat_multiply(q.expand(int(rows_of_label.sum()), 4), quats[rows_of_label])
+        return means, quats
+
+    @torch.enable_grad()
+    def _fit_history(self) -> None:
+        """``velocity_iters`` steps of f_vel on the history term alone (no rendering), so that the
+        velocity it holds now is that of the track with the relocation's catch-up in it."""
+        cfg = self.config.update
+        if cfg.velocity_window == 0 or len(self.history) < 2:
+            return
+        for _ in range(cfg.velocity_iters):
+            loss = self._history_loss(self.codes())
+            self._velocity_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self._velocity_optimizer.step()
+
+    def _reset_label_codes(self, labels: list[int]) -> None:
+        """Give each id's Gaussians the mean code logits of a fresh field (zeros and the static
+        bias), whatever f_code now says for them; its optimiser moments are cleared."""
+        param = self.label_codes.logits
+        raw = self.field.codes_logits(self.canonical_means)
+        fresh = torch.zeros(raw.shape[-1], device=self.device)
+        fresh[-1] = self.config.update.static_slot_bias
+        state = self._velocity_optimizer.state.get(param, {})
+        for label in labels:
+            row = self.label_codes.index[self.gaussians.labels == label][0]
+            param[row] = fresh - raw[self.gaussians.labels == label].mean(0)
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in state:
+                    state[key][row] = 0.0
+
+    def _reinit_code_net(self) -> None:
+        """A fresh ``f_code`` (the initialisation of ``__init__``), with fresh optimiser moments."""
+        fresh = self._fresh_field()
+        for name in ("code_in", "code_hidden", "code_out", "code_head"):
+            getattr(self.field, name).load_state_dict(getattr(fresh, name).state_dict())
+            for p in getattr(self.field, name).parameters():
+                self._velocity_optimizer.state.pop(p, None)
