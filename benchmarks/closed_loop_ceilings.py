@@ -17,17 +17,17 @@ episodes in flight. Writes one summary JSON + Markdown per run and ``ceilings.{j
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.data.collect import split_seeds
 from physmani_ms.eval.harness import evaluate
 from physmani_ms.eval.report import rate_cell
 from physmani_ms.eval.settings import EvalSettings
 from physmani_ms.tasks.base import ALL_ENV_IDS
+
+from bench_report import write_report
 
 RUNS = {  # name: (policy, action, latency ms)
     "traj0": ("expert-trajectory", "chunk", "0"),
@@ -74,11 +74,8 @@ def main() -> None:
     by_id = lambda summary, key="success": {e: [bool(r[key]) for r in summary["episodes"] if r["env_id"] == e]  # noqa: E731
                                             for e in ALL_ENV_IDS}
     columns = {"expert": by_id(summaries["traj0"], "expert_success"), **{n: by_id(s) for n, s in summaries.items()}}
-    text = table(columns, summaries)
-    write_text_atomic(args.out / "ceilings.md", text + "\n")
-    write_text_atomic(args.out / "ceilings.json", json.dumps(
-        {n: {e: float(np.mean(v)) for e, v in c.items()} for n, c in columns.items()}, indent=2) + "\n")
-    print(text)
+    write_report(args.out, "ceilings", {n: {e: float(np.mean(v)) for e, v in c.items()} for n, c in columns.items()},
+                 table(columns, summaries))
 
 
 if __name__ == "__main__":

@@ -15,27 +15,25 @@ Absolute rates belong to the machine they were measured on; compare the ratios.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import physmani_ms  # noqa: F401
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.data.collect import collect
 from physmani_ms.data.dataset import validate_task
 from physmani_ms.data.observations import DEFAULT_FRAMES, OBS_MODE, replay_observations
 from physmani_ms.experts import expert_for
-from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.tasks.envs import make_task_env
+
+from bench_report import machine, write_report
 
 
 def rendered_collection(env_id: str, seeds: list[int]) -> tuple[float, int]:
     """Seconds and successes of the expert acting in a rendering env (observations every step)."""
     start, successes = time.perf_counter(), 0
     for seed in seeds:
-        env = make_expert_env(env_id, obs_mode=OBS_MODE)
+        env = make_task_env(env_id, obs_mode=OBS_MODE)
         env.reset(seed=seed)
         successes += expert_for(env_id)(env).run().success
         env.close()
@@ -74,8 +72,8 @@ def main() -> None:
         row["demos_per_hour"] = 3600 * row["demos"] / row["seconds"]
     base = rows["rendered (every step)"]["demos_per_hour"]
 
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, no GPU"
-    lines = [f"# Demo collection rate, {args.env_id}, seeds {seeds[0]}-{seeds[-1]} ({machine})", "",
+    where = machine()
+    lines = [f"# Demo collection rate, {args.env_id}, seeds {seeds[0]}-{seeds[-1]} ({where})", "",
              "| collection | demos | seconds | demos / hour | x rendered | frames / demo | render s / demo "
              "| observations MB / demo |", "|---|---|---|---|---|---|---|---|"]
     for name, row in rows.items():
@@ -83,7 +81,7 @@ def main() -> None:
                  if "frames_per_demo" in row else "| |")
         lines.append(f"| {name} | {row['demos']} | {row['seconds']:.1f} | {row['demos_per_hour']:.0f} "
                      f"| {row['demos_per_hour'] / base:.1f} | {extra} |")
-    result = dict(env_id=args.env_id, seeds=seeds, machine=machine, rows=rows)
+    result = dict(env_id=args.env_id, seeds=seeds, machine=where, rows=rows)
     if args.full_set:
         with tempfile.TemporaryDirectory() as tmp:
             start = time.perf_counter()
@@ -94,10 +92,7 @@ def main() -> None:
         lines += ["", f"Full set: 160 episodes, {summary.keyposes} keyposes, {summary.observation_frames} {DEFAULT_FRAMES} "
                       f"observation frames, {summary.bytes_on_disk / 1e6:.1f} MB on disk (shards excluded), "
                       f"collected and rendered in {full_s / 60:.1f} min."]
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "demo_collection.json", json.dumps(result, indent=2) + "\n")
-    write_text_atomic(args.out / "demo_collection.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_report(args.out, "demo_collection", result, "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -27,8 +27,9 @@ import h5py
 from tqdm import tqdm
 
 import physmani_ms  # noqa: F401
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.data.collect import collect
+
+from bench_report import write_report
 
 ENV_IDS = ("PhysManiPickCube-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
 CONTROL_MODES = ("pd_ee_delta_pose", "pd_ee_delta_pos", "pd_ee_pose")
@@ -69,11 +70,7 @@ def main() -> None:
              "| env id | " + " | ".join(args.control_modes) + " |", "|---|" + "---|" * len(args.control_modes)]
     for env_id, modes in results.items():
         lines.append(f"| {env_id} | " + " | ".join(f"{len(modes[m])}/{args.num}" for m in args.control_modes) + " |")
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "demo_conversion.json",
-                      json.dumps(dict(num=args.num, converted_seeds=results), indent=2) + "\n")
-    write_text_atomic(args.out / "demo_conversion.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_report(args.out, "demo_conversion", dict(num=args.num, converted_seeds=results), "\n".join(lines))
 
 
 if __name__ == "__main__":

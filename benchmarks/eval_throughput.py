@@ -17,22 +17,20 @@ belong to the machine they were measured on; compare the ratios.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
 
 import gymnasium as gym
 
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.eval.closed_loop import run_closed_loop
 from physmani_ms.eval.harness import evaluate
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import make_policy
 from physmani_ms.eval.settings import EvalSettings
-from physmani_ms.experts.runner import make_expert_env, parse_seeds
+from physmani_ms.tasks.envs import make_task_env, parse_seeds
+
+from bench_report import machine, write_report
 
 TIMING = ("wall_s", "planning_s", "measured_latency_ms", "executor_ms_per_step")
 
@@ -58,7 +56,7 @@ def loop_cost(env_id: str, seeds: list[int], policy_name: str, action: str) -> d
     executor = planning = stepping = 0.0
     steps = 0
     for seed in seeds:
-        env = StepTimer(make_expert_env(env_id))
+        env = StepTimer(make_task_env(env_id))
         try:
             record = run_closed_loop(env, policy, env_id, [seed], 10, Latency.parse("0"))[0]
         finally:
@@ -95,8 +93,8 @@ def main() -> None:
                                  success_rate=summary["mean_success_rate"])
             results[workers] = [{k: v for k, v in e.items() if k not in TIMING} for e in summary["episodes"]]
     same = results[1] == results[args.workers]
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
-    lines = [f"# Eval throughput, {args.env_id}, policy {args.policy}, seeds {args.seeds} ({machine})", "",
+    where = machine()
+    lines = [f"# Eval throughput, {args.env_id}, policy {args.policy}, seeds {args.seeds} ({where})", "",
              "| workers | episodes | seconds | episodes / hour | x 1 worker | success |", "|---|---|---|---|---|---|"]
     for workers, row in rows.items():
         lines.append(f"| {workers} | {row['episodes']} | {row['seconds']:.1f} | {row['episodes_per_hour']:.0f} "
@@ -108,12 +106,8 @@ def main() -> None:
     for part in ("executor_ms", "planning_ms", "env_step_ms"):
         lines.append(f"| {part.removesuffix('_ms').replace('_', '.')} | {cost[part]:.3f} "
                      f"| {cost[part] / cost['env_step_ms']:.2f} |")
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "eval_throughput.json",
-                      json.dumps(dict(vars(args), out=str(args.out), machine=machine, rows=rows, same_results=same,
-                                      loop_cost=cost), indent=2) + "\n")
-    write_text_atomic(args.out / "eval_throughput.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    result = dict(vars(args), out=str(args.out), machine=where, rows=rows, same_results=same, loop_cost=cost)
+    write_report(args.out, "eval_throughput", result, "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ On a machine without CUDA it says so and exits 0 without running anything.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -22,8 +21,9 @@ import torch
 from tqdm import tqdm
 
 import physmani_ms  # noqa: F401  (registers the env ids)
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.tasks import ALL_ENV_IDS
+
+from bench_report import write_report
 
 BASELINE = "PickCube-v1"
 
@@ -76,10 +76,7 @@ def main() -> None:
     for env_id, r in results.items():
         lines.append(f"| {env_id} | {r['env_steps_per_s']:.0f} | {r['env_steps_per_s'] / base:.2f} | "
                      f"{r.get('max_joint_error_vs_law', float('nan')):.4f} | {r.get('distinct_laws', '-')} |")
-    table = "\n".join(lines) + "\n"
-    print(table)
-    write_text_atomic(args.out / "gpu_sim.json", json.dumps(results, indent=2))
-    write_text_atomic(args.out / "gpu_sim.md", table)
+    write_report(args.out, "gpu_sim", results, "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -22,21 +22,19 @@ Writes policy_dynamics.{json,md} under --out (default outputs/bench), runs under
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.data.dataset import DemoDataset
 from physmani_ms.policy.config import policy_config
 from physmani_ms.world_model.config import world_model_config
 from physmani_ms.policy.features import cost_table, world_model_dir
 from physmani_ms.policy.checkpoint import load_policy
 from physmani_ms.policy.train import keypose_errors, train, write_features
+
+from bench_report import machine, write_report
 
 SOURCES = ("none", "oracle", "world_model")
 
@@ -74,8 +72,8 @@ def main() -> None:
                           dynamics=model.config.dynamics)
     backbone_ms = rows["stage 2 (none)"]["ms_per_keyframe"]
     task_dirs = sorted({task_dir for task_dir, _, _ in val.samples})
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
-    lines = [f"# Policy dynamics sources, {', '.join(args.env_ids)} ({machine})", "",
+    where = machine()
+    lines = [f"# Policy dynamics sources, {', '.join(args.env_ids)} ({where})", "",
              f"Stage 1: {args.stage1_steps} steps on every train demo; stage 2: {args.stage2_steps} steps on the "
              f"first {args.train_episodes} train demos per task. Validation: the first {args.val_episodes} val demos "
              f"per task, {len(val)} keyframes.", "",
@@ -87,12 +85,9 @@ def main() -> None:
                      f"{row['ms_per_keyframe'] / backbone_ms:.2f} |")
     lines += ["", "World-model features (the world model's own time, not in the ms / keyframe above):", "",
               cost_table(task_dirs, base.world_model)]
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(args.out / "policy_dynamics.json", json.dumps(dict(
-        vars(args) | dict(data=str(args.data), runs=str(args.runs), out=str(args.out)), machine=machine, rows=rows,
-        features=[str(world_model_dir(d, base.world_model)) for d in task_dirs]), indent=2) + "\n")
-    write_text_atomic(args.out / "policy_dynamics.md", "\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_report(args.out, "policy_dynamics", dict(
+        vars(args) | dict(data=str(args.data), runs=str(args.runs), out=str(args.out)), machine=where, rows=rows,
+        features=[str(world_model_dir(d, base.world_model)) for d in task_dirs]), "\n".join(lines))
 
 
 if __name__ == "__main__":

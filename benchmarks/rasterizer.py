@@ -12,15 +12,15 @@ the cameras, as in a table-top view; cost grows with splat size. Times are means
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.world_model.rasterizer import rasterize
+
+from bench_report import write_report
 
 
 def scene(n: int, cameras: int, size: int, device: str):
@@ -96,10 +96,7 @@ def main() -> None:
         lines += ["", f"On {torch.cuda.get_device_name()}, against the native kernel on the CPU above:", "",
                   "| Gaussians | px | torch (CUDA) ms | gsplat ms | native (CPU) ms | max abs out diff | max rel grad diff |",
                   "|---:|---:|---:|---:|---:|---:|---:|", *gpu_rows]
-    table = "\n".join(lines) + "\n"
-    print(table)
-    write_text_atomic(args.out / "rasterizer.json", json.dumps(results, indent=2))
-    write_text_atomic(args.out / "rasterizer.md", table)
+    write_report(args.out, "rasterizer", results, "\n".join(lines))
 
 
 if __name__ == "__main__":

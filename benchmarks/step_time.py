@@ -10,9 +10,7 @@ Absolute times belong to the machine they were measured on; compare the ratios.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -22,9 +20,10 @@ from mani_skill.envs.tasks.tabletop.pick_cube import PickCubeEnv
 from tqdm import tqdm
 
 import physmani_ms  # noqa: F401
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.tasks import ALL_ENV_IDS
 from physmani_ms.tasks.base import fixed_camera_configs
+
+from bench_report import machine, write_report
 
 BASELINE = "PickCube-v1 (4 cams)"
 
@@ -77,8 +76,8 @@ def main() -> None:
 
     base = results[BASELINE]
     lines = [
-        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU threads, "
-        f"torch {torch.__version__}, no GPU (CPU sim, lavapipe renderer). "
+        f"Machine: {machine()}, torch {torch.__version__}, "
+        f"{'CPU sim, GPU renderer' if torch.cuda.is_available() else 'no GPU (CPU sim, lavapipe renderer)'}. "
         f"{args.state_steps} state / {args.rgbd_steps} rgbd steps per env.",
         "",
         "| env id | state ms/step | x baseline | rgbd ms/step | x baseline |",
@@ -87,10 +86,7 @@ def main() -> None:
     for name, r in results.items():
         lines.append(f"| {name} | {r['state']:.2f} | {r['state'] / base['state']:.2f} | "
                      f"{r['rgbd']:.1f} | {r['rgbd'] / base['rgbd']:.2f} |")
-    table = "\n".join(lines) + "\n"
-    print(table)
-    write_text_atomic(args.out / "step_time.json", json.dumps(results, indent=2))
-    write_text_atomic(args.out / "step_time.md", table)
+    write_report(args.out, "step_time", results, "\n".join(lines))
 
 
 if __name__ == "__main__":

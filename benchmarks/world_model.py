@@ -41,6 +41,8 @@ from physmani_ms.world_model_eval.evaluation import METHODS, WorldModelEvalSetti
 from physmani_ms.world_model_eval.forecast_bounds import RULES, extrapolation_errors, spin_blind_errors, true_target_centroids
 from physmani_ms.world_model_eval.streams import record_stream
 
+from bench_report import write_report
+
 HORIZONS = (1, 5, 10)  # of the bounds (section 5)
 TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
 
@@ -275,11 +277,8 @@ def main() -> None:
     lines += ["## Bounds: forecasts from the true past motion\n", bounds_table(bound, window)]
     lines.append("## Time per update\n")
     lines += timing_lines(timing, args) if timing else ["(not run: --no-timing)", ""]
-    text = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "world_model.json",
-                      json.dumps({"timing": timing, "tasks": tasks, "ablation": ablation, "bounds": bound}, indent=2))
-    write_text_atomic(args.out / "world_model.md", text)
-    print(text)
+    write_report(args.out, "world_model", {"timing": timing, "tasks": tasks, "ablation": ablation, "bounds": bound},
+                 "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -18,20 +18,20 @@ Writes ``<out>/collapse.{json,md}``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.world_model_eval.ground_truth import BodyAttachment, traj_err
 from physmani_ms.world_model.config import PAPER_UPDATE, world_model_config
 from physmani_ms.world_model.online import WorldModel
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the synthetic scene lives with the tests
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene  # noqa: E402
+
+from bench_report import write_report  # noqa: E402
 
 CONFIGS = {"small": {}, "small, f_code alone (no label codes)": {"update.label_codes": False},
            "the paper's update (none of ours' additions)": PAPER_UPDATE}
@@ -77,10 +77,7 @@ def main() -> None:
         lines.append(f"| {name} | {sum(r['detected'] > 0 for r in rows)} | {sum(r['detected'] for r in rows)} | "
                      f"{sum(r['left_collapsed'] for r in rows)} | {sum(r['final_error'] for r in rows) / len(rows):.4f} | "
                      f"{max(r['max_error'] for r in rows):.4f} |")
-    text = "\n".join(lines) + "\n"
-    write_text_atomic(args.out / "collapse.json", json.dumps(results, indent=2))
-    write_text_atomic(args.out / "collapse.md", text)
-    print(text)
+    write_report(args.out, "collapse", results, "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -18,18 +18,18 @@ and whole updates. Writes world_model_profile.{json,md} under --out.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
 import torch
 
-from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.world_model.losses import render_loss
 from physmani_ms.world_model.config import world_model_config
 from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.rasterizer import render
 from physmani_ms.world_model_eval.streams import record_stream
+
+from bench_report import write_report
 
 
 def mean_ms(fn, repeats: int) -> float:
@@ -121,13 +121,11 @@ def main() -> None:
         f"| **iteration** | **{iteration_ms:.1f}** | 100% |", "",
         f"- one update (T = {cfg.update.velocity_iters} iterations as above, then T' = {cfg.update.refine_iters} without the "
         f"field), mean of {len(update_ms)}: {update:.0f} ms",
-    ]) + "\n"
-    print(text)
+    ])
     out = {"env_id": args.env_id, "seed": args.seed, "preset": args.preset, "rasterizer": cfg.rasterizer,
            "device": device, "parts_ms": parts, "iteration_ms": iteration_ms,
            "update_ms": update, "iterations_per_update": iterations}
-    write_text_atomic(args.out / "world_model_profile.json", json.dumps(out, indent=2))
-    write_text_atomic(args.out / "world_model_profile.md", text)
+    write_report(args.out, "world_model_profile", out, text)
 
 
 if __name__ == "__main__":

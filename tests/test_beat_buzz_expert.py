@@ -12,12 +12,12 @@ from mani_skill.utils.structs.pose import Pose
 
 from physmani_ms.experts.base import FIXTURE_POINT_RADIUS
 from physmani_ms.experts.beat_buzz import BeatBuzzExpert, loop_on_wire
-from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.tasks.envs import make_task_env
 
 
 @pytest.fixture
 def expert():
-    env = make_expert_env("PhysManiBeatBuzz-v1")
+    env = make_task_env("PhysManiBeatBuzz-v1")
     env.reset(seed=0)
     yield BeatBuzzExpert(env)
     env.close()
@@ -66,7 +66,7 @@ def _fixture_contact(env) -> bool:
 
 
 def _wire_heading(seed: int, t: float) -> np.ndarray:
-    env = make_expert_env("PhysManiBeatBuzz-v1")
+    env = make_task_env("PhysManiBeatBuzz-v1")
     env.reset(seed=seed)
     heading = BeatBuzzExpert(env).wire_frame(t).to_transformation_matrix()[:3, 0]
     env.close()
@@ -80,7 +80,7 @@ def test_path_check_in_time_agrees_with_the_simulator():
     seed = next(s for s in range(50) if _wire_heading(s, 4.0)[0] < -0.8)  # toward the robot in 4 s
     verdicts = {}
     for case, meet_in in (("wire there", 0.0), ("wire away", 2.0)):
-        env = make_expert_env("PhysManiBeatBuzz-v1")
+        env = make_task_env("PhysManiBeatBuzz-v1")
         env.reset(seed=seed)
         expert = BeatBuzzExpert(env)
         task = expert.task

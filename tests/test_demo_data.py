@@ -11,6 +11,7 @@ import sys
 import h5py
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from mani_skill.trajectory.utils import index_dict
 
 from conftest import copy_demos
@@ -19,9 +20,10 @@ from physmani_ms.data import collect as collect_module
 from physmani_ms.data.collect import collect, split_seeds
 from physmani_ms.data.dataset import DemoDataset, task_dirs, validate_task
 from physmani_ms.data.observations import frame_from_obs, make_render_env
-from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.tasks.envs import make_task_env
 
 ENV_ID = "PhysManiPickCube-v1"
+CUBE_HALF_SIZE = 0.02  # m, PickCubeEnv.cube_half_size
 NUM = 3
 
 
@@ -61,7 +63,7 @@ def test_replaying_actions_reaches_the_recorded_states_and_success(dataset):
     with h5py.File(task_dir / "trajectory.h5", "r") as f:
         for ep in meta["episodes"]:
             traj = f[f"traj_{ep['episode_id']}"]
-            env = make_expert_env(ENV_ID)
+            env = make_task_env(ENV_ID)
             env.reset(seed=ep["episode_seed"])
             for action in traj["actions"][:]:
                 *_, info = env.step(action)
@@ -117,9 +119,13 @@ def test_maniskill_replay_tool_converts_to_rendered_obs_modes(dataset, tmp_path)
     for frame in range(len(steps)):
         on_target = (segmentation[frame] == target_id) & (xyzw[frame, :, 3] > 0)
         assert on_target.sum() > 20
-        # The visible surface of a ~4 cm target: its points lie within a few cm of its centre.
-        distance = np.linalg.norm(xyzw[frame, on_target, :3] - target_pose[frame, :3], axis=1)
-        assert distance.max() < 0.05, (frame, distance.max())
+        # The points of the cube (half size 2 cm) lie on its surface at the recorded pose of that
+        # very step: inside its box, in its own frame, to 1.5 mm (a step off moves it mm), and
+        # each on a face of it.
+        pose = target_pose[frame]
+        local = Rotation.from_quat(pose[[4, 5, 6, 3]]).inv().apply(xyzw[frame, on_target, :3] - pose[:3])
+        assert np.abs(local).max() < CUBE_HALF_SIZE + 0.0015, (frame, np.abs(local).max())
+        assert np.quantile(CUBE_HALF_SIZE - np.abs(local).max(1), 0.99) < 0.0015, frame
 
 
 def test_maniskill_replay_tool_converts_to_ee_delta_pose(dataset, tmp_path):
@@ -190,7 +196,7 @@ def test_chunk_labels_are_the_commanded_targets_of_the_next_steps(dataset):
     positions of steps t - 20, t - 10, t (clamped at 0) with the recorded finger opening."""
     task_dir = dataset / ENV_ID
     samples = DemoDataset(dataset, "train", action="chunk", horizon=16, query_every=10)
-    env = make_expert_env(ENV_ID)
+    env = make_task_env(ENV_ID)
     env.reset(seed=0)
     robot = env.unwrapped.agent.robot
     tcp_link = env.unwrapped.agent.tcp

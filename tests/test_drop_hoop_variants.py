@@ -1,6 +1,7 @@
 """Drop Hoop's generalisation sets change one attribute and keep the rest of the seeded scene:
 unseen colours (HSV ranges checked on the render material), a cube for the ball (its collision
-shape), faster and wider motion (the law's speed, by finite differences of its offset)."""
+shape), faster and wider motion (the simulated hoop's speed and reach, by finite differences of
+its carrier's world position over 12 s of held steps)."""
 
 import colorsys
 
@@ -44,11 +45,25 @@ def test_color_and_shape_keep_the_scene(seed):
     assert 360 * colorsys.rgb_to_hsv(*base["color"][:3])[0] < 30  # the training ball: orange
 
 
+def _carrier_path(variant, seed, seconds=12.0) -> tuple[np.ndarray, float]:
+    """The fixture carrier's world positions [T, 3] over ``seconds`` of held steps, and the step (s)."""
+    env = make_env(ENV_ID, variant=variant)
+    env.reset(seed=seed)
+    u = env.unwrapped
+    path = [u.fixture_carrier.pose.p[0].numpy().copy()]
+    for _ in range(round(seconds / u.control_timestep)):
+        env.step(torch.zeros(env.action_space.shape))
+        path.append(u.fixture_carrier.pose.p[0].numpy().copy())
+    dt = u.control_timestep
+    env.close()
+    return np.stack(path), dt
+
+
 def test_motion_is_faster_and_wider_than_training():
     for seed in SEEDS:
         for variant, (lo, hi) in ((None, (0.06, 0.12)), ("motion", (0.12, 0.15))):
-            offsets = _scene(variant, seed)["offsets"]
-            speed = np.linalg.norm(np.diff(offsets, axis=0), axis=1) / 0.01
+            offsets, dt = _carrier_path(variant, seed)
+            speed = np.linalg.norm(np.diff(offsets, axis=0), axis=1) / dt
             assert lo - 1e-3 <= speed.max() <= hi + 1e-3, (seed, variant, speed.max())
             extent = np.linalg.norm(offsets - offsets.mean(axis=0), axis=1).max()
             assert extent >= (0.12 if variant else 0.06) - 1e-3

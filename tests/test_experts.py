@@ -12,7 +12,7 @@ from physmani_ms.cli import main
 from physmani_ms.experts import EXPERTS, expert_for, task_name
 from physmani_ms.experts.base import down_pose, down_yaw
 from physmani_ms.experts.pick_cube import PickCubeExpert
-from physmani_ms.experts.runner import make_expert_env, parse_seeds
+from physmani_ms.tasks.envs import make_task_env, parse_seeds
 from physmani_ms.tasks.base import ALL_ENV_IDS
 
 SEEDS = (0, 1, 2)
@@ -23,7 +23,7 @@ FIXED_SEEDS = {"PhysManiBeatBuzz-v1": (0, 1, 3)}
 @pytest.mark.parametrize("env_id", ALL_ENV_IDS)
 def test_expert_solves_fixed_seeds(env_id):
     for seed in FIXED_SEEDS.get(env_id, SEEDS):
-        env = make_expert_env(env_id)
+        env = make_task_env(env_id)
         env.reset(seed=seed)
         outcome = expert_for(env_id)(env).run()
         # Success is the env's own verdict at the final state, not the expert's claim.
@@ -37,7 +37,7 @@ def test_keyposes_are_where_the_robot_was():
     """Each keypose's TCP pose is the TCP pose after the recorded number of steps, found by
     replaying the episode's actions from the same seed in a fresh env."""
     env_id = "PhysManiPickCube-v1"
-    env = make_expert_env(env_id)
+    env = make_task_env(env_id)
     env.reset(seed=1)
     actions = []
     step = env.step
@@ -52,7 +52,7 @@ def test_keyposes_are_where_the_robot_was():
     assert outcome.success and len(outcome.keyposes) >= 3
     assert [k.gripper_open for k in outcome.keyposes][-2:] == [False, False]
 
-    replay = make_expert_env(env_id)
+    replay = make_task_env(env_id)
     replay.reset(seed=1)
     tcp_at = {0: replay.unwrapped.agent.tcp_pose.raw_pose[0].numpy().copy()}
     for i, action in enumerate(actions, start=1):
@@ -69,7 +69,7 @@ class UnreachableExpert(PickCubeExpert):
 
 
 def test_planning_failure_ends_the_episode_cleanly():
-    env = make_expert_env("PhysManiPickCube-v1")
+    env = make_task_env("PhysManiPickCube-v1")
     env.reset(seed=0)
     outcome = UnreachableExpert(env).run()
     env.close()
@@ -116,7 +116,7 @@ def test_down_pose_points_down_and_keeps_its_yaw(yaw):
 
 def test_rest_pose_is_down_pose_yaw_zero():
     """Yaw 0 is the orientation the Panda starts in (so small grasp yaws need small wrist turns)."""
-    env = make_expert_env("PhysManiPickCube-v1")
+    env = make_task_env("PhysManiPickCube-v1")
     env.reset(seed=0)
     tcp = env.unwrapped.agent.tcp_pose.raw_pose[0].numpy()
     env.close()

@@ -334,15 +334,43 @@ def test_a_corrupt_feature_cache_is_one_line(dataset, tmp_path):
     assert "\n" not in str(err.value) and f"corrupt feature cache {str(task_dir / CACHE)!r}" in str(err.value)
 
 
+def _unprojected(depth_mm: np.ndarray, K: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+    """[H, W, 3] world points of one OpenCV camera's depth image (mm), by inverting its pinhole
+    model pixel by pixel at the pixel centres: the test's own reference, in float64."""
+    h, w = depth_mm.shape
+    pixels = np.stack(np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5), -1).reshape(-1, 2)
+    rays = np.linalg.solve(K, np.concatenate([pixels, np.ones((len(pixels), 1))], 1).T).T  # z = 1
+    cam = rays * (depth_mm.reshape(-1, 1) / 1000.0)
+    world_from_cam = np.linalg.inv(np.vstack([extrinsic, [0, 0, 0, 1]]))
+    return (cam @ world_from_cam[:3, :3].T + world_from_cam[:3, 3]).reshape(h, w, 3)
+
+
 def test_select_action_takes_the_pointcloud_observation_dict_as_it_is():
     """``gym.make(id, obs_mode="pointcloud")``'s dict goes straight in, and gives the keypose of
-    its ``PolicyObservation`` (current TCP as the history) under the same noise."""
+    its ``PolicyObservation`` (current TCP as the history) under the same noise. That observation
+    is the scene's: its points are those of the same state's RGB-D images, unprojected here, and
+    its colours and ids are theirs."""
     model = KeyposePolicy(policy_config("small", **TINY)).eval()
     env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
+    images = gym.make(ENV_ID, obs_mode="rgb+depth+segmentation", control_mode="pd_joint_pos")
     try:
         obs, _ = env.reset(seed=0)
+        rendered, _ = images.reset(seed=0)
     finally:
         env.close()
+        images.close()
+    built_obs = from_pointcloud_obs(obs)
+    for c, name in enumerate(obs["sensor_param"]):
+        camera, params = rendered["sensor_data"][name], rendered["sensor_param"][name]
+        depth = camera["depth"][0, ..., 0].numpy().astype(np.float64)
+        hit = depth > 0
+        reference = _unprojected(depth, params["intrinsic_cv"][0].numpy().astype(np.float64),
+                                 params["extrinsic_cv"][0].numpy().astype(np.float64))
+        assert (built_obs.valid[0, c].numpy() == hit).mean() > 0.995 and hit.mean() > 0.5
+        both = hit & built_obs.valid[0, c].numpy()
+        assert np.abs(built_obs.xyz[0, c].numpy()[both] - reference[both]).max() < 2e-3  # depth's 1 mm steps
+        assert torch.equal(built_obs.rgb[0, c], camera["rgb"][0])
+        assert torch.equal(built_obs.segmentation[0, c], camera["segmentation"][0, ..., 0].to(built_obs.segmentation.dtype))
     direct = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))
     built = model.select_action(from_pointcloud_obs(obs), ["pick up the cube"], torch.Generator().manual_seed(0))
     assert direct.shape == (1, 8) and torch.equal(direct, built)

@@ -1,5 +1,6 @@
 """Data-parallel training: steps on 2 gloo ranks under ``torchrun`` give the weights of one
-process on the union batch (DDP averages the ranks' gradients of their halves)."""
+process on the union batch (DDP averages the ranks' gradients of their halves). The same on 2
+NCCL ranks is in ``test_gpu.py``."""
 
 import os
 import subprocess
@@ -21,19 +22,25 @@ def dataset(pickcube_demos, tmp_path_factory):
     return copy_demos(pickcube_demos, tmp_path_factory, "ddp_demos")
 
 
-def _run(dataset, run, steps, batch, ranks):
+def _run(dataset, run, steps, batch, ranks, cuda):
     launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"] \
         if ranks > 1 else [sys.executable]
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env = dict(os.environ, OMP_NUM_THREADS="1", **({} if cuda else {"CUDA_VISIBLE_DEVICES": ""}))
     subprocess.run([*launcher, str(SCRIPT), str(dataset), ENV_ID, str(run), str(steps), str(batch)],
                    check=True, env=env, capture_output=True, timeout=600)
     return load_checkpoint(run / "last.pt")
 
 
-def test_two_ranks_train_as_one_process_on_the_union_batch(dataset, tmp_path):
-    one = _run(dataset, tmp_path / "one", 2, 4, 1)
-    two = _run(dataset, tmp_path / "two", 2, 4, 2)
-    half = _run(dataset, tmp_path / "half", 2, 2, 1)  # what a rank alone, on its half, would do
+def test_two_gloo_ranks_train_as_one_process_on_the_union_batch(dataset, tmp_path):
+    assert_ranks_train_as_one(dataset, tmp_path, cuda=False)
+
+
+def assert_ranks_train_as_one(dataset, tmp_path, cuda: bool):
+    """2 ranks (NCCL on 2 GPUs with ``cuda``, else gloo on the CPU) against one process on the
+    union batch and one on a rank's half batch."""
+    one = _run(dataset, tmp_path / "one", 2, 4, 1, cuda)
+    two = _run(dataset, tmp_path / "two", 2, 4, 2, cuda)
+    half = _run(dataset, tmp_path / "half", 2, 2, 1, cuda)  # what a rank alone, on its half, would do
     assert one["model"].keys() == two["model"].keys()
     differs = 0
     for name, weight in one["model"].items():

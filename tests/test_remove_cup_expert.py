@@ -6,12 +6,12 @@ import pytest
 
 from physmani_ms.experts.planning import JointPath
 from physmani_ms.experts.remove_cup import GRASP_OUTSIDE_WALL, RIM_RADIUS, RemoveCupExpert, rim_grasp
-from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.tasks.envs import make_task_env
 
 
 @pytest.fixture(params=["PhysManiRemoveCup-v1", "PhysManiRemoveCupHigh-v1"])
 def expert(request):
-    env = make_expert_env(request.param)
+    env = make_task_env(request.param)
     env.reset(seed=3)
     yield RemoveCupExpert(env)
     env.close()

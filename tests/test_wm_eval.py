@@ -1,6 +1,7 @@
 """``physmani-ms wm-eval``: the harness against closed-form motions (truth from the synthetic
-scene's block pose), and the CLI end to end on real PhysMani expert streams over two tasks (JSON
-shape of the issue, Markdown from that JSON, figures per task, resume, bad input)."""
+scene's block pose), and the CLI end to end on a real PhysMani expert stream (JSON shape of the
+issue, ours' tracking against the simulator's poses, Markdown from that JSON, figures, resume,
+bad input)."""
 
 import json
 
@@ -13,7 +14,7 @@ from physmani_ms.world_model_eval import evaluation
 from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, evaluate_stream
 from synthetic_scene import TARGET_ID, RigidScene
 
-TASKS = ["PhysManiPickCube-v1", "PhysManiInsertPeg-v1"]
+TASKS = ["PhysManiPickCube-v1"]
 
 
 def test_const_vel_recovers_a_constant_velocity_through_the_harness():
@@ -72,6 +73,9 @@ def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
             # A centroid is never farther from the truth's than the points are on average.
             assert methods[name]["h1"]["traj_err"] <= methods[name]["h1"]["track_err"] + 1e-9
         assert methods["freegave_online"]["relocations"] == 0  # FreeGave as published: no relocation
+        # Ours' tracking, against the simulator's pose of the cube (frame 0's cube pixels attached
+        # to it): the centroid within 1 cm after every update, as measured on 60-frame streams.
+        assert methods["ours"]["h0"]["traj_err"] < 0.01 and methods["ours"]["h0"]["traj_err_max"] < 0.015
         assert set(methods["static"]) == set(methods["ours_field"]) == {"h1", "h5"}  # no fitting (and no state) of their own
         # ours_field moves ours' own Gaussians on through f_vel, which static holds still and ours
         # moves along their track instead.

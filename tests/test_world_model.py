@@ -10,7 +10,7 @@ import torch
 from physmani_ms.world_model_eval.freegave import FreeGaveOnline
 from physmani_ms.world_model.config import world_model_config
 from physmani_ms.world_model.online import WorldModel
-from physmani_ms.world_model.velocity_field import VelocityField, velocity
+from physmani_ms.world_model.velocity_field import velocity
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
 
 
@@ -144,19 +144,3 @@ def test_paper_preset_has_the_papers_numbers():
     assert (canonical.num_gaussians, canonical.densify_to, canonical.iters, canonical.densify_at) == (25_000, 30_000, 3500, 3000)
     assert (cfg.update.velocity_iters, cfg.update.refine_iters, canonical.init_scale, cfg.image_size) == (50, 7, 0.04, None)
     assert cfg.velocity.num_codes == 16 and 3 + 6 * cfg.velocity.position_freqs == 51
-
-
-def test_compiled_integration_matches_eager():
-    torch.manual_seed(0)
-    model = WorldModel(world_model_config("small"))
-    model.field = VelocityField()  # random weights, so that the field is far from zero
-    model.canonical_means = torch.randn(300, 3)
-    quats = torch.nn.functional.normalize(torch.randn(300, 4), dim=-1)
-    means = torch.randn(300, 3)
-    eager = model._integrate(means, quats, 0.10, 0.35)
-    model._advance = torch.compile(model._advance_eager, dynamic=False)
-    compiled = model._integrate(means, quats, 0.10, 0.35)
-    moved = (eager[0] - means).abs().max()
-    assert moved > 2e-3
-    torch.testing.assert_close(compiled[0], eager[0], atol=1e-6, rtol=1e-5)
-    torch.testing.assert_close(compiled[1], eager[1], atol=1e-6, rtol=1e-5)

@@ -41,7 +41,7 @@ from physmani_ms.data.observations import DEFAULT_FRAMES, observations_done, par
 from physmani_ms.data.timed_labels import write_timed_labels
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.planning import ArmPlanner
-from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.tasks.envs import make_task_env
 from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
 
 GIT_WARNING = "mani_skill is not installed with git."
@@ -101,7 +101,7 @@ def record_episode(env_id: str, seed: int, task_dir: Path) -> dict:
     shards.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=shards, prefix=".tmp-") as tmp:
-        recorder = RecordEpisode(make_expert_env(env_id), tmp, trajectory_name="episode", save_video=False,
+        recorder = RecordEpisode(make_task_env(env_id), tmp, trajectory_name="episode", save_video=False,
                                  save_on_reset=False, record_env_state=True, source_type="motionplanning",
                                  source_desc="physmani-ms privileged scripted expert")
         recorder.reset(seed=seed)

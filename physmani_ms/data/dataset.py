@@ -121,9 +121,9 @@ def _all_timed(h5_path: Path) -> bool:
 def _planner(env_id: str):
     """The experts' ``ArmPlanner`` of ``env_id``'s Panda (its kinematics), from a state env."""
     from physmani_ms.experts.planning import ArmPlanner
-    from physmani_ms.experts.runner import make_expert_env
+    from physmani_ms.tasks.envs import make_task_env
 
-    env = make_expert_env(env_id)
+    env = make_task_env(env_id)
     try:
         env.reset(seed=0)
         return ArmPlanner(env.unwrapped)

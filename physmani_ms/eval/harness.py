@@ -34,7 +34,7 @@ from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import StepPolicy, make_policy
 from physmani_ms.eval.report import summarize, write_summary
 from physmani_ms.eval.settings import EvalSettings
-from physmani_ms.experts.runner import make_expert_env, parse_seeds
+from physmani_ms.tasks.envs import make_task_env, parse_seeds
 from physmani_ms.tasks.base import check_env_ids
 from physmani_ms.tasks.drop_hoop import VARIANTS
 
@@ -121,7 +121,7 @@ def make_eval_env(env_id: str, obs_mode: str, settings: EvalSettings, video_dir:
     if video_dir is not None:
         kwargs.update(render_mode="rgb_array", render_backend="gpu" if torch.cuda.is_available() else "cpu",
                       human_render_camera_configs=dict(width=VIDEO_SIZE, height=VIDEO_SIZE))
-    env = make_expert_env(env_id, **kwargs)
+    env = make_task_env(env_id, **kwargs)
     if video_dir is None:
         return env
     steps_per_second = round(1 / env.unwrapped.control_timestep)

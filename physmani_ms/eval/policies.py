@@ -35,7 +35,7 @@ from physmani_ms.data.instructions import instruction_for
 from physmani_ms.actions import ACTIONS, DEFAULT_HORIZON, TimedAction
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.base import down_pose
-from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.tasks.envs import make_task_env
 from physmani_ms.policy.dynamics import WorldModelDynamics
 from physmani_ms.world_model.gaussians import RGBDFrame
 
@@ -137,7 +137,7 @@ class ExpertRecording:
 
 def record_expert(env_id: str, seed: int) -> ExpertRecording:
     """Run the expert of ``env_id`` on ``seed`` in a fresh CPU env and keep what it commanded."""
-    env = make_expert_env(env_id)
+    env = make_task_env(env_id)
     try:
         env.reset(seed=seed)
         expert = expert_for(env_id)(env)

@@ -6,32 +6,11 @@ import json
 import time
 from pathlib import Path
 
-import gymnasium as gym
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.experts import expert_for
-
-
-def parse_seeds(spec: str) -> list[int]:
-    """``"0-99"`` (inclusive range), ``"3,5,8"`` or a mix (``"0-4,10"``) -> a list of seeds."""
-    seeds: list[int] = []
-    try:
-        for part in spec.split(","):
-            lo, _, hi = part.strip().partition("-")
-            seeds.extend(range(int(lo), int(hi) + 1) if hi else [int(lo)])
-    except ValueError:
-        raise ValueError(f"invalid seeds {spec!r}; allowed: 'A-B' (inclusive), 'A,B,C' or a mix, non-negative ints") from None
-    if not seeds or min(seeds) < 0:
-        raise ValueError(f"invalid seeds {spec!r}; allowed: 'A-B' (inclusive), 'A,B,C' or a mix, non-negative ints")
-    return seeds
-
-
-def make_expert_env(env_id: str, **kwargs) -> gym.Env:
-    """The env an expert acts in: ``state`` obs, ``pd_joint_pos``, no renderer unless asked."""
-    kwargs.setdefault("obs_mode", "state")
-    kwargs.setdefault("render_backend", "none" if kwargs["obs_mode"] in ("state", "state_dict") else "cpu")
-    return gym.make(env_id, control_mode="pd_joint_pos", **kwargs)
+from physmani_ms.tasks.envs import make_task_env, parse_seeds
 
 
 def evaluate_expert(env_id: str, seeds: list[int], progress: bool = True) -> dict:
@@ -43,7 +22,7 @@ def evaluate_expert(env_id: str, seeds: list[int], progress: bool = True) -> dic
     episodes = []
     for seed in tqdm(seeds, desc=env_id, disable=not progress):
         start = time.perf_counter()
-        env = make_expert_env(env_id)
+        env = make_task_env(env_id)
         try:
             env.reset(seed=seed)
             outcome = expert_cls(env).run()

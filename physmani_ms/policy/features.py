@@ -37,7 +37,7 @@ from tqdm import tqdm
 from physmani_ms.atomic_io import atomic_path
 from physmani_ms.config_overrides import config_key, config_to_dict
 from physmani_ms.data.observations import batched_state
-from physmani_ms.experts.runner import make_expert_env
+from physmani_ms.tasks.envs import make_task_env
 from physmani_ms.policy.dynamics import WorldModelDynamics, oracle_components
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
 from physmani_ms.world_model.gaussians import RGBDFrame
@@ -81,7 +81,7 @@ def write_oracle_features(task_dir: Path, count: int, progress: bool = True) -> 
             if f.attrs.get("count") == count:
                 return path
     meta = json.loads((task_dir / "trajectory.json").read_text())
-    env = make_expert_env(meta["env_info"]["env_id"])
+    env = make_task_env(meta["env_info"]["env_id"])
     try:
         with h5py.File(task_dir / "trajectory.h5", "r") as trajs, h5py.File(task_dir / "observations.h5", "r") as obs, \
                 atomic_path(path) as tmp, h5py.File(tmp, "w") as out:

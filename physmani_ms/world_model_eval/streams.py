@@ -149,9 +149,9 @@ def expert_states(env_id: str, seed: int, num_frames: int) -> list[dict]:
     """The env states (batched dicts, as ``set_state_dict`` takes them) of the first
     ``num_frames`` frames of the expert's episode ``seed``."""
     from physmani_ms.experts import expert_for
-    from physmani_ms.experts.runner import make_expert_env
+    from physmani_ms.tasks.envs import make_task_env
 
-    env = _StateRecorder(make_expert_env(env_id), num_frames)
+    env = _StateRecorder(make_task_env(env_id), num_frames)
     try:
         env.reset(seed=seed)
         env.keep()
