@@ -53,9 +53,9 @@ def test_forecast_of_a_translating_block_beats_holding_it_still(scene, translate
     block moves (plus the current lag); the margin asks the forecast to have recovered at least
     half of that displacement, leaving room for what 6 frames of T = 8 iterations at 48 px cannot
     pin down (the canonical fit's ~1 cm offset of the target Gaussians, the remaining velocity
-    error). f_vel's forecast varies with the seed: its ratio was 0.17-0.50 over seeds 0-5 with
-    round 7's code and 0.22-0.71 with round 8's (two of six seeds over 0.5 with each; the
-    track's 0.13-0.22 with both), so one seed cannot tell a regression from the spread. A
+    error). f_vel's forecast varies with the seed: its ratio was 0.17-0.50 and 0.22-0.71 over seeds 0-5
+    with two earlier versions of the model (two of six seeds over 0.5 with each; the track's
+    0.13-0.22 with both; docs/world_model/experiments.md), so one seed cannot tell a regression from the spread. A
     collapse of f_vel onto its static slot (see the README) in most seeds would fail it."""
     ratios, speeds = [], []
     for model, target, reports in translated:

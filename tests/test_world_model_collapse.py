@@ -64,7 +64,7 @@ def test_a_forced_collapse_is_detected_counted_and_recovered(scene, label_codes)
 def test_a_recovered_collapse_keeps_the_track(scene):
     # Right after the recovery, the block's track over the kept history has the catch-up in it,
     # so its track forecast carries it on at about the scene's closed-form 0.3 m/s along x (an
-    # emptied history, as until round 9, leaves no track: every id is held still).
+    # emptied history would leave no track: every id is held still).
     model = WorldModel(world_model_config("small", SYNTHETIC))
     model.fit_canonical(scene.frame(0.0))
     force_collapse(model)

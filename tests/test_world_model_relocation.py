@@ -55,7 +55,7 @@ def test_relocation_keeps_a_fast_block_on_its_points(scene):
     assert model.relocations == sum(len(r.relocated) for r in reports)
     # Measured: 0.6-1.2 cm after each update with the default (0.3-1.0 cm without the points
     # offset: the block crosses 24 cm of the cameras' views in 8 frames, so its canonical offset
-    # does not hold; round 6's 5 mm without the offset, 0.4-0.8 cm), 1.8-4.8 cm without relocation.
+    # does not hold; 5 mm without the offset, 0.4-0.8 cm), 1.8-4.8 cm without relocation.
     assert max(errors) < 0.015, errors
     assert sum(errors) < 0.5 * sum(held_errors), (errors, held_errors)
     assert abs(float(v[0]) - 0.6) < 0.15 and float(v[1:].norm()) < 0.15, v  # measured 0.59 m/s along x
@@ -132,8 +132,8 @@ def test_the_icp_turns_a_body_at_most_max_spin_per_frame_interval(bar):
 
 
 def test_relocate_error_is_the_lag_that_relocation_takes_out(creeping):
-    """A body left 3 mm behind its points is moved onto them with ``relocate_error`` = 1 mm (the
-    default since round 7) and left where it is with round 6's 5 mm. Measured: 3.0 mm before,
+    """A body left 3 mm behind its points is moved onto them with ``recovery.relocate_error`` = 1 mm (the
+    default) and left where it is with 5 mm. Measured: 3.0 mm before,
     1.1 mm after."""
     truth = creeping[2]
     before, after, relocated, _ = relocate(creeping, {"recovery.relocate_error": 0.001})

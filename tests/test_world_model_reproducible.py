@@ -1,5 +1,5 @@
 """Reproducibility: two world models with one config, fitted and updated on the same frames with
-torch on 2 threads, hold bitwise-identical Gaussians after every update. Until round 11 they did
+torch on 2 threads, hold bitwise-identical Gaussians after every update. Before the fix they did
 not: the backward of indexing with repeated indices (each Gaussian's row of its label's codes,
 each point's nearest Gaussian, the rigidity neighbourhoods) is an ``index_put_`` with
 accumulation, whose CPU kernel sums in parallel in no fixed order; the field's gradients then
