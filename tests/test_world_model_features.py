@@ -176,3 +176,36 @@ def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):
     for step, gaussians, components in queries:
         torch.testing.assert_close(gaussians, reference[step][0].float(), rtol=0, atol=1e-5)
         torch.testing.assert_close(components, reference[step][1].float(), rtol=0, atol=1e-5)
+
+
+def test_known_robot_poses_reach_the_closed_loops_world_model(tmp_path):
+    """``eval --world-model-set known_poses=true`` over a world_model checkpoint: the loop's world
+    model takes the robot's link poses from the env at every frame, so the links' Gaussians (by
+    their segmentation ids in the observation) report no velocity, and the rest of the scene does."""
+    from physmani_ms.eval.policies import make_policy
+    from physmani_ms.eval.settings import EvalSettings
+    from physmani_ms.policy.config import policy_config
+    from physmani_ms.policy.model import KeyposePolicy
+
+    config = policy_config("small", dim=12, heads=2, encoder_widths=(8, 8, 8), dynamics="world_model", world_model=TINY)
+    torch.save(dict(config=config.to_dict(), model=KeyposePolicy(config).state_dict(), tasks=[ENV_ID]),
+               tmp_path / "policy.pt")
+    settings = EvalSettings(policy=str(tmp_path / "policy.pt"), action="keypose", world_model_set=("known_poses=true",))
+    policy = make_policy(settings.policy, ENV_ID, "keypose", world_model=settings.world_model)
+    assert policy.world_model == apply_overrides(TINY, {"known_poses": True})
+    env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
+    try:
+        obs, _ = env.reset(seed=2)
+        policy.reset([2], ENV_ID)
+        for step in range(3):
+            policy.observe(env.unwrapped, obs, step)
+            obs, *_ = env.step(torch.as_tensor(env.unwrapped.agent.robot.get_qpos()[:, :8]))
+        links = {int(link.per_scene_id[0]) for link in env.unwrapped.agent.robot.links}
+    finally:
+        env.close()
+    model = policy.world_models[0].model
+    on_links = torch.isin(model.gaussians.labels.cpu(), torch.tensor(sorted(links)))
+    assert 0 < int(on_links.sum()) < len(on_links)
+    _, components = policy.world_models[0].features()
+    assert torch.equal(components[on_links], torch.zeros_like(components[on_links]))
+    assert float(components[~on_links].abs().max()) > 0

@@ -228,7 +228,7 @@ class CheckpointPolicy(TimedPolicy):
 
     def observe(self, task, obs: dict, step: int) -> None:
         for i, dynamics in enumerate(self.world_models):
-            dynamics.observe(RGBDFrame.from_maniskill_pointcloud(obs, i), step)
+            dynamics.observe(RGBDFrame.from_maniskill_pointcloud(obs, i), step, task, i)
 
     def query(self, task, obs, env_ids, step, proprio) -> list[TimedAction]:
         from physmani_ms.policy.features import oracle_dynamics

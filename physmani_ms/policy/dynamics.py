@@ -86,24 +86,35 @@ def oracle_components(task, segmentation: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(out)
 
 
+def robot_link_poses(task, env_index: int = 0) -> dict[int, torch.Tensor]:
+    """Env ``env_index``'s world pose [7] (``p xyz`` m, ``q wxyz``) of each of the robot's links, by
+    segmentation id: what the world model takes as ``known_poses``."""
+    return {int(link.per_scene_id[env_index]): link.pose.raw_pose[env_index].cpu() for link in task.agent.robot.links}
+
+
 class WorldModelDynamics:
     """The ``world_model`` source over one episode: :meth:`observe` the frame of every control
     step from reset (step 0 fits the canonical Gaussians, each later step is one update at
-    ``step * frame_dt`` s), then :meth:`features` at any step."""
+    ``step * frame_dt`` s), then :meth:`features` at any step. With ``known_poses`` in the config,
+    the robot's link poses come from ``task`` (the env's ``unwrapped``) at each frame."""
 
     def __init__(self, config: WorldModelConfig, device: str | torch.device | None = None):
         self.config = config
         self.device = device
         self.model: WorldModel | None = None
 
-    def observe(self, frame: RGBDFrame, step: int) -> UpdateReport | None:
+    def observe(self, frame: RGBDFrame, step: int, task=None, env_index: int = 0) -> UpdateReport | None:
+        """``frame`` of control step ``step`` (of env ``env_index`` of ``task``, the state it shows)."""
+        if self.config.known_poses and task is None:
+            raise ValueError("a world model with known_poses=True needs the task whose robot's link poses it takes")
+        known = robot_link_poses(task, env_index) if self.config.known_poses else None
         if step == 0:
             self.model = WorldModel(self.config, self.device)
-            self.model.fit_canonical(frame)
+            self.model.fit_canonical(frame, known)
             return None
         if self.model is None:
             raise ValueError(f"the world model's stream starts at step 0 (reset), not at step {step}")
-        return self.model.update(frame, step * self.config.frame_dt)
+        return self.model.update(frame, step * self.config.frame_dt, known)
 
     def features(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The Gaussians' centres [N, 3] (world m) and components [N, 6], float32 on the CPU."""

@@ -155,7 +155,7 @@ def write_world_model_features(task_dir: Path, config: WorldModelConfig, episode
                     env.unwrapped.set_state_dict(batched_state(index_dict(trajs[name]["env_states"], step)))
                     frame = RGBDFrame.from_maniskill_pointcloud(env.unwrapped.get_obs())
                     render_s += time.perf_counter() - tick
-                    report = dynamics.observe(frame, step)
+                    report = dynamics.observe(frame, step, env.unwrapped)
                     if report is not None:
                         update_ms.append(report.ms)
                         rollbacks += report.rolled_back
