@@ -24,8 +24,13 @@ demo: setup
 	$(VENV)/bin/physmani-ms demo
 	$(VENV)/bin/physmani-ms eval --all-tasks --policy expert --seeds 0 --workers 2 --video --json outputs/demo/eval/expert.json
 
+# Two pytest workers (pytest-xdist), one per core of the 2-core reference machine, each test file
+# whole in one worker (its module fixtures made once), each worker on one thread: torch's OpenMP
+# and lavapipe's threads in two workers on two cores spin against each other (2.3x slower, not faster).
+TEST_WORKERS ?= 2
+
 test: setup
-	$(PY) -m pytest -q
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: setup
 	$(PY) benchmarks/step_time.py

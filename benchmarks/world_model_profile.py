@@ -2,29 +2,33 @@
 
     .venv/bin/python benchmarks/world_model_profile.py [--env-id ID] [--preset small] [--rasterizer native]
 
-After the canonical fit and a few warm-up updates, one velocity-stage iteration (the bulk of an
-update: T of its T + T' iterations) is taken apart, each part timed alone on the model's current
-state with random output gradients, forward + backward:
+After the canonical fit and a few warm-up updates, one update is taken apart, each part timed
+alone on the model's current state (forward + backward, with random output gradients where a
+part has no loss of its own), and counted as often as an update runs it:
 
-- field + integrator: f_vel and the RK2 step from t' to t;
-- rasteriser: projection and compositing of the update's views;
-- losses: L1 + SSIM on RGB and depth (Eq. 4);
-- optimiser: the Adam steps of f_vel and the pose.
+- per velocity-stage iteration (T of them): f_vel and the RK2 step from t' to t; the rasteriser
+  (projection and compositing of the iteration's views); the L1 + SSIM losses on RGB and depth
+  (Eq. 4); the point, rigidity and history terms; the Adam steps of f_vel and the pose;
+- per refinement iteration (T'): the rasteriser, the losses and the Adam step of every property;
+- once: the back-projection of the frame's points (``seen_points``, at the frame's resolution,
+  with the points offsets), the rollback snapshot, and the recovery after the update (the ICP of
+  every id onto its points, and f_vel's refit to the history where it moves one).
 
-It also times whole iterations (what the parts leave of one is Python and autograd overhead)
-and whole updates. Writes world_model_profile.{json,md} under --out.
+The parts' sum against the whole update's time leaves Python and autograd overhead. Writes
+world_model_profile.{json,md} under --out.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 from pathlib import Path
 
 import torch
 
-from physmani_ms.world_model.losses import render_loss
 from physmani_ms.world_model.config import world_model_config
+from physmani_ms.world_model.losses import point_loss, render_loss, rigidity_loss
 from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.rasterizer import render
 from physmani_ms.world_model_eval.streams import record_stream
@@ -55,10 +59,11 @@ def main() -> None:
     parser.add_argument("--rasterizer", default=None, help="rasterize() backend (default: by device)")
     parser.add_argument("--warm-updates", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--updates", type=int, default=5, help="whole updates timed after the parts")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench"))
     args = parser.parse_args()
 
-    stream = record_stream(args.env_id, args.seed, args.warm_updates + 3)
+    stream = record_stream(args.env_id, args.seed, args.warm_updates + 2 + args.updates)
     model = WorldModel(world_model_config(args.preset, {"rasterizer": args.rasterizer}))
     model.fit_canonical(stream.frames[0])
     k = args.warm_updates + 1
@@ -95,36 +100,70 @@ def main() -> None:
         for opt in velocity_optimizers:
             opt.step()
 
-    def iteration():
-        loss = model._loss(frame, views, *model._integrate(g.means, g.quats, model.time, t))
-        model._step(loss, velocity_optimizers, [])
+    observed = model._observed_points(model.seen_points(stream.frames[k]))
 
-    parts = {"field + integrator": mean_ms(field_and_integrator, args.repeats),
-             "rasteriser": mean_ms(rasteriser, args.repeats),
-             "losses (L1 + SSIM)": mean_ms(losses, args.repeats)}
+    def point_term():
+        point_loss(means, g.labels, *observed).backward()
+
+    def rigidity_term():
+        rigidity_loss(means, model.canonical_means, model.neighbours).backward()
+
+    def history_term():
+        model._history_loss(model.codes()).backward()
+
+    def refine_optimiser():
+        model._refine_optimizer.step()
+
+    def snapshot():
+        copy.deepcopy([obj.state_dict() for obj in model._stateful()])
+
+    def seen_points():
+        model.seen_points(stream.frames[k])
+
+    seen = model.seen_points(stream.frames[k])
+
+    def recovery():
+        copy.deepcopy(model).recover_lost(seen)
+
+    def copy_only():
+        copy.deepcopy(model)
+
+    T, T_refine = cfg.update.velocity_iters, cfg.update.refine_iters
+    per_update = {  # name: (ms of one, times per update)
+        "field + integrator": (mean_ms(field_and_integrator, args.repeats), T),
+        "rasteriser": (mean_ms(rasteriser, args.repeats), T + T_refine),
+        "losses (L1 + SSIM)": (mean_ms(losses, args.repeats), T + T_refine),
+        "point term": (mean_ms(point_term, args.repeats) if cfg.update.lambda_points > 0 else 0.0, T),
+        "rigidity term": (mean_ms(rigidity_term, args.repeats) if model.neighbours is not None else 0.0, T),
+        "history term": (mean_ms(history_term, args.repeats) if len(model.history) > 1 else 0.0, T),
+    }
     field_and_integrator()  # gradients for the optimiser steps
-    parts["optimiser (Adam)"] = mean_ms(optimiser, args.repeats)
-    iteration_ms = mean_ms(iteration, args.repeats)
-    parts["Python and autograd overhead"] = iteration_ms - sum(parts.values())
+    per_update["Adam (f_vel and the pose)"] = (mean_ms(optimiser, args.repeats), T)
+    model.gaussians.means.grad = torch.zeros_like(model.gaussians.means)
+    per_update["Adam (every property)"] = (mean_ms(refine_optimiser, args.repeats), T_refine)
+    per_update["back-projection (seen_points)"] = (mean_ms(seen_points, args.repeats), 1)
+    per_update["rollback snapshot"] = (mean_ms(snapshot, args.repeats), 1)
+    per_update["recovery (ICP, refit)"] = (max(0.0, mean_ms(recovery, args.repeats) - mean_ms(copy_only, args.repeats)), 1)
     update_ms = []
     for j in range(k, len(stream.frames)):
         update_ms.append(model.update(stream.frames[j], j * stream.dt).ms)
     update = sum(update_ms) / len(update_ms)
-    iterations = cfg.update.velocity_iters + cfg.update.refine_iters
+    parts = {name: ms * times for name, (ms, times) in per_update.items()}
+    parts["Python and autograd overhead"] = update - sum(parts.values())
     device = "cuda" if g.means.is_cuda else f"cpu ({torch.get_num_threads()} threads)"
-    rows = [f"| {name} | {ms:.1f} | {100 * ms / iteration_ms:.0f}% |" for name, ms in parts.items()]
+    rows = [f"| {name} | {per_update[name][0]:.1f} | {per_update[name][1]} | {100 * ms / update:.0f}% |"
+            if name in per_update else f"| {name} | | | {100 * ms / update:.0f}% |" for name, ms in parts.items()]
     text = "\n".join([
         f"{args.env_id} seed {args.seed}, preset {args.preset}, rasteriser {cfg.rasterizer or 'default'}, {device}, "
-        f"{g.means.shape[0]} Gaussians, {len(views)} views at {width}x{height}; one velocity-stage iteration, "
-        f"forward + backward, mean of {args.repeats}.", "",
-        "| part | ms | share of an iteration |", "|---|---:|---:|", *rows,
-        f"| **iteration** | **{iteration_ms:.1f}** | 100% |", "",
-        f"- one update (T = {cfg.update.velocity_iters} iterations as above, then T' = {cfg.update.refine_iters} without the "
-        f"field), mean of {len(update_ms)}: {update:.0f} ms",
+        f"{g.means.shape[0]} Gaussians, {len(views)} views at {width}x{height}, T = {T}, T' = {T_refine}; each part "
+        f"timed alone, forward + backward, mean of {args.repeats}; the update's mean over {len(update_ms)} updates.", "",
+        "| part | ms each | per update | share of an update |", "|---|---:|---:|---:|", *rows,
+        f"| **update** | **{update:.0f}** | | 100% |",
     ])
     out = {"env_id": args.env_id, "seed": args.seed, "preset": args.preset, "rasterizer": cfg.rasterizer,
-           "device": device, "parts_ms": parts, "iteration_ms": iteration_ms,
-           "update_ms": update, "iterations_per_update": iterations}
+           "device": device, "parts_ms_each": {name: ms for name, (ms, _) in per_update.items()},
+           "parts_per_update": {name: times for name, (_, times) in per_update.items()},
+           "shares": {name: ms / update for name, ms in parts.items()}, "update_ms": update}
     write_report(args.out, "world_model_profile", out, text)
 
 

@@ -51,16 +51,16 @@ def apply_overrides(config, overrides: Mapping[str, Any]):
     return config
 
 
-def _set(config, path: list[str], value, key: str):
+def _set(config, path: list[str], value, key: str, prefix: str = ""):
     names = {f.name: f for f in dataclasses.fields(config)}
     head = path[0]
     if head not in names:
-        raise ValueError(f"unknown setting {key!r}; allowed: {', '.join(setting_names(config))}")
+        raise ValueError(f"unknown setting {key!r}; allowed: {', '.join(prefix + n for n in setting_names(config))}")
     current = getattr(config, head)
     if len(path) > 1:
         if not dataclasses.is_dataclass(current):
-            raise ValueError(f"unknown setting {key!r}; {head!r} has no sub-settings")
-        return dataclasses.replace(config, **{head: _set(current, path[1:], value, key)})
+            raise ValueError(f"unknown setting {key!r}; {prefix + head!r} has no sub-settings")
+        return dataclasses.replace(config, **{head: _set(current, path[1:], value, key, f"{prefix}{head}.")})
     if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
         value = config_from_dict(type(current), value)
     return dataclasses.replace(config, **{head: _as_tuples(value)})

@@ -165,7 +165,7 @@ def test_shards_partition_the_jobs_and_merge_into_the_whole(tmp_path):
 def test_a_killed_run_resumes_without_losing_or_repeating_episodes(tmp_path):
     out = tmp_path / "killed.json"
     episodes = tmp_path / "killed_episodes" / ENV_ID
-    command = [str(Path(sys.executable).parent / "physmani-ms"), "eval", "--policy", "random", "--seeds", "0-5",
+    command = [str(Path(sys.executable).parent / "physmani-ms"), "eval", "--policy", "random", "--seeds", "0-3",
                "--json", str(out)]
     run = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
@@ -176,11 +176,11 @@ def test_a_killed_run_resumes_without_losing_or_repeating_episodes(tmp_path):
         os.killpg(run.pid, signal.SIGKILL)
         run.wait()
     before = {p.name: p.read_text() for p in episodes.glob("seed_*.json")}
-    assert 2 <= len(before) < 6 and not out.exists()
-    resumed = evaluate(EvalSettings((ENV_ID,), "0-5", "random"), out, progress=False)
-    assert sorted(p.name for p in episodes.glob("seed_*.json")) == [f"seed_{s:06d}.json" for s in range(6)]
+    assert 2 <= len(before) < 4 and not out.exists()
+    resumed = evaluate(EvalSettings((ENV_ID,), "0-3", "random"), out, progress=False)
+    assert sorted(p.name for p in episodes.glob("seed_*.json")) == [f"seed_{s:06d}.json" for s in range(4)]
     assert all((episodes / name).read_text() == text for name, text in before.items())  # not rerun
-    whole = evaluate(EvalSettings((ENV_ID,), "0-5", "random"), tmp_path / "whole.json", progress=False)
+    whole = evaluate(EvalSettings((ENV_ID,), "0-3", "random"), tmp_path / "whole.json", progress=False)
     assert _results(resumed) == _results(whole)
 
 

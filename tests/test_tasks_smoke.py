@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from mani_skill.utils.registration import REGISTERED_ENVS
 
 from conftest import NORMAL_IDS, hold_action
 from physmani_ms.tasks import ALL_ENV_IDS
@@ -32,7 +33,20 @@ def test_state_dict_has_target_pose_and_velocity(env_factory, env_id):
     assert extra["target_angular_velocity"].shape == (1, 3)
 
 
-@pytest.mark.parametrize("env_id", ALL_ENV_IDS)
+def test_a_high_variant_differs_from_its_task_only_in_speed():
+    """What holds for a task's cameras holds for its High variant: the variant's class is the
+    task's with ``default_speed_scale`` alone changed (so the rendering tests take the normal ids)."""
+    for env_id in ALL_ENV_IDS:
+        if "High-v1" not in env_id:
+            continue
+        high = REGISTERED_ENVS[env_id].cls
+        normal = REGISTERED_ENVS[env_id.replace("High-v1", "-v1")].cls
+        assert high.__bases__ == (normal,)
+        assert {k for k in vars(high) if not k.startswith("__")} == {"default_speed_scale"}
+        assert high.default_speed_scale > normal.default_speed_scale
+
+
+@pytest.mark.parametrize("env_id", NORMAL_IDS)
 def test_rgbd_mode(env_factory, env_id):
     env = env_factory(env_id, obs_mode="rgbd")
     obs, _ = env.reset(seed=0)
@@ -69,15 +83,21 @@ def _target_points(obs, cam: str, seg_id: int) -> torch.Tensor:
 @pytest.mark.parametrize("env_id", NORMAL_IDS)
 def test_moving_target_segmentation_id_tracks_the_target(env_factory, env_id):
     """The target's per-scene id labels pixels in at least two cameras, and the back-projected
-    centroid of those pixels moves with the target over 1 s."""
+    centroid of those pixels moves with the target over 1 s. The 20 held steps run in a state env
+    of the same seed; the camera env renders its reset and, set to it, the state after them."""
     env = env_factory(env_id, obs_mode="rgb+depth+segmentation")
+    stepper = env_factory(env_id)
     obs0, _ = env.reset(seed=0)
-    target = env.unwrapped.moving_target
-    seg_id = int(target.per_scene_id[0])
+    stepper.reset(seed=0)
+    seg_id = int(env.unwrapped.moving_target.per_scene_id[0])
+    target = stepper.unwrapped.moving_target
     p0 = target.pose.p[0].clone()
     for _ in range(20):
-        obs1, *_ = env.step(hold_action(env))
+        stepper.step(hold_action(stepper))
     moved = target.pose.p[0] - p0
+    env.unwrapped.set_state_dict(stepper.unwrapped.get_state_dict())
+    obs1 = env.unwrapped.get_obs()
+    torch.testing.assert_close(env.unwrapped.moving_target.pose.p[0], target.pose.p[0])
     assert torch.linalg.norm(moved) > 0.02
     counts = {cam: min(len(_target_points(o, cam, seg_id)) for o in (obs0, obs1)) for cam in CAMERA_NAMES}
     assert sum(n >= 5 for n in counts.values()) >= 2, counts

@@ -108,7 +108,7 @@ def test_wm_eval_resumes_from_finished_episodes(wm_eval_run, monkeypatch):
     (["--methods", "ours", "oracle"], "unknown method 'oracle'; allowed: ours, static, const_vel, freegave_online, ours_field"),
     (["--stream", "replayed"], "unknown stream 'replayed'; allowed: expert, scripted"),
     (["--world-model-set", "update.lambda_pointz=3"],
-     "unknown setting 'update.lambda_pointz'; allowed: image_size, frame_dt, native_points, lambda_ssim, "),
+     "unknown setting 'update.lambda_pointz'; allowed: update.velocity_iters, update.refine_iters, "),
     (["--set", "lambda_points=3"], "unknown setting 'lambda_points'; allowed: image_size, frame_dt, "),
     (["--set", "update.lambda_points"], "invalid setting 'update.lambda_points'; allowed: KEY=VALUE, e.g. update.velocity_iters=50"),
     (["--preset", "huge"], "unknown world-model preset 'huge'; allowed: small, paper"),

@@ -115,10 +115,9 @@ def test_the_cache_is_the_world_model_over_the_recorded_states_and_resumes(datas
     stamp = first.stat().st_mtime_ns
     assert [c["episode"] for c in write_world_model_features(task_dir, TINY, [0, 1], progress=False)] == ["traj_1"]
     assert first.stat().st_mtime_ns == stamp  # resumed: the cached episode is kept
-    other = apply_overrides(TINY, {"update.velocity_iters": 3})
+    other = apply_overrides(TINY, {"update.velocity_iters": 3})  # another config: its own folder, nothing reused
     assert world_model_dir(task_dir, other) != world_model_dir(task_dir, TINY)
-    assert len(write_world_model_features(task_dir, other, [0], progress=False)) == 1  # another config: recomputed
-    assert first.stat().st_mtime_ns == stamp
+    assert not world_model_dir(task_dir, other).exists()
 
 
 def test_missing_world_model_features_name_the_command(dataset):

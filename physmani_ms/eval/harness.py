@@ -172,7 +172,8 @@ def _check_resumable(settings: EvalSettings, json_path: Path) -> None:
     path = episodes_dir(json_path) / "settings.json"
     wanted = settings.result_settings()
     if path.exists():
-        found = json.loads(path.read_text())
+        # A setting added since the run was made had its default there.
+        found = {**EvalSettings().result_settings(), **json.loads(path.read_text())}
         if found != wanted:
             changed = next(k for k in wanted if found.get(k) != wanted[k])
             raise ValueError(f"{str(episodes_dir(json_path))!r} holds episodes run with {changed}="

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 
 from physmani_ms.actions import DEFAULT_HORIZON
@@ -59,4 +60,5 @@ class EvalSettings:
         return config
 
     def result_settings(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if k in RESULT_SETTINGS}
+        """The :data:`RESULT_SETTINGS` as JSON values (tuples as lists), as a run's settings.json holds them."""
+        return json.loads(json.dumps({k: v for k, v in asdict(self).items() if k in RESULT_SETTINGS}))
