@@ -1,6 +1,7 @@
 """Where the time of one world-model update goes, on a recorded stream of a real task.
 
-    .venv/bin/python benchmarks/world_model_profile.py [--env-id ID] [--preset small] [--rasterizer native]
+    .venv/bin/python benchmarks/world_model_profile.py [--env-id ID] [--preset small] [--rasterizer native] \
+        [--set KEY=VALUE ...]
 
 After the canonical fit and a few warm-up updates, one update is taken apart, each part timed
 alone on the model's current state (forward + backward, with random output gradients where a
@@ -27,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from physmani_ms.config_overrides import parse_overrides
 from physmani_ms.world_model.config import world_model_config
 from physmani_ms.world_model.losses import point_loss, render_loss, rigidity_loss
 from physmani_ms.world_model.online import WorldModel
@@ -57,6 +59,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", default="small")
     parser.add_argument("--rasterizer", default=None, help="rasterize() backend (default: by device)")
+    parser.add_argument("--set", nargs="*", default=[], help="KEY=VALUE world-model settings over the preset, by dotted path")
     parser.add_argument("--warm-updates", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--updates", type=int, default=5, help="whole updates timed after the parts")
@@ -64,7 +67,8 @@ def main() -> None:
     args = parser.parse_args()
 
     stream = record_stream(args.env_id, args.seed, args.warm_updates + 2 + args.updates)
-    model = WorldModel(world_model_config(args.preset, {"rasterizer": args.rasterizer}))
+    model = WorldModel(world_model_config(args.preset, {"rasterizer": args.rasterizer,
+                                                        **parse_overrides(args.set, "recovery.icp_points=512")}))
     model.fit_canonical(stream.frames[0])
     k = args.warm_updates + 1
     for j in range(1, k):
@@ -106,7 +110,7 @@ def main() -> None:
         point_loss(means, g.labels, *observed).backward()
 
     def rigidity_term():
-        rigidity_loss(means, model.canonical_means, model.neighbours).backward()
+        rigidity_loss(means, model.neighbours, model.rest_distances).backward()
 
     def history_term():
         model._history_loss(model.codes()).backward()
@@ -154,7 +158,7 @@ def main() -> None:
     rows = [f"| {name} | {per_update[name][0]:.1f} | {per_update[name][1]} | {100 * ms / update:.0f}% |"
             if name in per_update else f"| {name} | | | {100 * ms / update:.0f}% |" for name, ms in parts.items()]
     text = "\n".join([
-        f"{args.env_id} seed {args.seed}, preset {args.preset}, rasteriser {cfg.rasterizer or 'default'}, {device}, "
+        f"{args.env_id} seed {args.seed}, preset {args.preset} {' '.join(args.set) or '(as it is)'}, rasteriser {cfg.rasterizer or 'default'}, {device}, "
         f"{g.means.shape[0]} Gaussians, {len(views)} views at {width}x{height}, T = {T}, T' = {T_refine}; each part "
         f"timed alone, forward + backward, mean of {args.repeats}; the update's mean over {len(update_ms)} updates.", "",
         "| part | ms each | per update | share of an update |", "|---|---:|---:|---:|", *rows,

@@ -19,6 +19,7 @@ from physmani_ms.config_overrides import apply_overrides
 from physmani_ms.world_model_eval.ground_truth import BodyAttachment, track_err, traj_err
 from physmani_ms.world_model.config import world_model_config
 from physmani_ms.world_model.online import WorldModel
+from physmani_ms.world_model.recovery import icp_sample
 from physmani_ms.world_model.velocity_field import velocity
 from synthetic_scene import DT, SYNTHETIC, TARGET_ID, RigidScene
 
@@ -201,3 +202,37 @@ def test_offset_points_leave_a_lag_to_be_taken_out():
     initial, error = traj_err(before[0], truth), traj_err(after[0], truth)
     assert relocated == [TARGET_ID]
     assert 0.0025 < initial < 0.0035 and error < 0.4 * initial, (initial, error)
+
+
+def test_the_icp_on_a_sample_of_each_ids_points_still_relocates_the_lagging_block(creeping):
+    """``recovery.icp_points``: each id's points cut to at most that many, evenly spaced in pixel
+    order (a small id keeps all of them), and the creeping block relocated from 256 of its points
+    as from all of them."""
+    points, colours, labels = creeping[3]
+    sampled = icp_sample(creeping[3], 256)
+    for label in labels.unique().tolist():
+        mine = (labels == label).nonzero()[:, 0].numpy()
+        expected = mine if len(mine) <= 256 else mine[np.round(np.linspace(0, len(mine) - 1, 256)).astype(int)]
+        np.testing.assert_array_equal(sampled[0][sampled[2] == label].numpy(), points.numpy()[expected])
+    assert len(sampled[0]) < len(points) and icp_sample(creeping[3], 0) is creeping[3]
+    _, whole, relocated_whole, _ = relocate(creeping, {"recovery.relocate_error": 0.001})
+    _, cut, relocated_cut, _ = relocate(creeping, {"recovery.relocate_error": 0.001, "recovery.icp_points": 256})
+    assert TARGET_ID in relocated_whole and TARGET_ID in relocated_cut
+    assert float((cut[0].mean(0) - whole[0].mean(0)).norm()) < 0.001
+
+
+def test_the_refit_after_a_move_takes_refit_iters_steps_of_f_vel(creeping):
+    """After a relocation, f_vel is refitted to the history in ``recovery.refit_iters`` steps
+    (default: T = ``update.velocity_iters``); none with 0, and then f_vel is as it was."""
+    model = creeping[0]
+    for steps, expected in ((None, model.config.update.velocity_iters), (0, 0), (2, 2)):
+        moved = copy.deepcopy(model)
+        moved.config = apply_overrides(model.config, {"recovery.relocate_error": 0.001, "recovery.refit_iters": steps})
+        moved.history = [moved.current()._replace(time=-DT), moved.current()]  # a track to refit to
+        calls = []
+        step = moved._velocity_optimizer.step
+        moved._velocity_optimizer.step = lambda *a, **k: (calls.append(1), step(*a, **k))[1]
+        _, relocated = moved.recover_lost(creeping[3])
+        assert TARGET_ID in relocated and len(calls) == expected, (steps, len(calls))
+        same = all(torch.equal(a, b) for a, b in zip(moved.field.state_dict().values(), model.field.state_dict().values()))
+        assert same == (expected == 0)

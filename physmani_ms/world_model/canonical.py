@@ -17,7 +17,7 @@ import torch
 
 from physmani_ms.world_model.gaussians import Gaussians, RGBDFrame, as_frame
 from physmani_ms.world_model.known_bodies import KnownBodies, PoseMap, check_known_poses
-from physmani_ms.world_model.losses import render_loss, rigidity_neighbours
+from physmani_ms.world_model.losses import neighbour_distances, render_loss, rigidity_neighbours
 from physmani_ms.world_model.rasterizer import render
 from physmani_ms.world_model.velocity_field import LabelCodes
 
@@ -52,6 +52,7 @@ class CanonicalStage:
         update = self.config.update
         self.neighbours = (rigidity_neighbours(self.canonical_means, self.gaussians.labels, update.rigidity_neighbours)
                            if update.lambda_rigidity > 0 else None)
+        self.rest_distances = None if self.neighbours is None else neighbour_distances(self.canonical_means, self.neighbours)
         self.time = 0.0
         self.known = KnownBodies(self.gaussians.labels, known_poses, self.device)
         self.history = [self.current()]

@@ -89,6 +89,8 @@ class RecoveryConfig:
     relocate_rotation: bool = True  # the ICP fits a rigid motion (False: a translation)
     max_spin: float = 2.0  # rad/s; the ICP turns an id by at most this times frame_dt per update
     icp_steps: int = 5  # of relocation, collapse recovery, canonical registration and point offsets
+    icp_points: int = 0  # the recovery's ICP takes at most this many of each id's points, evenly spaced; 0 = all
+    refit_iters: int | None = None  # steps of f_vel on the history after a move; None = update.velocity_iters
 
 
 @dataclass(frozen=True)

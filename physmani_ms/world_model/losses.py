@@ -5,19 +5,29 @@
 with l = ``lambda_ssim`` (0.2). RGB is in [0, 1]; depth (metres) is divided by ``depth_scale`` so
 that it lies in about [0, 1] like RGB, and its L1 term counts only pixels with a depth return in
 the observation (depth 0 = none). SSIM is ``pytorch_msssim.ssim`` (11-px Gaussian window,
-data range 1), averaged over the C views. Shapes: rendered and observed RGB [C, H, W, 3], depth
-[C, H, W].
+data range 1), averaged over the C views; the loss takes RGB's and depth's in one call of its
+per-channel core, which halves the losses' time. Shapes: rendered and observed RGB [C, H, W, 3],
+depth [C, H, W].
 """
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from pytorch_msssim import ssim
+from pytorch_msssim.ssim import _fspecial_gauss_1d, _ssim
 
 
 def image_ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Mean SSIM of two [C, H, W, ch] image stacks with values in [0, 1]."""
     return ssim(a.permute(0, 3, 1, 2), b.permute(0, 3, 1, 2), data_range=1.0, size_average=True)
+
+
+@functools.cache
+def _ssim_window(channels: int) -> torch.Tensor:
+    """``pytorch_msssim.ssim``'s default window (11 px, sigma 1.5), one per channel."""
+    return _fspecial_gauss_1d(11, 1.5).repeat([channels, 1, 1, 1])
 
 
 def render_loss(rgb: torch.Tensor, depth: torch.Tensor, obs_rgb: torch.Tensor, obs_depth: torch.Tensor,
@@ -27,8 +37,10 @@ def render_loss(rgb: torch.Tensor, depth: torch.Tensor, obs_rgb: torch.Tensor, o
     d, d_obs = depth / depth_scale * valid, obs_depth / depth_scale
     l1_rgb = (rgb - obs_rgb).abs().mean()
     l1_depth = ((d - d_obs).abs() * valid).sum() / valid.sum().clamp_min(1.0)
-    ssim_rgb = image_ssim(rgb, obs_rgb)
-    ssim_depth = image_ssim(d[..., None].clamp(0, 1), d_obs[..., None].clamp(0, 1))
+    ours = torch.cat([rgb, d[..., None].clamp(0, 1)], -1).permute(0, 3, 1, 2)
+    theirs = torch.cat([obs_rgb, d_obs[..., None].clamp(0, 1)], -1).permute(0, 3, 1, 2)
+    per_channel, _ = _ssim(ours, theirs, data_range=1.0, win=_ssim_window(4), size_average=False)  # [C, 4]
+    ssim_rgb, ssim_depth = per_channel[:, :3].mean(), per_channel[:, 3].mean()
     return ((1 - lambda_ssim) * (l1_rgb + l1_depth) + lambda_ssim * (2.0 - ssim_rgb - ssim_depth))
 
 
@@ -87,10 +99,15 @@ def rigidity_neighbours(means: torch.Tensor, labels: torch.Tensor, k: int) -> to
     return torch.where(labels[idx] == labels[:, None], idx, own).to(means.device)
 
 
-def rigidity_loss(means: torch.Tensor, canonical: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+def neighbour_distances(means: torch.Tensor, neighbours: torch.Tensor) -> torch.Tensor:
+    """[N, k] |x_i - x_j| (m) of each Gaussian i of ``means`` [N, 3] and its ``neighbours`` [N, k] j
+    (gathered by ``index_select``, as in :func:`point_loss`)."""
+    return torch.linalg.norm(means[:, None] - means.index_select(0, neighbours.reshape(-1)).view(*neighbours.shape, 3), dim=-1)
+
+
+def rigidity_loss(means: torch.Tensor, neighbours: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
     """Mean |(|x_i - x_j|) - (|x0_i - x0_j|)| (m) over each Gaussian i and its canonical
-    ``neighbours`` [N, k] j: zero for any rigid motion of every neighbourhood (gathered by
-    ``index_select``, as in :func:`point_loss`)."""
-    now = torch.linalg.norm(means[:, None] - means.index_select(0, neighbours.reshape(-1)).view(*neighbours.shape, 3), dim=-1)
-    then = torch.linalg.norm(canonical[:, None] - canonical[neighbours], dim=-1)
-    return (now - then).abs().mean()
+    ``neighbours`` [N, k] j, with ``rest`` [N, k] their canonical distances
+    (:func:`neighbour_distances` of the canonical means, made once): zero for any rigid motion of
+    every neighbourhood."""
+    return (neighbour_distances(means, neighbours) - rest).abs().mean()

@@ -39,6 +39,21 @@ def clamp_turn(q: torch.Tensor, budget: float) -> tuple[torch.Tensor, float]:
     return rotvec_to_quat(rotvec * (budget / angle)), 0.0
 
 
+def icp_sample(seen, cap: int):
+    """``seen`` (points [M, 3], colours [M, 3], ids [M]) with at most ``cap`` points of each id,
+    evenly spaced in their order (pixel order, camera by camera); all of them with ``cap`` = 0."""
+    points, colours, labels = seen
+    if cap <= 0:
+        return seen
+    keep = torch.zeros(len(labels), dtype=torch.bool)
+    for label in labels.unique().tolist():
+        rows = (labels == label).nonzero()[:, 0]
+        if len(rows) > cap:
+            rows = rows[torch.linspace(0, len(rows) - 1, cap).round().long()]
+        keep[rows] = True
+    return points[keep], colours[keep], labels[keep]
+
+
 class RecoveryStage:
     @torch.no_grad()
     def recover_lost(self, seen) -> tuple[list[int], list[int]]:
@@ -63,6 +78,7 @@ class RecoveryStage:
         Both take the whole ICP's move, since one step underestimates a motion: most of a body's
         points still lie near some of its Gaussians. The other ids are left where they were."""
         cfg, g = self.config.recovery, self.gaussians
+        seen = icp_sample(seen, cfg.icp_points)
         known = set(self.known.ids.tolist())
         matches = {label: m for label, m in self.label_matches(seen).items() if label not in known}
         static = self.on_static_slot(matches)
@@ -152,12 +168,12 @@ class RecoveryStage:
 
     @torch.enable_grad()
     def _fit_history(self) -> None:
-        """``velocity_iters`` steps of f_vel on the history term alone (no rendering), so that the
-        velocity it holds now is that of the track with the relocation's catch-up in it."""
-        cfg = self.config.update
+        """``refit_iters`` (default ``velocity_iters``) steps of f_vel on the history term alone (no
+        rendering), so that the velocity it holds now is that of the track with the catch-up in it."""
+        cfg, steps = self.config.update, self.config.recovery.refit_iters
         if cfg.velocity_window == 0 or len(self.history) < 2:
             return
-        for _ in range(cfg.velocity_iters):
+        for _ in range(cfg.velocity_iters if steps is None else steps):
             loss = self._history_loss(self.codes())
             self._velocity_optimizer.zero_grad(set_to_none=True)
             loss.backward()

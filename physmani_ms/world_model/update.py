@@ -101,7 +101,7 @@ class UpdateStage:
         if observed is not None:
             loss = loss + cfg.lambda_points * point_loss(means, self.gaussians.labels, *observed)
         if self.neighbours is not None:
-            loss = loss + cfg.lambda_rigidity * rigidity_loss(means, self.canonical_means, self.neighbours)
+            loss = loss + cfg.lambda_rigidity * rigidity_loss(means, self.neighbours, self.rest_distances)
         if cfg.velocity_window > 0 and len(self.history) > 1:
             loss = loss + cfg.lambda_history * self._history_loss(codes)
         return loss

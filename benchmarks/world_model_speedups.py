@@ -1,0 +1,78 @@
+"""Each candidate speed-up of the world model's update measured alone: ms per update and the
+target's tracking against the simulator, for ``small`` and for ``small`` with each variant's
+settings, on the same recorded expert streams, in one process.
+
+    .venv/bin/python benchmarks/world_model_speedups.py [--env-ids A B] [--seed 0] [--frames 60] \\
+        [--variants NAME ...]
+
+Tracking is ``wm-eval``'s horizon 0 (the target's Gaussians after each update against frame 0's
+target points carried by the simulator's pose): its mean and worst ``traj_err`` over the stream.
+Time is the mean of ``UpdateReport.ms`` over the stream's updates (the canonical fit excluded).
+Absolute times belong to the machine; compare the ratios to ``small`` in the same run. Writes
+``world_model_speedups.{json,md}`` under --out; streams are cached under ``<out>/streams``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from bench_report import machine, write_report
+from physmani_ms.atomic_io import atomic_path
+from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, evaluate_stream
+from physmani_ms.world_model_eval.streams import record_stream
+
+VARIANTS = {
+    "small": {},
+    "ICP on at most 512 points per id": {"recovery.icp_points": 512},
+    "f_vel refit after a move in 2 steps (not T = 8)": {"recovery.refit_iters": 2},
+    "both": {"recovery.icp_points": 512, "recovery.refit_iters": 2},
+}
+
+
+def cached_stream(out: Path, env_id: str, seed: int, frames: int):
+    path = out / "streams" / f"{env_id}_seed{seed}_f{frames}.pt"
+    if path.exists():
+        return torch.load(path, weights_only=False)
+    stream = record_stream(env_id, seed, frames)
+    with atomic_path(path) as tmp:
+        torch.save(stream, tmp)
+    return stream
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--env-ids", nargs="+", default=["PhysManiPickCube-v1", "PhysManiPlaceCup-v1"])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench"))
+    args = parser.parse_args()
+
+    rows = {}
+    for env_id in args.env_ids:
+        stream = cached_stream(args.out, env_id, args.seed, args.frames)
+        for name in tqdm(args.variants, desc=env_id):
+            settings = WorldModelEvalSettings((env_id,), horizon=1, frames=args.frames, methods=("ours",),
+                                              overrides=VARIANTS[name])
+            result = evaluate_stream(stream, settings)
+            tracking = result.samples["ours"]["0"]["traj_err"]
+            rows[(env_id, name)] = dict(ms=sum(result.ms["ours"]) / len(result.ms["ours"]),
+                                        traj_err=sum(tracking) / len(tracking), traj_err_max=max(tracking))
+    lines = [f"# World-model speed-ups, each alone ({machine()}, seed {args.seed}, {args.frames} frames)", "",
+             "| task | variant | ms / update | x small | tracking mean (cm) | tracking max (cm) |",
+             "|---|---|---:|---:|---:|---:|"]
+    for (env_id, name), row in rows.items():
+        base = rows[(env_id, args.variants[0])]["ms"]
+        lines.append(f"| {env_id} | {name} | {row['ms']:.0f} | {row['ms'] / base:.2f} | {100 * row['traj_err']:.2f} | "
+                     f"{100 * row['traj_err_max']:.2f} |")
+    write_report(args.out, "world_model_speedups", {"seed": args.seed, "frames": args.frames, "machine": machine(),
+                                                   "rows": [dict(env_id=e, variant=v, **r) for (e, v), r in rows.items()]},
+                 "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
