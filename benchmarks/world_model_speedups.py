@@ -30,6 +30,8 @@ VARIANTS = {
     "ICP on at most 512 points per id": {"recovery.icp_points": 512},
     "f_vel refit after a move in 2 steps (not T = 8)": {"recovery.refit_iters": 2},
     "both": {"recovery.icp_points": 512, "recovery.refit_iters": 2},
+    "history term on 450 of the 1800 Gaussians": {"update.history_gaussians": 450},
+    "2 views per iteration (not 4)": {"update.views": 2},
 }
 
 

@@ -45,3 +45,25 @@ def test_history_term_fits_f_vel_to_the_recent_track(window):
     means, V = model.velocity_components()
     torch.testing.assert_close(velocity(V[block], means[block]).mean(0), v, atol=0.01, rtol=0.0)
     assert float(velocity(V[~block], means[~block]).norm(dim=-1).max()) < 1e-3
+
+
+def test_the_history_term_on_a_subset_is_the_full_terms_mean_over_its_rows():
+    """``update.history_gaussians``: each Gaussian's track through f_vel depends on its own code and
+    position alone, so the term over a fixed random subset of 100 Gaussians is the mean, over those
+    rows, of every Gaussian's distance when all are carried (computed here from the full track)."""
+    torch.manual_seed(0)
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "update.history_gaussians": 100}))
+    model.fit_canonical(RigidScene().frame(0.0))
+    g = model.gaussians
+    rows = model.history_rows
+    assert len(rows) == 100 == len(rows.unique()) and bool((rows[1:] > rows[:-1]).all())
+    start = g.means.detach()
+    model.history = [Forecast(k * DT, start + torch.tensor([0.01, 0.0, 0.0]) * k, g.quats.detach()) for k in range(4)]
+    codes = model.codes().detach()
+    subset = float(model._history_loss(codes))
+    means, quats, per_gaussian = start, g.quats.detach(), []
+    for before, after in zip(model.history, model.history[1:]):
+        means, quats = model._integrate(means, quats, before.time, after.time, codes)
+        per_gaussian.append(torch.linalg.norm(means - after.means, dim=-1))
+    full = torch.stack(per_gaussian).mean(0)  # [N], mean over the 3 intervals
+    assert subset == pytest.approx(float(full[rows].mean()), rel=1e-5)

@@ -55,6 +55,7 @@ class CanonicalStage:
         self.rest_distances = None if self.neighbours is None else neighbour_distances(self.canonical_means, self.neighbours)
         self.time = 0.0
         self.known = KnownBodies(self.gaussians.labels, known_poses, self.device)
+        self.history_rows = self._history_rows()
         self.history = [self.current()]
         self._make_online_optimisers()
         return loss
@@ -99,6 +100,16 @@ class CanonicalStage:
                 torch.cat([g.colors.detach(), g.colors[idx].detach()]),
                 torch.cat([g.labels, g.labels[idx]]),
             )
+
+    def _history_rows(self) -> torch.Tensor:
+        """[n] the rows of the Gaussians the history term carries: every one not of a known body,
+        or with ``update.history_gaussians`` a fixed random subset of them, sorted."""
+        free = (~self.known.mask).nonzero()[:, 0]
+        count = self.config.update.history_gaussians
+        if count <= 0 or count >= len(free):
+            return free
+        pick = torch.randperm(len(free), generator=self.generator)[:count].to(free.device)
+        return free[pick].sort().values
 
     def _property_optimizer(self) -> torch.optim.Optimizer:
         lr, g = self.config.lr, self.gaussians

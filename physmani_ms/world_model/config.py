@@ -74,6 +74,7 @@ class UpdateConfig:
     rigidity_neighbours: int = 8  # k of the canonical same-id neighbourhoods
     velocity_window: int = 5  # committed past frames that f_vel must also carry; 0 = off
     lambda_history: float = 3.0  # weight of the history term (m)
+    history_gaussians: int = 0  # the history term (and the refit) on a fixed random subset of this many Gaussians; 0 = all
     divergence_factor: float = 20.0  # a loss over this times the update's first rolls it back
     max_speed: float = 10.0  # m/s; a Gaussian moved faster than this rolls the update back
 
@@ -95,6 +96,10 @@ class RecoveryConfig:
 
 @dataclass(frozen=True)
 class WorldModelConfig:
+    """Everything a :class:`~physmani_ms.world_model.online.WorldModel` is built from: the settings
+    every stage shares, then one sub-config per stage (``lr``, ``canonical``, ``update``,
+    ``recovery``) and ``f_vel``'s architecture (``velocity``)."""
+
     image_size: int | None = 64  # side in px the frames are resampled to; None keeps their resolution
     frame_dt: float = 0.05  # s between frames (ManiSkill's 20 Hz control)
     native_points: bool = True  # the point term and the ICP take the frame's points at its own resolution

@@ -109,9 +109,12 @@ class UpdateStage:
     def _history_loss(self, codes: torch.Tensor) -> torch.Tensor:
         """Mean distance (m) between each committed state of :attr:`history` and the oldest one
         carried to its time through ``f_vel``: f_vel must reproduce the model's own recent track,
-        not only the last frame interval, so that its present velocity is not one interval's."""
-        means, quats, loss = self.history[0].means, self.history[0].quats, 0.0
+        not only the last frame interval, so that its present velocity is not one interval's.
+        Over the Gaussians of :attr:`history_rows` (each one's track depends on its own code and
+        position alone, so a subset is an unbiased sample of the whole)."""
+        rows = self.history_rows
+        means, quats, loss = self.history[0].means[rows], self.history[0].quats[rows], 0.0
         for before, after in zip(self.history, self.history[1:]):
-            means, quats = self._integrate(means, quats, before.time, after.time, codes)
-            loss = loss + torch.linalg.norm(means - after.means, dim=-1)[~self.known.mask].mean()
+            means, quats = self._integrate(means, quats, before.time, after.time, codes[rows])
+            loss = loss + torch.linalg.norm(means - after.means[rows], dim=-1).mean()
         return loss / (len(self.history) - 1)
