@@ -65,10 +65,10 @@ def main() -> None:
             rows[(env_id, name)] = dict(ms=sum(result.ms["ours"]) / len(result.ms["ours"]),
                                         traj_err=sum(tracking) / len(tracking), traj_err_max=max(tracking))
     lines = [f"# World-model speed-ups, each alone ({machine()}, seed {args.seed}, {args.frames} frames)", "",
-             "| task | variant | ms / update | x small | tracking mean (cm) | tracking max (cm) |",
+             f"| task | variant | ms / update | x {args.variants[0]} | tracking mean (cm) | tracking max (cm) |",
              "|---|---|---:|---:|---:|---:|"]
     for (env_id, name), row in rows.items():
-        base = rows[(env_id, args.variants[0])]["ms"]
+        base = rows[(env_id, args.variants[0])]["ms"]  # the first variant asked for (small by default)
         lines.append(f"| {env_id} | {name} | {row['ms']:.0f} | {row['ms'] / base:.2f} | {100 * row['traj_err']:.2f} | "
                      f"{100 * row['traj_err_max']:.2f} |")
     write_report(args.out, "world_model_speedups", {"seed": args.seed, "frames": args.frames, "machine": machine(),

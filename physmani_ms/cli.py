@@ -285,6 +285,8 @@ def _train(args: Train) -> None:
     from physmani_ms.policy.config import policy_config
     from physmani_ms.policy.train import train
 
+    if args.dynamics != "world_model" and (args.world_model_preset != "small" or args.world_model_set):
+        raise ValueError(f"--world-model-preset and --world-model-set apply to --dynamics world_model, not {args.dynamics!r}")
     overrides = dict(dynamics=args.dynamics, head=args.head, clip_weights=args.clip_weights, clip_vocab=args.clip_vocab,
                      world_model=world_model_from_flags(args.world_model_preset, args.world_model_set))
     overrides |= {} if args.steps is None else dict(steps=args.steps)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import types
 import typing
 from collections.abc import Mapping
 from typing import Any
@@ -54,20 +55,44 @@ def apply_overrides(config, overrides: Mapping[str, Any]):
 def _set(config, path: list[str], value, key: str, prefix: str = ""):
     names = {f.name: f for f in dataclasses.fields(config)}
     head = path[0]
+    allowed = ", ".join(prefix + n for n in setting_names(config))
     if head not in names:
-        raise ValueError(f"unknown setting {key!r}; allowed: {', '.join(prefix + n for n in setting_names(config))}")
+        raise ValueError(f"unknown setting {key!r}; allowed: {allowed}")
     current = getattr(config, head)
     if len(path) > 1:
         if not dataclasses.is_dataclass(current):
-            raise ValueError(f"unknown setting {key!r}; {prefix + head!r} has no sub-settings")
+            raise ValueError(f"unknown setting {key!r}; {prefix + head!r} is one setting; allowed: {allowed}")
         return dataclasses.replace(config, **{head: _set(current, path[1:], value, key, f"{prefix}{head}.")})
-    if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
-        value = config_from_dict(type(current), value)
-    return dataclasses.replace(config, **{head: _as_tuples(value)})
+    if dataclasses.is_dataclass(current):
+        if not isinstance(value, Mapping):
+            raise ValueError(f"invalid value {value!r} for {key!r}; allowed: its settings by dotted path, "
+                             f"{', '.join(f'{prefix}{head}.{n}' for n in setting_names(current))}")
+        return dataclasses.replace(config, **{head: apply_overrides(current, value)})  # over the preset's, not the defaults
+    return dataclasses.replace(config, **{head: _checked(value, typing.get_type_hints(type(config))[head], key)})
+
+
+def _checked(value, hint, key: str):
+    """``value`` as the field typed ``hint`` holds it (an int for a float, lists as tuples), or a
+    one-line error naming the allowed types."""
+    kinds = typing.get_args(hint) if isinstance(hint, types.UnionType) else (hint,)
+    if value is None and type(None) in kinds:
+        return None
+    if bool in kinds and isinstance(value, bool):
+        return value
+    if int in kinds and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if float in kinds and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if str in kinds and isinstance(value, str):
+        return value
+    if any(typing.get_origin(k) is tuple for k in kinds) and isinstance(value, (list, tuple)):
+        return _as_tuples(list(value))
+    names = ", ".join("null" if k is type(None) else getattr(k, "__name__", str(k)) for k in kinds)
+    raise ValueError(f"invalid value {value!r} for {key!r}; allowed: {names}")
 
 
 def _as_tuples(value):
-    return tuple(_as_tuples(v) for v in value) if isinstance(value, list) else value
+    return tuple(_as_tuples(v) for v in value) if isinstance(value, (list, tuple)) else value
 
 
 def config_to_dict(config) -> dict:
@@ -82,7 +107,8 @@ def config_from_dict(cls, values: Mapping[str, Any]):
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
-        raise ValueError(f"{cls.__name__} has no fields {unknown}; the config is from another version")
+        raise ValueError(f"{cls.__name__} has no fields {unknown}; allowed: {', '.join(sorted(names))} "
+                         "(the config is from another version)")
     kwargs = {}
     for name, value in values.items():
         kind = hints[name]

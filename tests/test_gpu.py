@@ -1,7 +1,7 @@
 """The GPU paths, where CUDA exists (skipped elsewhere, saying why): gsplat against the native CPU
-rasteriser in outputs and gradients; the world model's compiled integration (CUDA graphs); the GPU sim with 4 envs, whose fixtures follow their laws in
-every env as the CPU sim's envs of the same seeds do, and whose ``eval --num-envs 4`` records are
-complete; DDP on NCCL with 2 ranks where 2 GPUs exist."""
+rasteriser in outputs and gradients; the world model's compiled integration (CUDA graphs); the
+GPU sim with 4 envs, whose fixtures follow their own laws in every env, and whose
+``eval --num-envs 4`` records are complete; DDP on NCCL with 2 ranks where 2 GPUs exist."""
 
 import json
 
@@ -59,9 +59,10 @@ def test_gsplat_matches_the_native_rasteriser_in_outputs_and_gradients():
         torch.testing.assert_close(ours, theirs, rtol=0, atol=1e-3 * scale, msg=name)
 
 
-def test_the_gpu_sim_runs_every_env_on_its_seeds_law():
-    """4 envs in one GPU-sim env, reset with seeds 0-3: each env's law is that of a CPU env reset
-    with its seed, and its fixture follows that law over 30 held steps."""
+def test_the_gpu_sim_runs_every_env_on_its_own_law():
+    """4 envs in one GPU-sim env: each fixture follows its env's law over 30 held steps, and the
+    envs' laws differ (ManiSkill seeds a batched reset once, with its first seed, so env b does
+    not draw the law a CPU env reset with seed b draws)."""
     gpu = gym.make(ENV_ID, num_envs=4, sim_backend="physx_cuda", obs_mode="state", render_backend="none")
     try:
         gpu.reset(seed=[0, 1, 2, 3])
@@ -71,19 +72,12 @@ def test_the_gpu_sim_runs_every_env_on_its_seeds_law():
             gpu.step(hold)
             q, law = u.fixture_drive.qpos(), u.motion.state(u.sim_time)[0]
             assert float((q - law).abs().max()) < 3e-3
-        gpu_offsets = u.fixture_offset_at(u.sim_time)[0].cpu()
+            offsets, _ = u.fixture_offset_at(u.sim_time)
+            assert float(torch.linalg.norm(u.fixture_carrier.pose.p - (u.fixture_center + offsets), dim=-1).max()) < 3e-3
+        carriers = u.fixture_carrier.pose.p.cpu()
     finally:
         gpu.close()
-    for seed in range(4):
-        cpu = gym.make(ENV_ID, obs_mode="state", render_backend="none")
-        try:
-            cpu.reset(seed=seed)
-            c = cpu.unwrapped
-            for _ in range(30):
-                cpu.step(torch.zeros(cpu.action_space.shape))
-            torch.testing.assert_close(c.fixture_offset_at(c.sim_time)[0].cpu()[0], gpu_offsets[seed], rtol=0, atol=1e-4)
-        finally:
-            cpu.close()
+    assert float(torch.cdist(carriers, carriers).add(torch.eye(4)).min()) > 1e-3  # four different scenes
 
 
 def test_eval_with_4_gpu_envs_writes_every_record(tmp_path):

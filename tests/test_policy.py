@@ -187,7 +187,10 @@ def test_training_fits_a_batch(dataset, head):
     (["--preset", "huge"], "invalid preset 'huge'; allowed: small, paper"),
     (["--dynamics", "psychic"], "invalid dynamics 'psychic'; allowed: none, oracle, world_model"),
     (["--head", "gan"], "invalid head 'gan'; allowed: flow, ddpm"),
-    (["--world-model-preset", "huge"], "unknown world-model preset 'huge'; allowed: small, paper"),
+    (["--dynamics", "world_model", "--world-model-preset", "huge"], "unknown world-model preset 'huge'; allowed: small, paper"),
+    (["--dynamics", "world_model", "--world-model-set", "update.velocity_iters=many"],
+     "invalid value 'many' for 'update.velocity_iters'; allowed: int"),
+    (["--world-model-set", "known_poses=true"], "--world-model-preset and --world-model-set apply to --dynamics world_model, not 'none'"),
     (["--data", "/nonexistent/demos"], "dataset folder '/nonexistent/demos' does not exist"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):

@@ -1,4 +1,4 @@
-"""The canonical registration (``register_canonical``): after the canonical stage, each id's
+"""The canonical registration (``canonical.register``): after the canonical stage, each id's
 Gaussians sit where an ICP onto frame 0's points leaves them, so that a later ICP does not take
 the photometric fit's offset out as a motion. Reference: a brute-force ICP written here (all-pairs
 nearest Gaussian, scipy's least-squares rotation), run from the fitted Gaussians; and

@@ -65,7 +65,7 @@ class PolicyConfig:
     """none: the 3DFA backbone alone; through the future-aware module, world_model: PhysMani's
     online world model's Gaussians; oracle: the simulator's velocities (policy/dynamics.py)."""
     dynamics_points: int = 2048
-    """oracle: points per observation (world_model: the world-model preset's Gaussian count;
+    """oracle: points per observation (world_model: the world-model config's Gaussian count;
     PhysMani: 30000)."""
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
     """world_model: the world model's config (world_model/config.py), saved with the policy and

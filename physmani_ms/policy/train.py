@@ -172,7 +172,8 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     if resume and last.exists():
         state = load_checkpoint(last)
         same = lambda c: {k: v for k, v in c.items() if k != "steps"}  # noqa: E731  (a run may be extended)
-        saved = {**same(state["config"]), "env_ids": state["env_ids"], "episodes": state.get("episodes", [None, None])}
+        # Through from_dict: settings added since the run was saved take their defaults there.
+        saved = {**same(PolicyConfig.from_dict(state["config"]).to_dict()), "env_ids": state["env_ids"], "episodes": state.get("episodes", [None, None])}
         asked = {**same(config.to_dict()), "env_ids": list(env_ids), "episodes": episodes}
         if saved != asked:
             changed = next(k for k in asked if saved.get(k) != asked[k])
