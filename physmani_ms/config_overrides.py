@@ -44,6 +44,11 @@ def setting(config, path: str):
     return config
 
 
+def differences(config, base) -> dict[str, Any]:
+    """The dotted settings whose values in ``config`` differ from ``base``'s (same config class)."""
+    return {name: setting(config, name) for name in setting_names(config) if setting(config, name) != setting(base, name)}
+
+
 def apply_overrides(config, overrides: Mapping[str, Any]):
     """``config`` with each dotted path of ``overrides`` set (``{"update.velocity_iters": 50}``);
     a whole sub-config may be given as one value. A list becomes a tuple where the field holds one."""

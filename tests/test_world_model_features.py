@@ -120,12 +120,21 @@ def test_the_cache_is_the_world_model_over_the_recorded_states_and_resumes(datas
     assert not world_model_dir(task_dir, other).exists()
 
 
-def test_missing_world_model_features_name_the_command(dataset):
+@pytest.mark.parametrize("config", [world_model_config("paper"), TINY], ids=["paper", "small with settings"])
+def test_missing_world_model_features_name_the_command(dataset, config):
+    """The one-line error names the wm-features command whose flags give back this very config."""
+    import shlex
+
+    from physmani_ms.cli import world_model_from_flags
     from physmani_ms.policy.features import load_features
 
     with pytest.raises(ValueError, match=r"^no world-model features .*; run physmani-ms wm-features --data") as err:
-        load_features(dataset / ENV_ID, "traj_0", 0, "world_model", world_model_config("paper"))
+        load_features(dataset / ENV_ID, "traj_2", 0, "world_model", config)  # the cache test computes traj_0, traj_1
     assert "\n" not in str(err.value)
+    words = shlex.split(str(err.value).split("; run ", 1)[1])
+    preset = words[words.index("--world-model-preset") + 1]
+    pairs = words[words.index("--world-model-set") + 1:] if "--world-model-set" in words else []
+    assert world_model_from_flags(preset, pairs) == config
 
 
 def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):

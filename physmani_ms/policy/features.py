@@ -41,7 +41,7 @@ from physmani_ms.tasks.envs import make_task_env
 from physmani_ms.policy.dynamics import WorldModelDynamics, oracle_components
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
 from physmani_ms.world_model.gaussians import RGBDFrame
-from physmani_ms.world_model.config import WorldModelConfig
+from physmani_ms.world_model.config import WorldModelConfig, world_model_flags
 
 CACHE = "dynamics_oracle.h5"
 SOURCES = ("oracle", "world_model")
@@ -191,8 +191,7 @@ def load_features(task_dir: Path, episode: str, step: int, source: str = "oracle
                  else (world_model_dir(task_dir, world_model) / f"{episode}.h5", None))
     if source == "world_model" and not path.exists():
         raise ValueError(f"no world-model features {str(path)!r}; run physmani-ms wm-features --data "
-                         f"{str(task_dir.parent)!r} --env-ids {task_dir.name} with this world-model config's "
-                         f"--world-model-preset and --world-model-set")
+                         f"{str(task_dir.parent)!r} --env-ids {task_dir.name} {world_model_flags(world_model)}")
     try:
         with h5py.File(path, "r") as f:
             group = f[key] if key else f

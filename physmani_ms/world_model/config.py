@@ -15,7 +15,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from physmani_ms.config_overrides import apply_overrides
+import json
+
+from physmani_ms.config_overrides import apply_overrides, differences
 from physmani_ms.world_model.velocity_field import VelocityFieldConfig
 
 FORECAST_VELOCITIES = ("field", "held", "track")
@@ -142,6 +144,15 @@ PAPER_UPDATE: dict[str, Any] = {
     "update.velocity_window": 0, "recovery.relocate_error": 0.0, "canonical.register": False,
     "canonical.offset_points": False, "canonical.native_init": False, "forecast_velocity": "field",
 }
+
+
+def world_model_flags(config: WorldModelConfig) -> str:
+    """The ``--world-model-preset`` and ``--world-model-set`` flags that give ``config``: over the
+    preset it differs least from."""
+    preset = min(PRESETS, key=lambda name: len(differences(config, PRESETS[name])))
+    changed = differences(config, PRESETS[preset])
+    pairs = " ".join(f"{key}={json.dumps(value)}" for key, value in changed.items())
+    return f"--world-model-preset {preset}" + (f" --world-model-set {pairs}" if pairs else "")
 
 
 def world_model_config(preset: str = "small", overrides: Mapping[str, Any] | None = None) -> WorldModelConfig:
