@@ -32,14 +32,14 @@ import torch
 from mani_skill.utils.registration import REGISTERED_ENVS
 from tqdm import tqdm
 
-from physmani_ms.atomic_io import atomic_path, write_text_atomic
+from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.config_overrides import config_to_dict, setting
 from physmani_ms.world_model.config import PAPER_UPDATE, world_model_config
 from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model_eval import report
 from physmani_ms.world_model_eval.evaluation import METHODS, WorldModelEvalSettings, aggregate, cached_episodes, forecasters
 from physmani_ms.world_model_eval.forecast_bounds import RULES, extrapolation_errors, spin_blind_errors, true_target_centroids
-from physmani_ms.world_model_eval.streams import record_stream
+from physmani_ms.world_model_eval.streams import cached_stream
 
 from bench_report import write_report
 
@@ -73,26 +73,19 @@ ABLATIONS = {
     "small + canonical registration": {"canonical.register": True},
     "small, no turn cap": {"recovery.max_spin": 1e6},
     "small, points at image_size, no turn cap, relocation at 5 mm, no points offset, Gaussians at image_size, "
-    "collapse check at 1 cm": {"native_points": False, "canonical.register": False, "recovery.max_spin": 1e6, "recovery.relocate_error": 0.005, "canonical.offset_points": False, "canonical.native_init": False, "recovery.collapse_error": 0.01},
+    "collapse check at 1 cm": {"native_points": False, "canonical.register": False, "recovery.max_spin": 1e6,
+                               "recovery.relocate_error": 0.005, "canonical.offset_points": False,
+                               "canonical.native_init": False, "recovery.collapse_error": 0.01},
     "small, no points offset": {"canonical.offset_points": False},
     "small, no points offset + canonical registration": {"canonical.offset_points": False, "canonical.register": True},
     "small, relocation at 5 mm": {"recovery.relocate_error": 0.005},
     "small, relocation at 5 mm, no points offset, Gaussians at image_size, collapse check at 1 cm":
-        {"recovery.relocate_error": 0.005, "canonical.offset_points": False, "canonical.native_init": False, "recovery.collapse_error": 0.01},
+        {"recovery.relocate_error": 0.005, "canonical.offset_points": False, "canonical.native_init": False,
+         "recovery.collapse_error": 0.01},
     "small, Gaussians drawn at image_size": {"canonical.native_init": False},
     "small, collapse check at 1 cm": {"recovery.collapse_error": 0.01},
 }
 
-
-def cached_stream(out: Path, env_id: str, seed: int, frames: int):
-    path = out / "streams" / f"{env_id}_seed{seed}_f{frames}.pt"
-    if path.exists():
-        return torch.load(path, weights_only=False)
-    stream = record_stream(env_id, seed, frames)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        torch.save(stream, tmp)
-    return stream
 
 
 def run(settings: WorldModelEvalSettings, streams: dict, out: Path, tag: str, figures: bool = False) -> dict:
@@ -246,7 +239,7 @@ def main() -> None:
     if bad:
         parser.error(f"unknown ablation {bad[0]!r}; allowed: {', '.join(map(repr, ABLATIONS))}")
 
-    streams = {env_id: [cached_stream(args.out, env_id, args.seed + i, args.frames) for i in range(args.episodes)]
+    streams = {env_id: [cached_stream(args.out / "streams", env_id, args.seed + i, args.frames) for i in range(args.episodes)]
                for env_id in tqdm(args.env_ids, desc="streams")}
     base = dict(env_ids=tuple(args.env_ids), episodes=args.episodes, seed=args.seed, frames=args.frames)
 

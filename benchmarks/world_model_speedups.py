@@ -17,13 +17,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import torch
 from tqdm import tqdm
 
 from bench_report import machine, write_report
-from physmani_ms.atomic_io import atomic_path
 from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, evaluate_stream
-from physmani_ms.world_model_eval.streams import record_stream
+from physmani_ms.world_model_eval.streams import cached_stream
 
 VARIANTS = {
     "small": {},
@@ -34,15 +32,6 @@ VARIANTS = {
     "2 views per iteration (not 4)": {"update.views": 2},
 }
 
-
-def cached_stream(out: Path, env_id: str, seed: int, frames: int):
-    path = out / "streams" / f"{env_id}_seed{seed}_f{frames}.pt"
-    if path.exists():
-        return torch.load(path, weights_only=False)
-    stream = record_stream(env_id, seed, frames)
-    with atomic_path(path) as tmp:
-        torch.save(stream, tmp)
-    return stream
 
 
 def main() -> None:
@@ -56,7 +45,7 @@ def main() -> None:
 
     rows = {}
     for env_id in args.env_ids:
-        stream = cached_stream(args.out, env_id, args.seed, args.frames)
+        stream = cached_stream(args.out / "streams", env_id, args.seed, args.frames)
         for name in tqdm(args.variants, desc=env_id):
             settings = WorldModelEvalSettings((env_id,), horizon=1, frames=args.frames, methods=("ours",),
                                               overrides=VARIANTS[name])

@@ -198,17 +198,6 @@ class BuildNative:
     """Show the compiler's commands and output."""
 
 
-SET_EXAMPLE = "update.velocity_iters=50"
-
-
-def world_model_from_flags(preset: str, pairs):
-    """The world-model config of ``--world-model-preset`` and ``--world-model-set``."""
-    from physmani_ms.config_overrides import parse_overrides
-    from physmani_ms.world_model.config import world_model_config
-
-    return world_model_config(preset, parse_overrides(pairs, SET_EXAMPLE))
-
-
 def _tasks(_: Tasks) -> None:
     from physmani_ms.tasks import ALL_ENV_IDS
     from mani_skill.utils.registration import REGISTERED_ENVS
@@ -232,6 +221,7 @@ def _demo(args: Demo) -> None:
 def _wm_eval(args: WmEval) -> None:
     from physmani_ms.config_overrides import parse_overrides
     from physmani_ms.tasks import ALL_ENV_IDS
+    from physmani_ms.world_model.config import SET_EXAMPLE
     from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, run_wm_eval
     from physmani_ms.world_model_eval.report import forecast_table
 
@@ -284,6 +274,7 @@ def _eval_checkpoints(args: EvalCheckpoints) -> None:
 def _train(args: Train) -> None:
     from physmani_ms.policy.config import policy_config
     from physmani_ms.policy.train import train
+    from physmani_ms.world_model.config import world_model_from_flags
 
     if args.dynamics != "world_model" and (args.world_model_preset != "small" or args.world_model_set):
         raise ValueError(f"--world-model-preset and --world-model-set apply to --dynamics world_model, not {args.dynamics!r}")
@@ -305,6 +296,7 @@ def _wm_features(args: WmFeatures) -> None:
     from physmani_ms.policy.config import policy_config
     from physmani_ms.policy.features import cost_table
     from physmani_ms.policy.train import write_features
+    from physmani_ms.world_model.config import world_model_from_flags
 
     config = policy_config("small", dynamics="world_model",
                            world_model=world_model_from_flags(args.world_model_preset, args.world_model_set))

@@ -125,7 +125,7 @@ def test_missing_world_model_features_name_the_command(dataset, config):
     """The one-line error names the wm-features command whose flags give back this very config."""
     import shlex
 
-    from physmani_ms.cli import world_model_from_flags
+    from physmani_ms.world_model.config import world_model_from_flags
     from physmani_ms.policy.features import load_features
 
     with pytest.raises(ValueError, match=r"^no world-model features .*; run physmani-ms wm-features --data") as err:

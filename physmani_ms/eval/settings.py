@@ -51,13 +51,9 @@ class EvalSettings:
 
     def world_model(self, saved):
         """The world-model config the loop runs, given the checkpoint's ``saved`` one."""
-        from physmani_ms.config_overrides import apply_overrides, parse_overrides
-        from physmani_ms.world_model.config import world_model_config
+        from physmani_ms.world_model.config import world_model_from_flags
 
-        base = saved if self.world_model_preset is None else world_model_config(self.world_model_preset)
-        config = apply_overrides(base, parse_overrides(self.world_model_set, "known_poses=true"))
-        config.check()
-        return config
+        return world_model_from_flags(self.world_model_preset, self.world_model_set, saved)
 
     def result_settings(self) -> dict:
         """The :data:`RESULT_SETTINGS` as JSON values (tuples as lists), as a run's settings.json holds them."""

@@ -11,13 +11,12 @@ or ``--world-model-set update.velocity_iters=50`` on the command line.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import json
-
-from physmani_ms.config_overrides import apply_overrides, differences
+from physmani_ms.config_overrides import apply_overrides, differences, parse_overrides
 from physmani_ms.world_model.velocity_field import VelocityFieldConfig
 
 FORECAST_VELOCITIES = ("field", "held", "track")
@@ -144,6 +143,19 @@ PAPER_UPDATE: dict[str, Any] = {
     "update.velocity_window": 0, "recovery.relocate_error": 0.0, "canonical.register": False,
     "canonical.offset_points": False, "canonical.native_init": False, "forecast_velocity": "field",
 }
+
+
+SET_EXAMPLE = "update.velocity_iters=50"  # a valid --world-model-set pair, shown in errors
+
+
+def world_model_from_flags(preset: str | None, pairs, saved: WorldModelConfig | None = None) -> WorldModelConfig:
+    """The config of ``--world-model-preset`` and ``--world-model-set`` (``KEY=VALUE`` pairs by
+    dotted path): the settings over the named preset, or over ``saved`` (a checkpoint's) where no
+    preset is named."""
+    base = world_model_config(preset) if preset is not None else saved
+    config = apply_overrides(base, parse_overrides(pairs, SET_EXAMPLE))
+    config.check()
+    return config
 
 
 def world_model_flags(config: WorldModelConfig) -> str:

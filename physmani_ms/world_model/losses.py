@@ -6,7 +6,7 @@ with l = ``lambda_ssim`` (0.2). RGB is in [0, 1]; depth (metres) is divided by `
 that it lies in about [0, 1] like RGB, and its L1 term counts only pixels with a depth return in
 the observation (depth 0 = none). SSIM is ``pytorch_msssim.ssim`` (11-px Gaussian window,
 data range 1), averaged over the C views; the loss takes RGB's and depth's in one call of its
-per-channel core, which halves the losses' time. Shapes: rendered and observed RGB [C, H, W, 3],
+per-channel core. Shapes: rendered and observed RGB [C, H, W, 3],
 depth [C, H, W].
 """
 

@@ -22,10 +22,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import gymnasium as gym
 import torch
 
+from physmani_ms.atomic_io import atomic_path
 from physmani_ms.tasks import check_env_ids
 from physmani_ms.world_model.gaussians import RGBDFrame
 
@@ -182,3 +184,15 @@ def _replay(env_id: str, seed: int, states: list[dict]) -> Stream:
                       body_poses(task)[0], torch.stack(poses), robot_ids(task))
     finally:
         env.close()
+
+
+def cached_stream(cache_dir: Path, env_id: str, seed: int, num_frames: int) -> Stream:
+    """:func:`record_stream`'s expert stream, kept as ``<cache_dir>/<env_id>_seed<S>_f<frames>.pt``
+    (written atomically) and read back on a rerun."""
+    path = Path(cache_dir) / f"{env_id}_seed{seed}_f{num_frames}.pt"
+    if path.exists():
+        return torch.load(path, weights_only=False)
+    stream = record_stream(env_id, seed, num_frames)
+    with atomic_path(path) as tmp:
+        torch.save(stream, tmp)
+    return stream
