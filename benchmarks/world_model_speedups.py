@@ -30,6 +30,8 @@ VARIANTS = {
     "both": {"recovery.icp_points": 512, "recovery.refit_iters": 2},
     "history term on 450 of the 1800 Gaussians": {"update.history_gaussians": 450},
     "2 views per iteration (not 4)": {"update.views": 2},
+    "the four together": {"recovery.icp_points": 512, "recovery.refit_iters": 2, "update.history_gaussians": 450,
+                          "update.views": 2},
 }
 
 

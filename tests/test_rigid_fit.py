@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from physmani_ms.world_model.rigid_fit import rigid_fit
+from physmani_ms.world_model.rigid_fit import rigid_fit, rigid_fits
 
 
 def as_scipy(q: torch.Tensor) -> Rotation:
@@ -51,3 +51,21 @@ def test_points_on_a_line_are_not_spun_about_it():
 def test_bad_shapes_are_refused():
     with pytest.raises(ValueError, match=r"\[M, 3\]"):
         rigid_fit(torch.zeros(4, 3), torch.zeros(5, 3))
+
+
+def test_groups_are_fitted_apart_and_an_empty_group_is_the_identity():
+    rng = np.random.default_rng(2)
+    truths = [(Rotation.from_rotvec(r), np.array(t)) for r, t in
+              [((0.2, 0.0, -0.4), (0.1, 0.0, 0.0)), ((0.0, 1.5, 0.1), (-0.2, 0.3, 0.05)), ((-0.7, 0.2, 0.9), (0.0, 0.0, 0.4))]]
+    groups = np.array([0] * 30 + [3] * 25 + [1] * 35)  # group 2 has no rows
+    source = rng.normal(scale=0.05, size=(len(groups), 3)) + groups[:, None] * 0.3
+    target = np.empty_like(source)
+    for g, (rotation, t) in zip([0, 1, 3], truths):
+        target[groups == g] = rotation.apply(source[groups == g]) + t
+    q, t = rigid_fits(torch.tensor(source, dtype=torch.float32), torch.tensor(target, dtype=torch.float32),
+                      torch.tensor(groups), 4, damping=0.0)
+    assert q.shape == (4, 4) and t.shape == (4, 3)
+    for g, (rotation, shift) in zip([0, 1, 3], truths):
+        assert (as_scipy(q[g]) * rotation.inv()).magnitude() < 1e-4
+        np.testing.assert_allclose(t[g].numpy(), shift, atol=1e-5)
+    assert q[2].tolist() == [1.0, 0.0, 0.0, 0.0] and t[2].tolist() == [0.0, 0.0, 0.0]

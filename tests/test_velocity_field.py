@@ -8,7 +8,6 @@ from scipy.spatial.transform import Rotation
 from physmani_ms.world_model.integrator import integrate
 from physmani_ms.world_model.velocity_field import (
     VelocityField,
-    basis,
     positional_encoding,
     velocity,
     velocity_jacobian,
@@ -38,14 +37,29 @@ def test_closed_form_jacobian_matches_autograd():
     torch.testing.assert_close(velocity_jacobian(components), auto)
 
 
+def paper_basis(g: torch.Tensor) -> torch.Tensor:
+    """The paper's B(g) [N, 6, 3], row by row: three translations, then rotations about z, y, x."""
+    x, y, z = g.unbind(-1)
+    one, zero = torch.ones_like(x), torch.zeros_like(x)
+    rows = [(one, zero, zero), (zero, one, zero), (zero, zero, one), (-y, x, zero), (z, zero, -x), (zero, -z, y)]
+    return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
+
+
+def test_velocity_is_the_papers_basis_expansion():
+    torch.manual_seed(3)
+    components, g = torch.randn(40, 6, dtype=torch.float64), torch.randn(40, 3, dtype=torch.float64)
+    torch.testing.assert_close(velocity(components, g), torch.einsum("nk,nkd->nd", components, paper_basis(g)))
+
+
 def test_basis_represents_rigid_motion_exactly():
     """v = u + w x g for any translation u and rotation w is V = [u, w_z, w_y, w_x]."""
     torch.manual_seed(2)
     u, w = torch.randn(3, dtype=torch.float64), torch.randn(3, dtype=torch.float64)
     g = torch.randn(50, 3, dtype=torch.float64)
     components = torch.cat([u, w[[2, 1, 0]]]).expand(50, 6)
-    torch.testing.assert_close(velocity(components, g), u + torch.linalg.cross(w.expand(50, 3), g))
-    assert basis(g).shape == (50, 6, 3)
+    expected = u + torch.stack([w[1] * g[:, 2] - w[2] * g[:, 1], w[2] * g[:, 0] - w[0] * g[:, 2],
+                                w[0] * g[:, 1] - w[1] * g[:, 0]], dim=-1)
+    torch.testing.assert_close(velocity(components, g), expected)
 
 
 def test_network_shapes_static_slot_and_gradients():

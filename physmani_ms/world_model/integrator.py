@@ -40,20 +40,23 @@ def angular_velocity(components: torch.Tensor) -> torch.Tensor:
     return components[:, [5, 4, 3]]
 
 
-def rk2_step(components: Components, g: torch.Tensor, q: torch.Tensor, t: float, dt: float
-             ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One interleaved midpoint step from ``t`` to ``t + dt``; returns (g', q')."""
+def rk2_step(components: Components, g: torch.Tensor, q: torch.Tensor | None, t: float, dt: float
+             ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """One interleaved midpoint step from ``t`` to ``t + dt``; returns (g', q'). Positions do
+    not depend on rotations, so ``q=None`` advances the positions alone (q' is None)."""
     g_mid = g + 0.5 * dt * velocity(components(t), g)
     v_mid = components(t + 0.5 * dt)
     g_next = g + dt * velocity(v_mid, g_mid)
+    if q is None:
+        return g_next, None
     q_next = quat_multiply(rotation_quat(angular_velocity(v_mid), dt), q)
     return g_next, torch.nn.functional.normalize(q_next, dim=-1)
 
 
-def integrate(components: Components, g: torch.Tensor, q: torch.Tensor, t0, t1,
-              steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+def integrate(components: Components, g: torch.Tensor, q: torch.Tensor | None, t0, t1,
+              steps: int) -> tuple[torch.Tensor, torch.Tensor | None]:
     """``steps`` equal RK2 steps from ``t0`` to ``t1`` (floats or 0-d tensors, s; t1 < t0
-    integrates backwards)."""
+    integrates backwards); positions alone with ``q=None``."""
     dt = (t1 - t0) / steps
     for k in range(steps):
         g, q = rk2_step(components, g, q, t0 + k * dt, dt)

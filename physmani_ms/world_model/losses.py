@@ -62,10 +62,11 @@ def nearest_same_label(queries: torch.Tensor, query_labels: torch.Tensor, points
                        point_labels: torch.Tensor) -> torch.Tensor:
     """[M] index into ``points`` [N, 3] of the nearest point with the same label as each of the
     ``queries`` [M, 3] (labels [M] / [N], ints; a query whose label no point has gets its
-    nearest point of the nearest label, so callers drop those)."""
+    nearest point of the nearest label, so callers drop those). The queries run on torch's
+    thread count."""
     from scipy.spatial import cKDTree
 
-    _, idx = cKDTree(_lift(points, point_labels)).query(_lift(queries, query_labels), k=1)
+    _, idx = cKDTree(_lift(points, point_labels)).query(_lift(queries, query_labels), k=1, workers=torch.get_num_threads())
     return torch.as_tensor(idx, dtype=torch.long, device=points.device)
 
 

@@ -22,21 +22,21 @@ import logging
 
 import torch
 
-from physmani_ms.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
+from physmani_ms.rotations import quat_multiply, quat_to_matrix
 from physmani_ms.world_model.losses import nearest_same_label
-from physmani_ms.world_model.rigid_fit import rigid_fit
+from physmani_ms.world_model.rigid_fit import group_means, rigid_fits
 
 log = logging.getLogger(__name__)
 
 
-def clamp_turn(q: torch.Tensor, budget: float) -> tuple[torch.Tensor, float]:
-    """The rotation q [4] (wxyz, w >= 0) shortened about its own axis to at most ``budget`` rad,
-    and the budget left after it."""
-    rotvec = quat_to_rotvec(q)
-    angle = float(rotvec.norm())
-    if angle <= budget:
-        return q, budget - angle
-    return rotvec_to_quat(rotvec * (budget / angle)), 0.0
+def clamp_turn(q: torch.Tensor, budget: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rotations q [G, 4] (wxyz, w >= 0) each shortened about its own axis to at most its
+    ``budget`` [G] (rad), and the budgets left after them."""
+    angle = 2 * torch.acos(q[:, 0].clamp(max=1.0))
+    turn = torch.minimum(angle, budget.to(angle))
+    axis = torch.nn.functional.normalize(q[:, 1:], dim=-1)
+    short = torch.cat([torch.cos(turn / 2)[:, None], axis * torch.sin(turn / 2)[:, None]], -1)
+    return torch.where((angle > turn)[:, None], short, q), budget - turn
 
 
 def icp_sample(seen, cap: int):
@@ -80,13 +80,13 @@ class RecoveryStage:
         cfg, g = self.config.recovery, self.gaussians
         seen = icp_sample(seen, cfg.icp_points)
         known = set(self.known.ids.tolist())
-        matches = {label: m for label, m in self.label_matches(seen).items() if label not in known}
-        static = self.on_static_slot(matches)
-        moving = [label for label in matches if label in static or cfg.relocate_error > 0]
+        present = set(seen[2].unique().tolist()) & set(g.labels.unique().tolist())
+        static = self.on_static_slot(present - known)
+        moving = sorted(label for label in present - known if label in static or cfg.relocate_error > 0)
         if not moving:
             return [], []
         mine = {label: g.labels == label for label in moving}
-        means, quats = self._icp(seen, mine, matches)
+        means, quats = self._icp(seen, mine)
         moved = {label: float(torch.linalg.norm(means[m] - g.means[m], dim=-1).mean()) for label, m in mine.items()}
         collapsed = [label for label in moving if label in static and moved[label] > cfg.collapse_error]
         relocated = [label for label in moving if label not in static and moved[label] > cfg.relocate_error]
@@ -107,23 +107,17 @@ class RecoveryStage:
         return collapsed, relocated
 
     @torch.no_grad()
-    def label_matches(self, seen, means: torch.Tensor | None = None) -> dict[int, tuple[torch.Tensor, torch.Tensor]]:
-        """Per segmentation id of the Gaussians, over the frame's points of that id (``seen``:
-        :meth:`seen_points`): the rows [m] of ``means`` [N, 3] (default: the current ones) of
-        the nearest Gaussian of that id to each point, and the points [m, 3] (on the CPU), each
-        pulled to within 5 cm of its Gaussian, so that a few stray points cannot drag a body."""
-        points, _, labels = seen
-        means = (self.gaussians.means.detach() if means is None else means).cpu()
-        own = self.gaussians.labels
-        keep = torch.isin(labels, own.cpu())
-        points, labels = points[keep], labels[keep]
-        if len(points) == 0:
-            return {}
-        rows = nearest_same_label(points, labels, means, own.cpu()).cpu()
+    def _nearest_targets(self, points: torch.Tensor, labels: torch.Tensor, means: torch.Tensor
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+        """For each of the frame's points [m, 3] (ids [m], each an id of the Gaussians; on the
+        CPU): the row [m] of ``means`` [N, 3] of the nearest Gaussian of its id, and the point
+        [m, 3] (on the CPU) pulled to within 5 cm of that Gaussian, so that a few stray points
+        cannot drag a body."""
+        means = means.cpu()
+        rows = nearest_same_label(points, labels, means, self.gaussians.labels.cpu()).cpu()
         offset = points - means[rows]
         norm = torch.linalg.norm(offset, dim=-1, keepdim=True)
-        targets = means[rows] + offset * (0.05 / norm.clamp_min(0.05))
-        return {label: (rows[labels == label], targets[labels == label]) for label in labels.unique().tolist()}
+        return rows, means[rows] + offset * (0.05 / norm.clamp_min(0.05))
 
     def on_static_slot(self, labels) -> set[int]:
         """Of the ids ``labels``, those whose Gaussians sit on the static slot (mean weight over
@@ -139,31 +133,40 @@ class RecoveryStage:
         return {label for label in labels if float(static[self.gaussians.labels == label].mean()) > threshold}
 
     @torch.no_grad()
-    def _icp(self, seen, mine: dict[int, torch.Tensor], matches=None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _icp(self, seen, mine: dict[int, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """``icp_steps`` ICP steps of each id's Gaussians (``mine``: id -> [N] bool mask) onto the
-        frame's points of it (``seen``; ``matches``: its :meth:`label_matches` for the current
-        Gaussians, if already made): each step matches every point to the id's nearest Gaussian
-        and applies the rigid motion (:func:`rigid_fit`; with ``relocate_rotation=False`` its
-        translation alone, the mean offset) that carries the matched Gaussians onto their points.
+        frame's points of it (``seen``), all ids at once: each step matches every point to the
+        id's nearest Gaussian (:meth:`_nearest_targets`) and applies to each id the rigid motion
+        (:func:`rigid_fits`; with ``relocate_rotation=False`` its translation alone, the mean
+        offset) that carries its matched Gaussians onto their points. An id with no points stays.
         Returns all the Gaussians' moved means [N, 3] and quats [N, 4] (wxyz); the Gaussians
         themselves are left as they are."""
         cfg, g = self.config.recovery, self.gaussians
         means, quats = g.means.detach().clone(), g.quats.detach().clone()
-        budget = dict.fromkeys(mine, cfg.max_spin * self.config.frame_dt)  # rad each id may still turn
-        for step in range(cfg.icp_steps):
-            matches = matches if step == 0 and matches is not None else self.label_matches(seen, means)
-            on_cpu = means.cpu()  # the ids' rows are disjoint, so one copy serves the whole step
-            for label, rows_of_label in mine.items():
-                if label not in matches:
-                    continue
-                rows, targets = matches[label]
-                matched = on_cpu[rows]
-                q = rigid_fit(matched, targets)[0] if cfg.relocate_rotation else torch.tensor([1.0, 0.0, 0.0, 0.0])
-                q, budget[label] = clamp_turn(q, budget[label])
-                t = targets.mean(0) - quat_to_matrix(q) @ matched.mean(0)
-                q, t = q.to(means), t.to(means)
-                means[rows_of_label] = means[rows_of_label] @ quat_to_matrix(q).T + t
-                quats[rows_of_label] = quat_multiply(q.expand(int(rows_of_label.sum()), 4), quats[rows_of_label])
+        ids = sorted(mine)
+        G = len(ids)
+        group = torch.full((len(means),), G, dtype=torch.long, device=means.device)  # row G: the identity
+        for i, label in enumerate(ids):
+            group[mine[label]] = i
+        points, _, labels = seen
+        table = torch.tensor(ids, dtype=labels.dtype)
+        at = torch.searchsorted(table, labels).clamp(max=G - 1)
+        keep = table[at] == labels
+        points, labels, point_group = points[keep], labels[keep], at[keep]
+        if len(points) == 0:
+            return means, quats
+        identity = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
+        budget = torch.full((G,), cfg.max_spin * self.config.frame_dt)  # rad each id may still turn
+        for _ in range(cfg.icp_steps):
+            rows, targets = self._nearest_targets(points, labels, means)
+            matched = means.cpu()[rows]
+            q = rigid_fits(matched, targets, point_group, G)[0] if cfg.relocate_rotation else identity.expand(G, 4)
+            q, budget = clamp_turn(q, budget)
+            R = quat_to_matrix(q)
+            t = group_means(targets, point_group, G) - torch.einsum("gij,gj->gi", R, group_means(matched, point_group, G))
+            q, R, t = (torch.cat([x, y]).to(means) for x, y in ((q, identity), (R, torch.eye(3)[None]), (t, torch.zeros(1, 3))))
+            means = torch.einsum("nij,nj->ni", R[group], means) + t[group]
+            quats = quat_multiply(q[group], quats)
         return means, quats
 
     @torch.enable_grad()

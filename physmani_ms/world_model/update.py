@@ -73,8 +73,9 @@ class UpdateStage:
         return self.field.codes(self.canonical_means, None if self.label_codes is None else self.label_codes())
 
     def _integrate(self, means, quats, t0: float, t1: float, codes: torch.Tensor | None = None):
-        """Carry Gaussians from t0 to t1 (s) through f_vel, with the slot weights ``codes``
-        (default: :meth:`codes`; an iteration that integrates several times computes them once).
+        """Carry Gaussians from t0 to t1 (s) through f_vel (their positions alone with ``quats``
+        None), with the slot weights ``codes`` (default: :meth:`codes`; an iteration that
+        integrates several times computes them once).
         The times enter as 0-d tensors and the step count as a constant, so a compiled
         ``_advance`` is reused across frames."""
         times = torch.tensor([t0, t1], dtype=means.dtype, device=self.device)
@@ -113,8 +114,8 @@ class UpdateStage:
         Over the Gaussians of :attr:`history_rows` (each one's track depends on its own code and
         position alone, so a subset is an unbiased sample of the whole)."""
         rows = self.history_rows
-        means, quats, loss = self.history[0].means[rows], self.history[0].quats[rows], 0.0
+        means, loss = self.history[0].means[rows], 0.0
         for before, after in zip(self.history, self.history[1:]):
-            means, quats = self._integrate(means, quats, before.time, after.time, codes[rows])
+            means, _ = self._integrate(means, None, before.time, after.time, codes[rows])
             loss = loss + torch.linalg.norm(means - after.means[rows], dim=-1).mean()
         return loss / (len(self.history) - 1)

@@ -33,22 +33,11 @@ def positional_encoding(x: torch.Tensor, num_freqs: int) -> torch.Tensor:
     return torch.cat([x, torch.sin(angles).flatten(-2), torch.cos(angles).flatten(-2)], dim=-1)
 
 
-def basis(g: torch.Tensor) -> torch.Tensor:
-    """B(g): [N, 3] -> [N, 6, 3], the six divergence-free basis vectors at ``g``."""
-    x, y, z = g.unbind(-1)
-    one, zero = torch.ones_like(x), torch.zeros_like(x)
-    rows = [
-        (one, zero, zero), (zero, one, zero), (zero, zero, one),
-        (-y, x, zero),  # rotation about z
-        (z, zero, -x),  # rotation about y
-        (zero, -z, y),  # rotation about x
-    ]
-    return torch.stack([torch.stack(r, dim=-1) for r in rows], dim=-2)
-
-
 def velocity(components: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    """v = V . B(g): components [N, 6] and positions [N, 3] -> velocities [N, 3]."""
-    return torch.einsum("nk,nkd->nd", components, basis(g))
+    """v = V . B(g): components [N, 6] and positions [N, 3] -> velocities [N, 3], written as
+    the rigid motion it is, ``u + w x g`` with ``u = (v_x, v_y, v_z)`` and ``w = (w_x, w_y, w_z)``
+    (one cross product instead of the [N, 6, 3] basis)."""
+    return components[:, :3] + torch.linalg.cross(components[:, [5, 4, 3]], g, dim=-1)
 
 
 def velocity_jacobian(components: torch.Tensor) -> torch.Tensor:
