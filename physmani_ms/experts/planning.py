@@ -113,6 +113,18 @@ class ArmPlanner:
         local = model.get_link_pose(self._tcp_index)
         return self.base * sapien.Pose(p=local[:3], q=local[3:])
 
+    def link_poses(self, qpos: np.ndarray) -> dict[int, np.ndarray]:
+        """Forward kinematics of every link at the robot's whole joint vector ``qpos`` [9] (arm
+        and fingers, in ``robot.get_qpos()``'s order): segmentation id of each link -> its world
+        pose [7] (p xyz, q wxyz). One step of the robot's plan for ``WorldModel.predict``."""
+        model = self.planner.pinocchio_model
+        model.compute_forward_kinematics(np.asarray(qpos, dtype=np.float64))
+        poses = {}
+        for link in self.env.agent.robot.get_links():
+            pose = self.base * sapien.Pose(*np.split(model.get_link_pose(self.planner.link_name_2_idx[link.get_name()]), [3]))
+            poses[int(link.per_scene_id[0])] = np.concatenate([pose.p, pose.q])
+        return poses
+
     def tcp_poses(self, arm_qpos: np.ndarray) -> np.ndarray:
         """Forward kinematics of many joint vectors ``arm_qpos`` [n, 7]: TCP poses [n, 7]
         (world p xyz + q wxyz)."""

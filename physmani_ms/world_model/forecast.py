@@ -7,6 +7,11 @@ segmentation id at the constant rigid velocity of its own committed track over t
 forecast better than ``f_vel`` on every expert stream measured (``docs/world_model.md``);
 ``"field"`` (the paper) integrates ``f_vel`` at the future times; ``"held"`` integrates its
 components at the present time, held constant. The Gaussians of known poses are held.
+
+Given the robot's plan (``predict(h, robot=...)``: each link's pose at the present and at each of
+the next h frame intervals, e.g. the forward kinematics of the joint targets the executor will
+send), the links' Gaussians follow it instead, and so does a body that the model's own track
+shows riding on one of the links (:func:`riders`: a grasped cube moves with the hand).
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import torch
 from physmani_ms.rotations import quat_multiply, quat_to_matrix, quat_to_rotvec, rotvec_to_quat
 from physmani_ms.world_model.config import FORECAST_VELOCITIES
 from physmani_ms.world_model.integrator import integrate
+from physmani_ms.world_model.known_bodies import KnownBodies, PoseMap
 from physmani_ms.world_model.rasterizer import Render, render
 from physmani_ms.world_model.rigid_fit import rigid_fit
 
@@ -46,6 +52,38 @@ def track_twists(first: Forecast, last: Forecast, labels: torch.Tensor) -> Twist
         before, after = first.means[mine].cpu(), last.means[mine].cpu()
         twists[label] = (quat_to_rotvec(rigid_fit(before, after)[0]) / span, (after.mean(0) - before.mean(0)) / span)
     return twists
+
+
+def riders(history: list[Forecast], labels: torch.Tensor, links: list[int], reach: float = 0.05,
+           tolerance: float = 0.01, min_move: float = 0.01) -> dict[int, int]:
+    """Of the ids of ``labels`` [N] other than ``links``, those that the committed track
+    ``history`` (oldest first) shows riding on one of the links, mapped to that link: over the
+    history the id's centroid moved at least ``min_move`` (m), and at every state it lay within
+    ``tolerance`` (m) of where the link's own motion from that state to the newest
+    (:func:`rigid_fit` of the link's Gaussians) carries it; and one of its Gaussians now lies
+    within ``reach`` (m) of one of the link's. Of several such links, the one that carries it best."""
+    if len(history) < 2:
+        return {}
+    now = history[-1].means.cpu()
+    found: dict[int, tuple[float, int]] = {}
+    for link in links:
+        on_link = labels.cpu() == link
+        if not bool(on_link.any()):
+            continue
+        motions = [rigid_fit(state.means.cpu()[on_link], now[on_link]) for state in history[:-1]]
+        for label in labels.unique().tolist():
+            mine = labels.cpu() == label
+            if label in links:
+                continue
+            centres = [state.means.cpu()[mine].mean(0) for state in history]
+            if float((centres[-1] - centres[0]).norm()) < min_move:
+                continue
+            if float(torch.cdist(now[mine], now[on_link]).min()) > reach:
+                continue
+            miss = max(float((quat_to_matrix(q) @ c + t - centres[-1]).norm()) for (q, t), c in zip(motions, centres))
+            if miss <= tolerance and miss < found.get(label, (float("inf"), 0))[0]:
+                found[label] = (miss, link)
+    return {label: link for label, (_, link) in found.items()}
 
 
 def apply_twists(twists: Twists, labels: torch.Tensor, means: torch.Tensor, quats: torch.Tensor,
@@ -82,10 +120,15 @@ class ForecastStage:
         return track_twists(self.history[0], self.history[-1], self.gaussians.labels)
 
     @torch.no_grad()
-    def predict(self, horizon_steps: int, dt: float | None = None, velocity: str | None = None) -> list[Forecast]:
+    def predict(self, horizon_steps: int, dt: float | None = None, velocity: str | None = None,
+                robot: PoseMap | None = None) -> list[Forecast]:
         """The Gaussians 1 ... ``horizon_steps`` intervals of ``dt`` (default ``frame_dt``) ahead,
-        by ``velocity`` (default ``forecast_velocity``; see the module docstring)."""
+        by ``velocity`` (default ``forecast_velocity``; see the module docstring). With ``robot``
+        (segmentation id of each link -> its world poses [horizon_steps + 1, 7], ``p xyz`` m then
+        ``q wxyz``, at the present and at each step ahead), the links' Gaussians and those of the
+        bodies riding on them (:func:`riders`) are carried rigidly by the links' planned poses."""
         dt = self.config.frame_dt if dt is None else dt
+        plan = self._plan(robot, horizon_steps)
         mode = self.config.forecast_velocity if velocity is None else velocity
         if mode not in FORECAST_VELOCITIES:
             raise ValueError(f"unknown forecast velocity {mode!r}; allowed: {', '.join(FORECAST_VELOCITIES)}")
@@ -104,7 +147,27 @@ class ForecastStage:
                 means, quats = self._integrate(state.means, state.quats, state.time, state.time + dt)
             state = Forecast(state.time + dt, torch.where(known, state.means, means), torch.where(known, state.quats, quats))
             out.append(state)
+        if plan is not None:
+            bodies, poses = plan
+            now = self.current()
+            out = [Forecast(s.time, *bodies.place(s.means, s.quats, bodies.carry(now.means, now.quats, bodies.pose_table(
+                {i: p[k + 1] for i, p in poses.items()})))) for k, s in enumerate(out)]
         return out
+
+    def _plan(self, robot: PoseMap | None, horizon_steps: int) -> tuple[KnownBodies, PoseMap] | None:
+        """The robot's plan (:meth:`predict`) checked, as the bodies it carries (each rider's
+        Gaussians under its link's id, at the link's present pose) and the poses by link."""
+        if robot is None:
+            return None
+        poses = {int(i): torch.as_tensor(p, dtype=torch.float32) for i, p in robot.items()}
+        for i, p in poses.items():
+            if p.shape != (horizon_steps + 1, 7):
+                raise ValueError(f"robot[{i}] has shape {tuple(p.shape)}; allowed: ({horizon_steps + 1}, 7), "
+                                 "the link's pose now and at each of the horizon's steps")
+        labels = self.gaussians.labels.clone()
+        for rider, link in riders(self.history, labels, sorted(poses)).items():
+            labels[labels == rider] = link
+        return KnownBodies(labels, {i: p[0] for i, p in poses.items()}, self.device), poses
 
     @torch.no_grad()
     def render(self, state: Forecast | None = None, viewmats=None, Ks=None, width: int | None = None,

@@ -2,7 +2,8 @@
 come from forward kinematics of ``qpos`` (``env.unwrapped.agent.robot.links``).
 
 Their Gaussians (found by segmentation id) are carried rigidly by each body's pose change instead
-of through ``f_vel``, and forecasts hold them where they are. Poses are [7]: ``p xyz`` (m, world
+of through ``f_vel``, and forecasts hold them where they are; a forecast given the robot's plan
+(``WorldModel.predict(h, robot=...)``) carries its links by the same rigid pose change. Poses are [7]: ``p xyz`` (m, world
 frame) then ``q wxyz``.
 """
 

@@ -8,6 +8,7 @@ RGB-D frames (:class:`RGBDFrame`) for those who render images only:
     report = model.update(obs, t)          # advance t' -> t with f_vel, T + T' iterations
     g, V = model.velocity_components()     # positions [N, 3] (m), V_t [N, 6] (m/s, rad/s)
     future = model.predict(10)             # 10 Forecasts, one per frame interval ahead
+    future = model.predict(10, robot=plan) # ... with the links (and what they carry) on their planned poses
     view = model.render(future[-1])        # Render of a forecast (or of the current state)
 
 Times are seconds of sim time since the canonical frame; positions are metres in the world frame;
@@ -107,7 +108,7 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
         is known, in a robot's case its links (``env.unwrapped.agent.robot.links``; their poses come
         from forward kinematics of ``qpos``). Their Gaussians are carried rigidly by each body's
         pose change instead of through ``f_vel``, which then learns only the rest of the scene's
-        motion; forecasts hold them where they are (what the robot will do is the policy's to say)."""
+        motion; forecasts hold them where they are, unless ``predict`` is given the robot's plan."""
         if self.gaussians is None:
             raise RuntimeError("fit_canonical(frame) must run before update()")
         if not t > self.time:
