@@ -44,6 +44,10 @@ IK_SEEDS = tuple(_REST + np.array(d) for d in (
 ))
 """Fixed starting points for IK goals, tried after the current configuration."""
 ARM_DOF = 7
+# Control steps by which the arm's joints lag the pd_joint_pos targets sent: the joints after a
+# step are nearest the target sent 1.5 steps before (3.5-3.8 mrad off in the mean, against
+# 17-20 mrad for the target of the step itself; benchmarks/joint_lag.py, Pick Cube and Place Cup).
+JOINT_DELAY = 1.5
 TABLE_POINT_RADIUS = 0.01  # m, of each point of the table's collision cloud
 
 
@@ -124,6 +128,25 @@ class ArmPlanner:
             pose = self.base * sapien.Pose(*np.split(model.get_link_pose(self.planner.link_name_2_idx[link.get_name()]), [3]))
             poses[int(link.per_scene_id[0])] = np.concatenate([pose.p, pose.q])
         return poses
+
+    def planned_link_poses(self, qpos: np.ndarray, sent: np.ndarray, coming: np.ndarray,
+                           delay: float = JOINT_DELAY) -> dict[int, np.ndarray]:
+        """The robot's plan for ``WorldModel.predict(h, robot=...)``: segmentation id of each link
+        -> its world poses [h + 1, 7] (p xyz, q wxyz) now, at joints ``qpos`` [9], and after each
+        of the next h steps, in which the executor sends the arm targets ``coming`` [h, 7] after
+        having sent ``sent`` [p, 7] (oldest first; the last is the step just taken). The arm's
+        joints after a step are the target sent ``delay`` steps before (the joint PD's lag,
+        ``JOINT_DELAY``), linear between two targets, and the first of ``sent`` before that; the
+        fingers are held where they are."""
+        qpos, sent, coming = (np.asarray(x, dtype=np.float64) for x in (qpos, sent, coming))
+        targets = np.concatenate([sent.reshape(-1, ARM_DOF), coming.reshape(-1, ARM_DOF)])
+        at = np.clip(len(sent) - 1 + np.arange(1, len(coming) + 1) - delay, 0, len(targets) - 1)
+        low = np.floor(at).astype(int)
+        high, part = np.minimum(low + 1, len(targets) - 1), (at - low)[:, None]
+        arm = (1 - part) * targets[low] + part * targets[high]
+        rows = [qpos] + [np.concatenate([joints, qpos[ARM_DOF:]]) for joints in arm]
+        steps = [self.link_poses(row) for row in rows]
+        return {link: np.stack([step[link] for step in steps]) for link in steps[0]}
 
     def tcp_poses(self, arm_qpos: np.ndarray) -> np.ndarray:
         """Forward kinematics of many joint vectors ``arm_qpos`` [n, 7]: TCP poses [n, 7]
