@@ -57,7 +57,9 @@ class WmEval:
     """Frames streamed per episode (60 = 3 s)."""
     stream: str = "expert"
     """expert (the task's expert, rendered as ManiSkill point clouds) or scripted (an arm sway)."""
-    methods: tuple[str, ...] = ("ours", "static", "const_vel", "freegave_online", "ours_field")
+    methods: tuple[str, ...] = ()
+    """Of ours, ours_action, static, const_vel, freegave_online, ours_field; default: every one
+    the stream allows (ours_action needs the expert's actions: expert streams)."""
     compile: bool = False
     """torch.compile the fixed-shape part of each iteration (CUDA graphs on CUDA)."""
     json: Path = Path("outputs/wm_eval/wm_eval.json")
@@ -222,12 +224,12 @@ def _wm_eval(args: WmEval) -> None:
     from physmani_ms.config_overrides import parse_overrides
     from physmani_ms.tasks import ALL_ENV_IDS
     from physmani_ms.world_model.config import SET_EXAMPLE
-    from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, run_wm_eval
+    from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, default_methods, run_wm_eval
     from physmani_ms.world_model_eval.report import forecast_table
 
     settings = WorldModelEvalSettings(
         tuple(ALL_ENV_IDS) if args.all_tasks else tuple(args.env_ids), args.episodes, args.seed, args.horizon,
-        args.world_model_preset, args.frames, tuple(args.methods), args.compile,
+        args.world_model_preset, args.frames, tuple(args.methods) or default_methods(args.stream), args.compile,
         str(args.lpips_weights) if args.lpips_weights else None, args.stream,
         parse_overrides(args.world_model_set, SET_EXAMPLE))
     summary = run_wm_eval(settings, args.json)

@@ -63,7 +63,7 @@ def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
     for env_id, summary in combined["tasks"].items():
         assert summary["stream"] == "expert" and summary["seeds"] == [0]
         methods = summary["methods"]
-        assert set(methods) == {"ours", "static", "const_vel", "freegave_online", "ours_field"}
+        assert set(methods) == {"ours", "ours_action", "static", "const_vel", "freegave_online", "ours_field"}
         for name in ("ours", "freegave_online"):
             assert set(methods[name]) == {"h0", "h1", "h5", "ms_per_update", "collapses", "relocations"}
             assert set(methods[name]["h1"]) == {"psnr", "ssim", "logrmse", "target_psnr", "traj_err", "track_err"}
@@ -76,7 +76,8 @@ def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
         # Ours' tracking, against the simulator's pose of the cube (frame 0's cube pixels attached
         # to it): the centroid within 1 cm after every update, as measured on 60-frame streams.
         assert methods["ours"]["h0"]["traj_err"] < 0.01 and methods["ours"]["h0"]["traj_err_max"] < 0.015
-        assert set(methods["static"]) == set(methods["ours_field"]) == {"h1", "h5"}  # no fitting (and no state) of their own
+        assert set(methods["static"]) == set(methods["ours_field"]) == set(methods["ours_action"]) == {"h1", "h5"}  # no fitting (and no state) of their own
+        assert methods["ours_action"]["h5"]["psnr"] != methods["ours"]["h5"]["psnr"]  # the links on their plan
         # ours_field moves ours' own Gaussians on through f_vel, which static holds still and ours
         # moves along their track instead.
         assert methods["ours_field"]["h5"]["traj_err"] != methods["static"]["h5"]["traj_err"]
@@ -105,8 +106,11 @@ def test_wm_eval_resumes_from_finished_episodes(wm_eval_run, monkeypatch):
 
 
 @pytest.mark.parametrize("argv, line", [
-    (["--methods", "ours", "oracle"], "unknown method 'oracle'; allowed: ours, static, const_vel, freegave_online, ours_field"),
+    (["--methods", "ours", "oracle"], "unknown method 'oracle'; allowed: ours, ours_action, static, const_vel, freegave_online, ours_field"),
     (["--stream", "replayed"], "unknown stream 'replayed'; allowed: expert, scripted"),
+    (["--stream", "scripted", "--methods", "ours_action"],
+     "method 'ours_action' needs the expert's actions over the horizon; allowed with stream 'expert' and horizon <= 10, "
+     "not 'scripted' and 10"),
     (["--world-model-set", "update.lambda_pointz=3"],
      "unknown setting 'update.lambda_pointz'; allowed: update.velocity_iters, update.refine_iters, "),
     (["--set", "lambda_points=3"], "unknown setting 'lambda_points'; allowed: image_size, frame_dt, "),

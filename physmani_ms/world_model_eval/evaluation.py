@@ -7,8 +7,9 @@ observes frame k and forecasts k+1 ... k+horizon, and every forecast is scored a
 k+h at the model's resolution. The parts, each in one place:
 
 - **methods** (``FORECASTERS``, each a :class:`Forecaster`):
-  ``ours`` (:class:`WorldModel`), ``static`` (ours' current reconstruction held still, no
-  fitting of its own), ``const_vel`` (the target's observed, segmented centroid extrapolated at
+  ``ours`` (:class:`WorldModel`), ``ours_action`` (ours' updates forecast given the robot's
+  plan, the forward kinematics of the expert's next actions, :func:`streams.robot_plans`),
+  ``static`` (ours' current reconstruction held still, no fitting of its own), ``const_vel`` (the target's observed, segmented centroid extrapolated at
   its finite-difference velocity between frames k-1 and k), ``freegave_online``
   (:class:`FreeGaveOnline`) and ``ours_field`` (ours' own updates forecast through f_vel, the
   paper's forecast, where ``ours`` moves each body on at the rigid velocity of its own track);
@@ -46,12 +47,17 @@ from physmani_ms.world_model.rasterizer import Render
 from physmani_ms.world_model_eval import ground_truth, metrics
 from physmani_ms.world_model_eval.freegave import FreeGaveOnline
 from physmani_ms.world_model_eval.lpips import LPIPS
-from physmani_ms.world_model_eval.streams import STREAM_KINDS, Stream, record_stream
+from physmani_ms.world_model_eval.streams import PLAN_STEPS, STREAM_KINDS, Stream, record_stream, robot_plans
 
-METHODS = ("ours", "static", "const_vel", "freegave_online", "ours_field")
+METHODS = ("ours", "ours_action", "static", "const_vel", "freegave_online", "ours_field")
 REPORT_HORIZONS = (1, 5, 10)
 IMAGE_METRICS = ("psnr", "ssim", "logrmse", "target_psnr")
 LPIPS_NOTE = "skipped: no --lpips-weights file given (its backbone weights cannot be fetched offline, docs/background.md Sec. 2)"
+
+
+def default_methods(stream: str) -> tuple[str, ...]:
+    """Every method that a stream of kind ``stream`` allows: ``ours_action`` needs the expert's actions."""
+    return METHODS if stream == "expert" else tuple(m for m in METHODS if m != "ours_action")
 
 
 @dataclass
@@ -78,6 +84,9 @@ class WorldModelEvalSettings:
             raise ValueError(f"unknown stream {self.stream!r}; allowed: {', '.join(STREAM_KINDS)}")
         if self.episodes < 1 or self.horizon < 1:
             raise ValueError(f"episodes ({self.episodes}) and horizon ({self.horizon}) must be >= 1")
+        if "ours_action" in self.methods and (self.stream != "expert" or self.horizon > PLAN_STEPS):
+            raise ValueError(f"method 'ours_action' needs the expert's actions over the horizon; allowed with stream "
+                             f"'expert' and horizon <= {PLAN_STEPS}, not {self.stream!r} and {self.horizon}")
         if self.frames < self.horizon + 2:
             raise ValueError(f"frames={self.frames} must be at least horizon + 2 = {self.horizon + 2}")
 
@@ -214,10 +223,11 @@ class ModelForecaster(Forecaster):
     def now(self, k: int) -> Prediction:
         return Prediction(self.model.current().means[self.target].cpu(), self.attached.at(k))
 
-    def forecast(self, k: int, horizons: int, velocity: str | None = None) -> list[Prediction]:
-        """Its forecasts, by ``velocity`` (:meth:`WorldModel.predict`; default: the config's)."""
+    def forecast(self, k: int, horizons: int, velocity: str | None = None, robot=None) -> list[Prediction]:
+        """Its forecasts, by ``velocity`` and given the robot's plan ``robot``
+        (:meth:`WorldModel.predict`; default: the config's velocity, no plan)."""
         return [Prediction(f.means[self.target].cpu(), self.attached.at(k + h), self.model.render(f))
-                for h, f in enumerate(self.model.predict(horizons, self.truth.stream.dt, velocity), start=1)]
+                for h, f in enumerate(self.model.predict(horizons, self.truth.stream.dt, velocity, robot), start=1)]
 
 
 class StaticForecaster(Forecaster):
@@ -245,6 +255,24 @@ class FieldForecaster(Forecaster):
         return self.ours.forecast(k, horizons, velocity="field")
 
 
+class ActionForecaster(Forecaster):
+    """``ours``' own updates forecast given the robot's plan, the forward kinematics of the
+    expert's next targets with the joint PD's lag (:func:`robot_plans`): the links, and what the
+    model sees riding on them, follow the plan; the rest of the scene is ``ours``' forecast."""
+
+    def __init__(self, name: str, ours: ModelForecaster):
+        super().__init__(name)
+        self.ours = ours
+
+    def start(self, truth: EpisodeTruth, config: WorldModelConfig) -> None:
+        super().start(truth, config)
+        self.plans = robot_plans(truth.stream, PLAN_STEPS)
+
+    def forecast(self, k: int, horizons: int) -> list[Prediction]:
+        plan = {link: poses[:horizons + 1] for link, poses in self.plans[k].items()}
+        return self.ours.forecast(k, horizons, robot=plan)
+
+
 class ConstVelForecaster(Forecaster):
     """The target's observed centroid, extrapolated at its velocity between frames k-1 and k.
     Scored on frame 0's target pixels: their true centroid at frame 0 plus the observed
@@ -268,12 +296,14 @@ class ConstVelForecaster(Forecaster):
 
 
 def forecasters(methods) -> list[Forecaster]:
-    """The methods of a run, in the order they must step (``static`` and ``ours_field`` read
-    ``ours``' model, which runs, unscored, when only they are asked for)."""
+    """The methods of a run, in the order they must step (``ours_action``, ``static`` and
+    ``ours_field`` read ``ours``' model, which runs, unscored, when only they are asked for)."""
     out: list[Forecaster] = []
-    if {"ours", "static", "ours_field"} & set(methods):
+    if {"ours", "ours_action", "static", "ours_field"} & set(methods):
         ours = ModelForecaster("ours", WorldModel)
         out.append(ours)
+        if "ours_action" in methods:
+            out.append(ActionForecaster("ours_action", ours))
         if "static" in methods:
             out.append(StaticForecaster("static", ours))
         if "ours_field" in methods:

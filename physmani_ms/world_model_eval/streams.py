@@ -10,7 +10,10 @@ truth (:mod:`ground_truth`). Two kinds of stream (``STREAM_KINDS``):
   ``obs_mode="pointcloud"``, after a reset with the same seed (the scene's colours are drawn at
   reset, not held in the state), and each frame is ``RGBDFrame.from_maniskill_pointcloud`` of
   that observation, as the closed loop sees it. When the expert finishes early, the stream holds
-  its last action until it has ``num_frames`` frames.
+  its last action until it has ``num_frames`` frames. It also keeps the robot's joints at every
+  frame and the arm's ``pd_joint_pos`` target of every step, ``PLAN_STEPS`` steps past the last
+  frame too, from which :func:`robot_plans` gives each frame's plan of the links
+  (``WorldModel.predict(h, robot=...)``, ``wm-eval``'s ``ours_action``).
 - ``scripted``: ``rgb+depth+segmentation`` observations while the arm follows a slow sway in
   ``pd_joint_delta_pos`` (each of joints 1, 2 and 4 a sinusoid of period ``ARM_PERIOD`` s).
 
@@ -35,6 +38,7 @@ STREAM_KINDS = ("expert", "scripted")
 ARM_PERIOD = 2.0  # s
 ARM_JOINTS = (0, 1, 3)
 ARM_AMPLITUDE = 0.3  # fraction of the delta-position action range (0.1 rad per step)
+PLAN_STEPS = 10  # the expert's actions kept past a stream's last frame: a plan's longest horizon
 
 
 @dataclass
@@ -51,6 +55,8 @@ class Stream:
     body_ids: torch.Tensor | None = None
     poses: torch.Tensor | None = None
     robot_ids: torch.Tensor | None = None
+    joints: torch.Tensor | None = None  # [F, 9] the robot's joints (rad; fingers m) at each frame
+    actions: torch.Tensor | None = None  # [F - 1 + PLAN_STEPS, 7] the arm's target sent at frame k (taking it to k + 1)
 
     def target_mask(self, k: int) -> torch.Tensor:
         """[C, H, W] bool: frame k's moving-target pixels."""
@@ -103,7 +109,7 @@ def record_stream(env_id: str, seed: int, num_frames: int, kind: str = "expert")
     if kind not in STREAM_KINDS:
         raise ValueError(f"unknown stream {kind!r}; allowed: {', '.join(STREAM_KINDS)}")
     if kind == "expert":
-        return _replay(env_id, seed, expert_states(env_id, seed, num_frames))
+        return _replay(env_id, seed, *expert_states(env_id, seed, num_frames))
     env = gym.make(env_id, obs_mode="rgb+depth+segmentation", control_mode="pd_joint_delta_pos", num_envs=1)
     try:
         obs, _ = env.reset(seed=seed)
@@ -125,20 +131,23 @@ class _Full(Exception):
 
 
 class _StateRecorder(gym.Wrapper):
-    """Keeps the env state after every step (and after reset); stops the episode at ``limit``."""
+    """Keeps the env state after every step (and after reset) up to ``limit`` states, and every
+    step's arm target; stops the episode once it has ``limit`` states and ``extra`` more targets."""
 
-    def __init__(self, env: gym.Env, limit: int):
+    def __init__(self, env: gym.Env, limit: int, extra: int):
         super().__init__(env)
-        self.limit, self.states, self.last_action = limit, [], None
+        self.limit, self.extra, self.states, self.actions, self.last_action = limit, extra, [], [], None
 
     def keep(self) -> None:
-        self.states.append(_clone(self.env.unwrapped.get_state_dict()))
-        if len(self.states) >= self.limit:
+        if len(self.states) < self.limit:
+            self.states.append(_clone(self.env.unwrapped.get_state_dict()))
+        if len(self.states) >= self.limit and len(self.actions) >= self.limit - 1 + self.extra:
             raise _Full
 
     def step(self, action):
         out = self.env.step(action)
         self.last_action = action
+        self.actions.append(torch.as_tensor(action, dtype=torch.float32).reshape(-1)[:7].clone())
         self.keep()
         return out
 
@@ -147,13 +156,14 @@ def _clone(state):
     return {k: _clone(v) for k, v in state.items()} if isinstance(state, dict) else state.clone()
 
 
-def expert_states(env_id: str, seed: int, num_frames: int) -> list[dict]:
+def expert_states(env_id: str, seed: int, num_frames: int) -> tuple[list[dict], torch.Tensor]:
     """The env states (batched dicts, as ``set_state_dict`` takes them) of the first
-    ``num_frames`` frames of the expert's episode ``seed``."""
+    ``num_frames`` frames of the expert's episode ``seed``, and the arm targets [num_frames - 1 +
+    PLAN_STEPS, 7] of its steps from frame 0 on."""
     from physmani_ms.experts import expert_for
     from physmani_ms.tasks.envs import make_task_env
 
-    env = _StateRecorder(make_task_env(env_id), num_frames)
+    env = _StateRecorder(make_task_env(env_id), num_frames, PLAN_STEPS)
     try:
         env.reset(seed=seed)
         env.keep()
@@ -161,27 +171,30 @@ def expert_states(env_id: str, seed: int, num_frames: int) -> list[dict]:
         while True:  # the expert is done: hold its last command
             _, _, _, truncated, _ = env.step(env.last_action)
             if bool(truncated):
-                raise ValueError(f"{env_id} seed {seed}: the episode ends after {len(env.states)} frames; "
-                                 f"asked for {num_frames}")
+                raise ValueError(f"{env_id} seed {seed}: the episode ends after {len(env.states)} frames and "
+                                 f"{len(env.actions)} steps; asked for {num_frames} frames and "
+                                 f"{num_frames - 1 + PLAN_STEPS} steps")
     except _Full:
-        return env.states
+        return env.states, torch.stack(env.actions)
     finally:
         env.close()
 
 
-def _replay(env_id: str, seed: int, states: list[dict]) -> Stream:
-    """Render ``states`` of episode ``seed`` as ManiSkill point-cloud observations."""
+def _replay(env_id: str, seed: int, states: list[dict], actions: torch.Tensor) -> Stream:
+    """Render ``states`` of episode ``seed`` as ManiSkill point-cloud observations; the stream
+    keeps the expert's arm targets ``actions``."""
     env = gym.make(env_id, obs_mode="pointcloud", control_mode="pd_joint_pos", num_envs=1)
     try:
         env.reset(seed=seed)
         task = env.unwrapped
-        frames, poses = [], []
+        frames, poses, joints = [], [], []
         for state in states:
             task.set_state_dict(state)
             frames.append(RGBDFrame.from_maniskill_pointcloud(task.get_obs()))
             poses.append(body_poses(task)[1])
+            joints.append(task.agent.robot.get_qpos()[0].float().cpu())
         return Stream(env_id, seed, 1.0 / task.control_freq, int(task.moving_target.per_scene_id[0]), frames,
-                      body_poses(task)[0], torch.stack(poses), robot_ids(task))
+                      body_poses(task)[0], torch.stack(poses), robot_ids(task), torch.stack(joints), actions)
     finally:
         env.close()
 
@@ -190,9 +203,36 @@ def cached_stream(cache_dir: Path, env_id: str, seed: int, num_frames: int) -> S
     """:func:`record_stream`'s expert stream, kept as ``<cache_dir>/<env_id>_seed<S>_f<frames>.pt``
     (written atomically) and read back on a rerun."""
     path = Path(cache_dir) / f"{env_id}_seed{seed}_f{num_frames}.pt"
-    if path.exists():
-        return torch.load(path, weights_only=False)
+    if path.exists() and (stream := torch.load(path, weights_only=False)).actions is not None:
+        return stream  # a stream recorded before actions were kept is recorded again
     stream = record_stream(env_id, seed, num_frames)
     with atomic_path(path) as tmp:
         torch.save(stream, tmp)
     return stream
+
+
+def robot_plans(stream: Stream, horizon: int) -> list[dict[int, torch.Tensor]]:
+    """For each frame k of an expert stream, the robot's plan of its next ``horizon`` steps
+    (``WorldModel.predict(horizon, robot=...)``): each link's world poses [horizon + 1, 7] by
+    ``ArmPlanner.planned_link_poses`` from the frame's joints and the expert's targets, those it
+    had sent (up to two) and the next ``horizon``."""
+    from physmani_ms.experts.planning import ArmPlanner
+    from physmani_ms.tasks.envs import make_task_env
+
+    if stream.actions is None or stream.joints is None:
+        raise ValueError(f"stream {stream.env_id} seed {stream.seed} has no recorded actions; allowed: an expert stream")
+    if len(stream.actions) < len(stream.frames) - 1 + horizon:
+        raise ValueError(f"stream {stream.env_id} seed {stream.seed} keeps {len(stream.actions) - len(stream.frames) + 1} "
+                         f"actions past its last frame; a horizon of {horizon} needs that many (allowed: <= PLAN_STEPS)")
+    env = make_task_env(stream.env_id)
+    try:
+        env.reset(seed=stream.seed)
+        planner = ArmPlanner(env.unwrapped)
+        plans = []
+        for k, joints in enumerate(stream.joints):
+            sent = stream.actions[max(0, k - 2):k] if k > 0 else joints[None, :7]
+            plan = planner.planned_link_poses(joints.numpy(), sent.numpy(), stream.actions[k:k + horizon].numpy())
+            plans.append({link: torch.as_tensor(poses, dtype=torch.float32) for link, poses in plan.items()})
+        return plans
+    finally:
+        env.close()
