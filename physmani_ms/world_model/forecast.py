@@ -71,10 +71,8 @@ def riders(history: list[Forecast], labels: torch.Tensor, links: list[int], reac
         if not bool(on_link.any()):
             continue
         motions = [rigid_fit(state.means.cpu()[on_link], now[on_link]) for state in history[:-1]]
-        for label in labels.unique().tolist():
+        for label in sorted(set(labels.unique().tolist()) - set(links)):
             mine = labels.cpu() == label
-            if label in links:
-                continue
             centres = [state.means.cpu()[mine].mean(0) for state in history]
             if float((centres[-1] - centres[0]).norm()) < min_move:
                 continue
@@ -150,8 +148,9 @@ class ForecastStage:
         if plan is not None:
             bodies, poses = plan
             now = self.current()
-            out = [Forecast(s.time, *bodies.place(s.means, s.quats, bodies.carry(now.means, now.quats, bodies.pose_table(
-                {i: p[k + 1] for i, p in poses.items()})))) for k, s in enumerate(out)]
+            for k, ahead in enumerate(out):
+                carried = bodies.carry(now.means, now.quats, bodies.pose_table({i: p[k + 1] for i, p in poses.items()}))
+                out[k] = Forecast(ahead.time, *bodies.place(ahead.means, ahead.quats, carried))
         return out
 
     def _plan(self, robot: PoseMap | None, horizon_steps: int) -> tuple[KnownBodies, PoseMap] | None:
