@@ -112,20 +112,22 @@ class ArmPlanner:
 
     def tcp_pose(self, arm_qpos: np.ndarray) -> sapien.Pose:
         """Forward kinematics: the TCP's world pose at joint positions ``arm_qpos`` [7]."""
-        model = self.planner.pinocchio_model
-        model.compute_forward_kinematics(self._full(arm_qpos))
-        local = model.get_link_pose(self._tcp_index)
+        self.planner.pinocchio_model.compute_forward_kinematics(self._full(arm_qpos))
+        return self._world_pose(self._tcp_index)
+
+    def _world_pose(self, index: int) -> sapien.Pose:
+        """The world pose of mplib's link ``index`` at the last forward kinematics computed."""
+        local = self.planner.pinocchio_model.get_link_pose(index)
         return self.base * sapien.Pose(p=local[:3], q=local[3:])
 
     def link_poses(self, qpos: np.ndarray) -> dict[int, np.ndarray]:
         """Forward kinematics of every link at the robot's whole joint vector ``qpos`` [9] (arm
         and fingers, in ``robot.get_qpos()``'s order): segmentation id of each link -> its world
         pose [7] (p xyz, q wxyz). One step of the robot's plan for ``WorldModel.predict``."""
-        model = self.planner.pinocchio_model
-        model.compute_forward_kinematics(np.asarray(qpos, dtype=np.float64))
+        self.planner.pinocchio_model.compute_forward_kinematics(np.asarray(qpos, dtype=np.float64))
         poses = {}
         for link in self.env.agent.robot.get_links():
-            pose = self.base * sapien.Pose(*np.split(model.get_link_pose(self.planner.link_name_2_idx[link.get_name()]), [3]))
+            pose = self._world_pose(self.planner.link_name_2_idx[link.get_name()])
             poses[int(link.per_scene_id[0])] = np.concatenate([pose.p, pose.q])
         return poses
 

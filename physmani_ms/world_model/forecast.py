@@ -25,7 +25,7 @@ from physmani_ms.world_model.config import FORECAST_VELOCITIES
 from physmani_ms.world_model.integrator import integrate
 from physmani_ms.world_model.known_bodies import KnownBodies, PoseMap
 from physmani_ms.world_model.rasterizer import Render, render
-from physmani_ms.world_model.rigid_fit import rigid_fit
+from physmani_ms.world_model.rigid_fit import group_means, rigid_fit, rigid_fits
 
 Twists = dict[int, tuple[torch.Tensor, torch.Tensor]]  # id -> (angular velocity [3] rad/s, velocity [3] m/s)
 
@@ -40,18 +40,17 @@ class Forecast(NamedTuple):
 
 def track_twists(first: Forecast, last: Forecast, labels: torch.Tensor) -> Twists:
     """Per segmentation id of ``labels`` [N], the constant rigid velocity that carries its
-    Gaussians from ``first`` to ``last`` (:func:`rigid_fit` of one onto the other, over the time
+    Gaussians from ``first`` to ``last`` (:func:`rigid_fits` of one onto the other, over the time
     between them): angular velocity [3] (a world-frame rotation vector per second, about the id's
     centroid) and the centroid's velocity [3] (m/s). Empty if no time passed between them."""
     span = last.time - first.time
     if span <= 0:
         return {}
-    twists = {}
-    for label in labels.unique().tolist():
-        mine = labels == label
-        before, after = first.means[mine].cpu(), last.means[mine].cpu()
-        twists[label] = (quat_to_rotvec(rigid_fit(before, after)[0]) / span, (after.mean(0) - before.mean(0)) / span)
-    return twists
+    ids, groups = torch.unique(labels.cpu(), return_inverse=True)
+    before, after = first.means.cpu(), last.means.cpu()
+    turns, _ = rigid_fits(before, after, groups, len(ids))
+    moves = group_means(after, groups, len(ids)) - group_means(before, groups, len(ids))
+    return {label: (quat_to_rotvec(q) / span, move / span) for label, q, move in zip(ids.tolist(), turns, moves)}
 
 
 def riders(history: list[Forecast], labels: torch.Tensor, links: list[int], reach: float = 0.05,
@@ -64,21 +63,21 @@ def riders(history: list[Forecast], labels: torch.Tensor, links: list[int], reac
     within ``reach`` (m) of one of the link's. Of several such links, the one that carries it best."""
     if len(history) < 2:
         return {}
-    now = history[-1].means.cpu()
+    labels, states = labels.cpu(), [state.means.cpu() for state in history]
+    now = states[-1]
+    centres = {label: [means[labels == label].mean(0) for means in states]
+               for label in sorted(set(labels.unique().tolist()) - set(links))}
+    moved = {label: c for label, c in centres.items() if float((c[-1] - c[0]).norm()) >= min_move}
     found: dict[int, tuple[float, int]] = {}
     for link in links:
-        on_link = labels.cpu() == link
-        if not bool(on_link.any()):
+        on_link = labels == link
+        if not bool(on_link.any()) or not moved:
             continue
-        motions = [rigid_fit(state.means.cpu()[on_link], now[on_link]) for state in history[:-1]]
-        for label in sorted(set(labels.unique().tolist()) - set(links)):
-            mine = labels.cpu() == label
-            centres = [state.means.cpu()[mine].mean(0) for state in history]
-            if float((centres[-1] - centres[0]).norm()) < min_move:
+        motions = [rigid_fit(means[on_link], now[on_link]) for means in states[:-1]]
+        for label, c in moved.items():
+            if float(torch.cdist(now[labels == label], now[on_link]).min()) > reach:
                 continue
-            if float(torch.cdist(now[mine], now[on_link]).min()) > reach:
-                continue
-            miss = max(float((quat_to_matrix(q) @ c + t - centres[-1]).norm()) for (q, t), c in zip(motions, centres))
+            miss = max(float((quat_to_matrix(q) @ then + t - c[-1]).norm()) for (q, t), then in zip(motions, c))
             if miss <= tolerance and miss < found.get(label, (float("inf"), 0))[0]:
                 found[label] = (miss, link)
     return {label: link for label, (_, link) in found.items()}
@@ -130,7 +129,7 @@ class ForecastStage:
         mode = self.config.forecast_velocity if velocity is None else velocity
         if mode not in FORECAST_VELOCITIES:
             raise ValueError(f"unknown forecast velocity {mode!r}; allowed: {', '.join(FORECAST_VELOCITIES)}")
-        state = self.current()
+        state = now = self.current()
         held = self.field.from_codes(self.codes(), self.time) if mode == "held" else None
         twists = self.track_twists() if mode == "track" else None
         known = self.known.mask[:, None]
@@ -147,7 +146,6 @@ class ForecastStage:
             out.append(state)
         if plan is not None:
             bodies, poses = plan
-            now = self.current()
             for k, ahead in enumerate(out):
                 carried = bodies.carry(now.means, now.quats, bodies.pose_table({i: p[k + 1] for i, p in poses.items()}))
                 out[k] = Forecast(ahead.time, *bodies.place(ahead.means, ahead.quats, carried))

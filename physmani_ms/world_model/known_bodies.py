@@ -1,10 +1,10 @@
 """Bodies whose motion the world model is told rather than learns: a robot's links, whose poses
 come from forward kinematics of ``qpos`` (``env.unwrapped.agent.robot.links``).
 
-Their Gaussians (found by segmentation id) are carried rigidly by each body's pose change instead
-of through ``f_vel``, and forecasts hold them where they are; a forecast given the robot's plan
-(``WorldModel.predict(h, robot=...)``) carries its links by the same rigid pose change. Poses are [7]: ``p xyz`` (m, world
-frame) then ``q wxyz``.
+Their Gaussians (found by segmentation id) are carried rigidly by each body's pose change instead of
+through ``f_vel``, and forecasts hold them where they are; a forecast given the robot's plan
+(``WorldModel.predict(h, robot=...)``) carries its links by the same rigid pose change. Poses are
+[7]: ``p xyz`` (m, world frame) then ``q wxyz``.
 """
 
 from __future__ import annotations

@@ -51,7 +51,7 @@ from physmani_ms.world_model.forecast import Forecast, ForecastStage
 from physmani_ms.world_model.gaussians import Gaussians, RGBDFrame, as_frame, resample
 from physmani_ms.world_model.known_bodies import KnownBodies, PoseMap, check_known_poses
 from physmani_ms.world_model.recovery import RecoveryStage
-from physmani_ms.world_model.rigid_fit import rigid_fit
+from physmani_ms.world_model.rigid_fit import rigid_fits
 from physmani_ms.world_model.update import UpdateStage
 from physmani_ms.world_model.velocity_field import LabelCodes, VelocityField
 
@@ -202,8 +202,10 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
     def _offsets_now(self) -> dict[int, torch.Tensor]:
         """Each id's points offset (:attr:`point_offsets`, measured in the world frame at the
         canonical frame) turned by the rotation [3, 3] that best carries the id's canonical
-        Gaussians onto its present ones (:func:`rigid_fit`): the offset sits in the body, so a
+        Gaussians onto its present ones (:func:`rigid_fits`): the offset sits in the body, so a
         body that has turned since (Place Cup's branch, by 1.3 rad in 3 s) carries it round."""
         means, canonical, labels = self.gaussians.means.detach().cpu(), self.canonical_means.cpu(), self.gaussians.labels.cpu()
-        return {label: quat_to_matrix(rigid_fit(canonical[labels == label], means[labels == label])[0]) @ offset
-                for label, offset in self.point_offsets.items()}
+        ids = torch.tensor(sorted(self.point_offsets), dtype=labels.dtype)
+        rows = torch.isin(labels, ids)
+        turns, _ = rigid_fits(canonical[rows], means[rows], torch.searchsorted(ids, labels[rows]), len(ids))
+        return {label: quat_to_matrix(q) @ self.point_offsets[label] for label, q in zip(ids.tolist(), turns)}

@@ -6,11 +6,11 @@ with the simulator's body poses. Each method starts on frame 0; then, at every f
 observes frame k and forecasts k+1 ... k+horizon, and every forecast is scored against frame
 k+h at the model's resolution. The parts, each in one place:
 
-- **methods** (``FORECASTERS``, each a :class:`Forecaster`):
-  ``ours`` (:class:`WorldModel`), ``ours_action`` (ours' updates forecast given the robot's
-  plan, the forward kinematics of the expert's next actions, :func:`streams.robot_plans`),
-  ``static`` (ours' current reconstruction held still, no fitting of its own), ``const_vel`` (the target's observed, segmented centroid extrapolated at
-  its finite-difference velocity between frames k-1 and k), ``freegave_online``
+- **methods** (``FORECASTERS``, each a :class:`Forecaster`): ``ours`` (:class:`WorldModel`),
+  ``ours_action`` (ours' updates forecast given the robot's plan, the forward kinematics of the
+  expert's next actions, :func:`streams.robot_plans`), ``static`` (ours' current reconstruction
+  held still, no fitting of its own), ``const_vel`` (the target's observed, segmented centroid
+  extrapolated at its finite-difference velocity between frames k-1 and k), ``freegave_online``
   (:class:`FreeGaveOnline`) and ``ours_field`` (ours' own updates forecast through f_vel, the
   paper's forecast, where ``ours`` moves each body on at the rigid velocity of its own track);
 - **truth** (:class:`EpisodeTruth`): the points a method predicts (a model's target Gaussians;
