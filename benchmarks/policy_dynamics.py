@@ -1,4 +1,4 @@
-"""The policy's dynamics sources compared on the same validation keyframes: ``none``, ``oracle``
+"""The policy's dynamics sources compared on the same validation samples: ``none``, ``oracle``
 and ``world_model`` (paper Table 4's question, at CPU scale), with inference time per keyframe
 in one process, the world model's own update time reported apart.
 
@@ -9,8 +9,8 @@ Protocol (everything resumes: runs continue from ``last.pt``, features are cache
 3. stage 2, ``--stage2-steps`` on those train demos from the stage-1 ``best.pt``, once per
    source: ``oracle``, ``world_model``, and ``none`` (the control: the backbone fine-tuned as
    long, on the same demos, at the same 0.1x lr);
-4. each ``best.pt`` (stage 1's too) on the same val keyframes: position (cm), rotation (deg),
-   openness accuracy and ms per keyframe (batch 8, flow noise fixed).
+4. each ``best.pt`` (stage 1's too) on the same val samples (``policy/validation.py``): waypoint
+   position (cm), rotation (deg), openness accuracy and ms per sample (batch 8, noise fixed).
 
     .venv/bin/python benchmarks/policy_dynamics.py [--data outputs/demos]
         [--env-ids PhysManiPickCube-v1 PhysManiInsertPeg-v1] [--train-episodes 20] [--val-episodes 10]
@@ -27,12 +27,12 @@ from pathlib import Path
 
 import torch
 
-from physmani_ms.data.dataset import DemoDataset
 from physmani_ms.policy.config import policy_config
 from physmani_ms.world_model.config import world_model_config
 from physmani_ms.policy.features import cost_table, world_model_dir
 from physmani_ms.policy.checkpoint import load_policy
-from physmani_ms.policy.train import keypose_errors, train, write_features
+from physmani_ms.policy.train import demo_split, policy_errors, train, write_features
+from physmani_ms.policy.validation import draw_samples
 
 from bench_report import machine, write_report
 
@@ -63,27 +63,28 @@ def main() -> None:
               episodes=episodes, init=stage1 / "best.pt")
         runs[f"stage 2 ({source})"] = run
 
-    val = DemoDataset(args.data, "val", args.env_ids, history=3, episodes=args.val_episodes)
+    val = demo_split(base, args.data, "val", args.env_ids, args.val_episodes)
+    indices = draw_samples(len(val), base.val_samples)
     rows = {}
     for name, run in runs.items():
         model = load_policy(run / "best.pt")
-        write_features(model.config, val.samples)
-        rows[name] = dict(keypose_errors(model, val, 8, torch.device("cpu")), run=str(run),
+        write_features(model.config, [val.samples[i] for i in indices])
+        rows[name] = dict(policy_errors(model, val, indices, 8, torch.device("cpu")), run=str(run),
                           dynamics=model.config.dynamics)
-    backbone_ms = rows["stage 2 (none)"]["ms_per_keyframe"]
+    backbone_ms = rows["stage 2 (none)"]["ms_per_sample"]
     task_dirs = sorted({task_dir for task_dir, _, _ in val.samples})
     where = machine()
     lines = [f"# Policy dynamics sources, {', '.join(args.env_ids)} ({where})", "",
              f"Stage 1: {args.stage1_steps} steps on every train demo; stage 2: {args.stage2_steps} steps on the "
              f"first {args.train_episodes} train demos per task. Validation: the first {args.val_episodes} val demos "
-             f"per task, {len(val)} keyframes.", "",
-             "| policy (`best.pt`) | position | rotation | openness | ms / keyframe | x backbone |",
+             f"per task, {len(indices)} samples.", "",
+             "| policy (`best.pt`) | position | rotation | openness | ms / sample | x backbone |",
              "|---|---|---|---|---|---|"]
     for name, row in rows.items():
         lines.append(f"| {name} | {row['position_cm']:.1f} cm | {row['rotation_deg']:.1f} deg | "
-                     f"{100 * row['openness_accuracy']:.1f}% | {row['ms_per_keyframe']:.0f} | "
-                     f"{row['ms_per_keyframe'] / backbone_ms:.2f} |")
-    lines += ["", "World-model features (the world model's own time, not in the ms / keyframe above):", "",
+                     f"{100 * row['openness']:.1f}% | {row['ms_per_sample']:.0f} | "
+                     f"{row['ms_per_sample'] / backbone_ms:.2f} |")
+    lines += ["", "World-model features (the world model's own time, not in the ms / sample above):", "",
               cost_table(task_dirs, base.world_model)]
     write_report(args.out, "policy_dynamics", dict(
         vars(args) | dict(data=str(args.data), runs=str(args.runs), out=str(args.out)), machine=where, rows=rows,

@@ -112,8 +112,9 @@ class EvalCheckpoints:
 
 @dataclass
 class Train:
-    """Train the keypose policy on demo datasets (multi-task); RUN/ gets last.pt, best.pt (lowest
-    validation loss), log.json and loss.png. --resume continues a killed run."""
+    """Train the timed-action policy on demo datasets (multi-task); RUN/ gets last.pt, best.pt
+    (lowest validation position error), log.json (with the reference predictors' errors on the
+    same val samples) and loss.png. --resume continues a killed run."""
 
     data: Path = Path("outputs/demos")
     """Dataset root (physmani-ms collect --out), with observations.h5 keyframes."""
@@ -131,6 +132,10 @@ class Train:
     """Train on the first N train-split episodes per task (default: all)."""
     val_episodes: int | None = None
     """Validate on the first N val-split episodes per task (default: all)."""
+    action: str = "chunk"
+    """chunk (the J commanded targets of the next steps) or keypose (the next keypose and its step offset)."""
+    horizon: int | None = None
+    """chunk: J, the waypoints per query (default: the preset's, 16)."""
     head: str = "flow"
     """flow (3DFA's rectified flow) or ddpm (3D Diffuser Actor's denoising diffusion)."""
     clip_weights: str | None = None
@@ -280,17 +285,20 @@ def _train(args: Train) -> None:
 
     if args.dynamics != "world_model" and (args.world_model_preset != "small" or args.world_model_set):
         raise ValueError(f"--world-model-preset and --world-model-set apply to --dynamics world_model, not {args.dynamics!r}")
-    overrides = dict(dynamics=args.dynamics, head=args.head, clip_weights=args.clip_weights, clip_vocab=args.clip_vocab,
+    overrides = dict(dynamics=args.dynamics, action=args.action, head=args.head, clip_weights=args.clip_weights, clip_vocab=args.clip_vocab,
                      world_model=world_model_from_flags(args.world_model_preset, args.world_model_set))
-    overrides |= {} if args.steps is None else dict(steps=args.steps)
+    overrides |= {k: getattr(args, k) for k in ("steps", "horizon") if getattr(args, k) is not None}
     log = train(policy_config(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume,
                 init=args.init, episodes=(args.train_episodes, args.val_episodes))
     val = log["val"][-1]["loss"] if log["val"] else float("nan")
     print(f"trained {log['train'][-1]['step'] if log['train'] else 0} steps; last val loss {val:.4f}; run: {args.out}")
-    if "val_keyposes" in log:
-        k = log["val_keyposes"]
-        print(f"best.pt on val: position {k['position_cm']:.2f} cm, rotation {k['rotation_deg']:.1f} deg, "
-              f"openness {100 * k['openness_accuracy']:.0f}%, {k['ms_per_keyframe']:.0f} ms per keyframe")
+    if "validation" in log:
+        rows = {"best.pt": log["validation"]["policy"], **log["validation"]["references"]}
+        print(f"on {log['validation']['policy']['samples']} val samples ({log['validation']['policy']['ms_per_sample']:.0f} "
+              "ms per sample for best.pt):")
+        for name, e in rows.items():
+            print(f"  {name:16s} position {e['position_cm']:6.2f} cm, rotation {e['rotation_deg']:5.1f} deg, "
+                  f"openness {100 * e['openness']:3.0f}%")
 
 
 def _wm_features(args: WmFeatures) -> None:

@@ -1,4 +1,4 @@
-"""The keypose policy: rotations against scipy, 3D RoPE against its closed form, density sampling
+"""The timed-action policy: rotations against scipy, 3D RoPE against its closed form, density sampling
 against brute force, the demo keyframe against the live point-cloud observation at the same env
 state, the flow integration against an exact straight-line velocity, and training: a resumed run
 ends with the weights of an uninterrupted one, and the loss falls on a batch it fits."""
@@ -17,16 +17,16 @@ from scipy.spatial.transform import Rotation
 from conftest import copy_demos
 from physmani_ms.cli import main
 from physmani_ms.data.dataset import DemoDataset
-from physmani_ms.policy.config import policy_config
+from physmani_ms.policy.config import OFFSET_SCALE, policy_config
 from physmani_ms.policy.layers import density_sample, rope_3d
-from physmani_ms.policy.model import KeyposePolicy
+from physmani_ms.policy.model import ActionPolicy
 from physmani_ms.policy.observation import from_keyframe, from_pointcloud_obs
 from physmani_ms.rotations import matrix_to_quat, quat_to_6d, sixd_to_quat
 from physmani_ms.policy.checkpoint import load_checkpoint
-from physmani_ms.policy.train import make_batch, train
+from physmani_ms.policy.train import demo_split, make_batch, train
 
 ENV_ID = "PhysManiPickCube-v1"
-TINY = dict(dim=12, heads=2, encoder_widths=(8, 8, 8), batch_size=2, val_every=2, checkpoint_every=2)
+TINY = dict(dim=12, heads=2, encoder_widths=(8, 8, 8), batch_size=2, val_every=2, checkpoint_every=2, horizon=4)
 
 
 @pytest.fixture(scope="module")
@@ -118,25 +118,33 @@ def test_a_state_observation_is_refused_in_one_line():
         from_pointcloud_obs({"agent": {}, "extra": {}})
 
 
-def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch):
+@pytest.mark.parametrize("action", ["chunk", "keypose"])
+def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch, action):
     """With the velocity of the straight path from a known x_0 (v = (x_t - x_0) / t, which is
-    eps - x_0 along x_t = (1 - t) x_0 + t eps), ten Euler steps from noise end at x_0: the
-    keypose comes back at its world position and rotation."""
-    model = KeyposePolicy(policy_config("small", **TINY))
-    rotation = Rotation.from_euler("xyz", [0.3, -0.5, 2.0])
-    keypose = torch.tensor([[0.1, -0.2, 0.15, *_wxyz(rotation), 1.0]], dtype=torch.float32)
-    x0 = model.encode_action(keypose)
+    eps - x_0 along x_t = (1 - t) x_0 + t eps), ten Euler steps from noise end at x_0: every
+    waypoint comes back at its world position and rotation, a chunk at offsets 1 ... J and a
+    keypose at the offset its readout gives (11.4 steps -> 11)."""
+    model = ActionPolicy(policy_config("small", action=action, **TINY))
+    j = 4 if action == "chunk" else 1
+    rotations = Rotation.from_euler("xyz", [[0.3, -0.5, 2.0 + 0.2 * i] for i in range(j)])
+    waypoints = torch.tensor([[[0.1 + 0.01 * i, -0.2, 0.15, *_wxyz(rotations[i]), float(i % 2)] for i in range(j)]],
+                             dtype=torch.float32)
+    x0 = model.encode_action(waypoints)
 
     def exact(ctx, x_t, t):
-        return (x_t - x0) / t[:, None], torch.full((x_t.shape[0],), 5.0)
+        offset = None if action == "chunk" else torch.full((x_t.shape[0],), 11.4 / OFFSET_SCALE)
+        return (x_t - x0) / t[:, None, None], 10 * (waypoints[..., 7] - 0.5).expand(x_t.shape[0], -1), offset
 
     monkeypatch.setattr(model, "context", lambda obs, instructions: {})
     monkeypatch.setattr(model, "predict", exact)
     obs = type("Obs", (), dict(rgb=torch.zeros(1), xyz=torch.zeros(1)))()
-    out = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))[0]
-    np.testing.assert_allclose(out[:3].numpy(), keypose[0, :3].numpy(), atol=1e-5)
-    assert abs(abs(float(np.dot(out[3:7].numpy(), keypose[0, 3:7].numpy()))) - 1) < 1e-6
-    assert out[7] == 1.0
+    out, offsets = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))
+    assert out.shape == (1, j, 8)
+    np.testing.assert_allclose(out[0, :, :3].numpy(), waypoints[0, :, :3].numpy(), atol=1e-5)
+    dots = np.abs((out[0, :, 3:7].numpy() * waypoints[0, :, 3:7].numpy()).sum(-1))
+    np.testing.assert_allclose(dots, 1, atol=1e-6)
+    assert torch.equal(out[0, :, 7], waypoints[0, :, 7])
+    assert offsets.tolist() == ([[1, 2, 3, 4]] if action == "chunk" else [[11]])
 
 
 def _weights(path):
@@ -161,26 +169,30 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tm
               progress=False)
 
 
-@pytest.mark.parametrize("head", ["flow", "ddpm"])
-def test_training_fits_a_batch(dataset, head):
+@pytest.mark.parametrize("head, action", [("flow", "chunk"), ("ddpm", "chunk"), ("flow", "keypose")])
+def test_training_fits_a_batch(dataset, head, action):
     """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
-    either head over the same trunk."""
+    either head over the same trunk, for a chunk of waypoints and for a keypose with its offset."""
     torch.manual_seed(0)
-    model = KeyposePolicy(policy_config("small", head=head, **TINY))
-    batch = make_batch(DemoDataset(dataset, "train", history=3), [0, 1, 2, 3], torch.device("cpu"))
+    config = policy_config("small", head=head, action=action, **TINY)
+    model = ActionPolicy(config)
+    batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1, 2, 3], torch.device("cpu"))
+    assert batch.waypoints.shape == (4, 4 if action == "chunk" else 1, 8)
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
 
     def loss():
-        return model(batch.obs, batch.instructions, batch.keyposes, model.draw_noise(4, torch.Generator().manual_seed(0)))[0]
+        noise = model.draw_noise(4, torch.Generator().manual_seed(0))
+        return model(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets)
 
     with torch.no_grad():
-        before = float(loss())
+        before, parts = loss()
+    assert ("offset" in parts) == (action == "keypose")
     for _ in range(60):
         optimizer.zero_grad()
-        loss().backward()
+        loss()[0].backward()
         optimizer.step()
     with torch.no_grad():
-        assert float(loss()) < 0.5 * before
+        assert float(loss()[0]) < 0.5 * float(before)
 
 
 @pytest.mark.parametrize("argv, needle", [
@@ -218,36 +230,45 @@ def test_a_checkpoint_is_refused_for_a_task_it_was_not_trained_on(dataset, tmp_p
     assert "is not a physmani-ms policy checkpoint" in capsys.readouterr().err
 
 
-def test_keypose_errors_are_the_closed_form_offsets(dataset, monkeypatch):
-    """A policy that answers each target moved by 3 cm along x, turned by 10 deg about z and
-    with the gripper flipped: 3 cm, 10 deg and 0% openness accuracy."""
+@pytest.mark.parametrize("action", ["chunk", "keypose"])
+def test_policy_errors_are_the_closed_form_offsets(dataset, monkeypatch, action):
+    """A policy that answers every waypoint moved by 3 cm along x, turned by 10 deg about z, with
+    the gripper flipped and (keypose) its offset 2 steps late: 3 cm, 10 deg and 0% openness at
+    every waypoint index, and 2 steps."""
     from physmani_ms.policy import train as train_module
 
-    val = DemoDataset(dataset, "train", history=3)
+    config = policy_config("small", action=action, **TINY)
+    val = demo_split(config, dataset, "train", [ENV_ID], None)
     targets = {}
+    turn = Rotation.from_euler("z", 10, degrees=True)
 
     def answer(obs, instructions, generator=None):
-        target = targets["batch"]
-        turn = torch.tensor(_wxyz(Rotation.from_euler("z", 10, degrees=True)), dtype=torch.float32)
-        w1, v1 = turn[0], turn[1:]
-        w2, v2 = target[:, 3], target[:, 4:7]
-        q = torch.cat([(w1 * w2 - (v1 * v2).sum(-1))[:, None], w1 * v2 + w2[:, None] * v1 + torch.cross(v1.expand_as(v2), v2, dim=-1)], 1)
-        return torch.cat([target[:, :3] + torch.tensor([0.03, 0, 0]), q, 1 - target[:, 7:]], dim=1)
+        target, offsets = targets["batch"].waypoints, targets["batch"].offsets
+        turned = (turn * Rotation.from_quat(np.roll(target[..., 3:7].reshape(-1, 4).numpy(), -1, axis=-1))).as_quat()
+        q = torch.tensor(np.roll(turned, 1, axis=-1).reshape(*target.shape[:2], 4), dtype=torch.float32)
+        moved = torch.cat([target[..., :3] + torch.tensor([0.03, 0, 0]), q, 1 - target[..., 7:]], dim=-1)
+        k = torch.arange(1, 5).expand(len(target), -1) if offsets is None else offsets[:, None] + 2
+        return moved, k
 
     real_batch = train_module.make_batch
 
-    def spy(dataset_, indices, device, dynamics="none"):
-        batch = real_batch(dataset_, indices, device, dynamics)
-        targets["batch"] = batch.keyposes
+    def spy(dataset_, indices, device, config_=None):
+        batch = real_batch(dataset_, indices, device, config_)
+        targets["batch"] = batch
         return batch
 
     monkeypatch.setattr(train_module, "make_batch", spy)
-    model = type("Stub", (), dict(select_action=staticmethod(answer), config=policy_config("small", **TINY)))()
-    errors = train_module.keypose_errors(model, val, 2, torch.device("cpu"))
-    assert errors["keyframes"] == len(val)
+    model = type("Stub", (), dict(select_action=staticmethod(answer), config=config))()
+    errors = train_module.policy_errors(model, val, list(range(len(val))), 2, torch.device("cpu"))
+    assert errors["samples"] == len(val)
     assert errors["position_cm"] == pytest.approx(3.0, abs=1e-4)
     assert errors["rotation_deg"] == pytest.approx(10.0, abs=1e-2)
-    assert errors["openness_accuracy"] == 0.0
+    np.testing.assert_allclose(errors["per_waypoint"]["position_cm"], 3.0, atol=1e-4)
+    assert len(errors["per_waypoint"]["rotation_deg"]) == (4 if action == "chunk" else 1)
+    assert errors["openness"] == 0.0
+    assert ("offset_steps" in errors) == (action == "keypose")
+    if action == "keypose":
+        assert errors["offset_steps"] == 2.0
 
 
 def test_future_aware_tokens_see_only_their_neighbourhood():
@@ -349,11 +370,11 @@ def _unprojected(depth_mm: np.ndarray, K: np.ndarray, extrinsic: np.ndarray) -> 
 
 
 def test_select_action_takes_the_pointcloud_observation_dict_as_it_is():
-    """``gym.make(id, obs_mode="pointcloud")``'s dict goes straight in, and gives the keypose of
+    """``gym.make(id, obs_mode="pointcloud")``'s dict goes straight in, and gives the chunk of
     its ``PolicyObservation`` (current TCP as the history) under the same noise. That observation
     is the scene's: its points are those of the same state's RGB-D images, unprojected here, and
     its colours and ids are theirs."""
-    model = KeyposePolicy(policy_config("small", **TINY)).eval()
+    model = ActionPolicy(policy_config("small", **TINY)).eval()
     env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
     images = gym.make(ENV_ID, obs_mode="rgb+depth+segmentation", control_mode="pd_joint_pos")
     try:
@@ -374,8 +395,48 @@ def test_select_action_takes_the_pointcloud_observation_dict_as_it_is():
         assert np.abs(built_obs.xyz[0, c].numpy()[both] - reference[both]).max() < 2e-3  # depth's 1 mm steps
         assert torch.equal(built_obs.rgb[0, c], camera["rgb"][0])
         assert torch.equal(built_obs.segmentation[0, c], camera["segmentation"][0, ..., 0].to(built_obs.segmentation.dtype))
-    direct = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))
-    built = model.select_action(from_pointcloud_obs(obs), ["pick up the cube"], torch.Generator().manual_seed(0))
-    assert direct.shape == (1, 8) and torch.equal(direct, built)
+    direct, offsets = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))
+    built, _ = model.select_action(from_pointcloud_obs(obs), ["pick up the cube"], torch.Generator().manual_seed(0))
+    assert direct.shape == (1, 4, 8) and torch.equal(direct, built) and offsets.tolist() == [[1, 2, 3, 4]]
     with pytest.raises(ValueError, match="^expected obs_mode='pointcloud' observations"):
         model.select_action({"agent": {}}, ["pick up the cube"])
+
+
+def test_a_checkpoint_answers_in_its_protocol_and_with_fixed_noise_the_same(tmp_path):
+    """In the closed loop a chunk checkpoint answers with its J waypoints at offsets 1 ... J. With
+    fixed noise (the default) the same observation gets the same chunk at every query, and another
+    episode seed another one; fresh noise gives another chunk at the next query. A protocol, chunk
+    length or query spacing other than the checkpoint's is refused in one line."""
+    from physmani_ms.eval.policies import make_policy
+
+    config = policy_config("small", **TINY)
+    torch.save(dict(config=config.to_dict(), model=ActionPolicy(config).state_dict(), tasks=[ENV_ID]),
+               tmp_path / "policy.pt")
+    path = str(tmp_path / "policy.pt")
+    env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
+    try:
+        obs, _ = env.reset(seed=0)
+        task = env.unwrapped
+    finally:
+        env.close()
+    proprio = from_pointcloud_obs(obs).proprio.expand(-1, 3, -1).numpy()
+
+    def answers(noise, seeds):
+        policy = make_policy(path, ENV_ID, "chunk", 4, noise=noise)
+        out = []
+        for seed in seeds:
+            policy.reset([seed], ENV_ID)
+            out += [policy.query(task, obs, [0], 0, proprio)[0] for _ in range(2)]
+        return out
+
+    first, again, other, _ = answers("fixed", [7, 8])
+    assert first.offsets.tolist() == [1, 2, 3, 4] and first.poses.shape == (4, 7)
+    assert np.array_equal(first.poses, again.poses) and not np.allclose(first.poses, other.poses)
+    fresh = answers("fresh", [7])
+    assert not np.allclose(fresh[0].poses, fresh[1].poses)
+    for args, needle in [(("keypose", 4), "was trained with action 'chunk', not 'keypose'; allowed: --action chunk"),
+                         (("chunk", 16), "was trained with horizon 4, not 16; allowed: --horizon 4")]:
+        with pytest.raises(ValueError, match=needle):
+            make_policy(path, ENV_ID, *args)
+    with pytest.raises(ValueError, match="was trained with query_every 10, not 5; allowed: --query-every 10"):
+        make_policy(path, ENV_ID, "chunk", 4, query_every=5)

@@ -13,7 +13,7 @@ from torch import nn
 
 from physmani_ms.policy.clip import Tokenizer, load_state_dict
 from physmani_ms.policy.config import policy_config
-from physmani_ms.policy.model import KeyposePolicy
+from physmani_ms.policy.model import ActionPolicy
 from physmani_ms.policy.observation import PolicyObservation
 
 TINY = dict(dim=12, heads=2, batch_size=2)
@@ -104,7 +104,7 @@ def _observation(b=2, side=32):
 
 def test_a_clip_checkpoint_loads_frozen_and_stays_frozen(clip_files):
     path, vocab, state = clip_files
-    model = KeyposePolicy(policy_config("small", clip_weights=str(path), clip_vocab=str(vocab), **TINY))
+    model = ActionPolicy(policy_config("small", clip_weights=str(path), clip_vocab=str(vocab), **TINY))
     trunk, text = model.encoder.trunk, model.clip_text
     assert torch.equal(trunk.layer3[5].conv3.weight, state["visual.layer3.5.conv3.weight"])
     assert torch.equal(getattr(trunk.layer1[0].downsample, "1").running_var, state["visual.layer1.0.downsample.1.running_var"])
@@ -115,8 +115,8 @@ def test_a_clip_checkpoint_loads_frozen_and_stays_frozen(clip_files):
     fpn = model.encoder.lateral8.weight.clone()
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-3)
     model.train()
-    keyposes = torch.tensor([[0.1, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0, 1.0]] * 2)
-    loss, _ = model(_observation(), ["pick up the cube", "insert the peg"], keyposes,
+    waypoints = torch.tensor([[0.1, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0, 1.0]]).expand(2, model.waypoints, 8)
+    loss, _ = model(_observation(), ["pick up the cube", "insert the peg"], waypoints,
                     model.draw_noise(2, torch.Generator().manual_seed(0)))
     loss.backward()
     optimizer.step()
@@ -128,7 +128,7 @@ def test_a_clip_checkpoint_loads_frozen_and_stays_frozen(clip_files):
 
 def test_the_text_encoder_is_causal(clip_files):
     path, vocab, state = clip_files
-    model = KeyposePolicy(policy_config("small", clip_weights=str(path), clip_vocab=str(vocab), **TINY))
+    model = ActionPolicy(policy_config("small", clip_weights=str(path), clip_vocab=str(vocab), **TINY))
     hidden, mask = model.clip_text(["pick up", "pick a"])
     assert mask.sum(1).tolist() == [4, 4]  # start, two tokens, end
     torch.testing.assert_close(hidden[0, :2], hidden[1, :2])  # the shared prefix: start, "pick"
@@ -172,7 +172,7 @@ def test_bad_clip_files_are_one_line(clip_files, tmp_path):
              (dict(clip_weights=str(path), clip_vocab=str(tmp_path / "none.gz")), "CLIP vocabulary .* does not exist")]
     for overrides, needle in cases:
         with pytest.raises(ValueError, match=needle) as err:
-            KeyposePolicy(policy_config("small", **overrides, **TINY))
+            ActionPolicy(policy_config("small", **overrides, **TINY))
         assert "\n" not in str(err.value)
     with pytest.raises(ValueError, match="clip_vocab .* needs clip_weights"):
         policy_config("small", clip_vocab=str(vocab))

@@ -92,7 +92,7 @@ def test_the_cache_is_the_world_model_over_the_recorded_states_and_resumes(datas
     costs = write_world_model_features(task_dir, TINY, [0], progress=False)
     assert [c["episode"] for c in costs] == ["traj_0"]
     states, keyposes, seed = _episode(task_dir, "traj_0")
-    needed = sorted({0, *keyposes[:-1].tolist()})
+    needed = sorted(s for s in {0, *keyposes.tolist()} if s < len(states) - 1)  # the frames before the last step
     assert costs[0]["updates"] == needed[-1]
     env = gym.make(ENV_ID, obs_mode="pointcloud")
     try:
@@ -145,10 +145,10 @@ def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):
     from physmani_ms.eval.latency import Latency
     from physmani_ms.eval.policies import CheckpointPolicy
     from physmani_ms.policy.config import policy_config
-    from physmani_ms.policy.model import KeyposePolicy
+    from physmani_ms.policy.model import ActionPolicy
 
     config = policy_config("small", dim=12, heads=2, encoder_widths=(8, 8, 8), dynamics="world_model", world_model=TINY)
-    torch.save(dict(config=config.to_dict(), model=KeyposePolicy(config).state_dict(), tasks=[ENV_ID]),
+    torch.save(dict(config=config.to_dict(), model=ActionPolicy(config).state_dict(), tasks=[ENV_ID]),
                tmp_path / "policy.pt")
     policy = CheckpointPolicy(str(tmp_path / "policy.pt"), ENV_ID)
     states, queries = [], []
@@ -193,13 +193,13 @@ def test_known_robot_poses_reach_the_closed_loops_world_model(tmp_path):
     from physmani_ms.eval.policies import make_policy
     from physmani_ms.eval.settings import EvalSettings
     from physmani_ms.policy.config import policy_config
-    from physmani_ms.policy.model import KeyposePolicy
+    from physmani_ms.policy.model import ActionPolicy
 
     config = policy_config("small", dim=12, heads=2, encoder_widths=(8, 8, 8), dynamics="world_model", world_model=TINY)
-    torch.save(dict(config=config.to_dict(), model=KeyposePolicy(config).state_dict(), tasks=[ENV_ID]),
+    torch.save(dict(config=config.to_dict(), model=ActionPolicy(config).state_dict(), tasks=[ENV_ID]),
                tmp_path / "policy.pt")
-    settings = EvalSettings(policy=str(tmp_path / "policy.pt"), action="keypose", world_model_set=("known_poses=true",))
-    policy = make_policy(settings.policy, ENV_ID, "keypose", world_model=settings.world_model)
+    settings = EvalSettings(policy=str(tmp_path / "policy.pt"), world_model_set=("known_poses=true",))
+    policy = make_policy(settings.policy, ENV_ID, world_model=settings.world_model)
     assert policy.world_model == apply_overrides(TINY, {"known_poses": True})
     env = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos")
     try:

@@ -16,7 +16,9 @@ A sample (:class:`DemoDataset`) is one rendered frame at step t of one episode (
     the episode's end;
   - ``keypose``: ``next_keyposes`` [horizon, 8], the keyposes after step t (TCP pose, gripper
     command) and ``keypose_offsets`` [horizon], their steps minus t, the last one repeating;
-- ``instruction``, ``env_id``, ``seed``, ``step`` (t), ``target_pose`` [7], ``target_id``.
+- ``instruction``, ``env_id``, ``seed``, ``step`` (t), ``target_pose`` [7], ``target_id``;
+- what the reference predictors read (:meth:`DemoDataset.labels`, which gives a sample without
+  its observation): ``tcp_previous``, ``last_gripper_open``, ``phase`` and ``grasp_sent``.
 """
 
 from __future__ import annotations
@@ -280,29 +282,43 @@ class DemoDataset:
     def __len__(self) -> int:
         return len(self.samples)
 
-    def __getitem__(self, index: int) -> dict:
+    def labels(self, index: int) -> dict:
+        """Sample ``index`` without its observation: ``proprio_history``, the label, ``env_id``,
+        ``step``, and what the reference predictors read (``policy/references.py``):
+        ``tcp_previous`` [8] (the proprioception after step t - 1; at t = 0 that of step 0),
+        ``last_gripper_open`` (the gripper command of step t; True at t = 0, the open start),
+        ``phase`` (keyposes reached by step t) and ``grasp_sent`` (a close command sent by step t)."""
         task_dir, name, t = self.samples[index]
         with h5py.File(task_dir / "trajectory.h5", "r") as f:
             traj = f[name]
             timed = traj[TIMED]
-            proprio = timed["proprio"][:][proprio_rows(t, self.query_every, self.history)]
+            proprio_all = timed["proprio"][:]
+            gripper_open = timed["gripper_open"][:]
+            proprio = proprio_all[proprio_rows(t, self.query_every, self.history)]
+            steps = traj["keyposes"]["step"][:]
             if self.action == "chunk":
-                rows = np.minimum(np.arange(t, t + self.horizon), len(traj["actions"]) - 1)
+                rows = np.minimum(np.arange(t, t + self.horizon), len(gripper_open) - 1)
                 label = dict(waypoints=np.concatenate(
-                    [timed["waypoints"][:][rows], timed["gripper_open"][:][rows, None].astype(np.float32)], axis=1))
+                    [timed["waypoints"][:][rows], gripper_open[rows, None].astype(np.float32)], axis=1))
             else:
                 kp = traj["keyposes"]
-                steps = kp["step"][:]
                 ahead = np.minimum(np.searchsorted(steps, t, side="right") + np.arange(self.horizon), len(steps) - 1)
                 label = dict(next_keyposes=np.concatenate(
                     [kp["tcp_pose"][:][ahead], kp["gripper_open"][:][ahead, None].astype(np.float32)], axis=1),
                     keypose_offsets=(steps[ahead] - t).astype(np.int64))
+        return dict(label, proprio_history=proprio.astype(np.float32), env_id=task_dir.name, step=t,
+                    tcp_previous=proprio_all[max(t - 1, 0)].astype(np.float32),
+                    last_gripper_open=bool(gripper_open[t - 1]) if t > 0 else True,
+                    phase=int(np.searchsorted(steps, t, side="right")), grasp_sent=bool(np.any(~gripper_open[:t])))
+
+    def __getitem__(self, index: int) -> dict:
+        task_dir, name, t = self.samples[index]
+        sample = self.labels(index)
         with h5py.File(task_dir / "observations.h5", "r") as f:
             obs = f[name]
             frame = int(np.searchsorted(obs["step"][:], t))
-            sample = {k: obs[k][frame] for k in OBS_KEYS}
+            sample.update({k: obs[k][frame] for k in OBS_KEYS})
             sample["target_pose"] = obs["target_pose"][frame]
             sample.update(instruction=str(obs.attrs["instruction"]), seed=int(obs.attrs["seed"]),
-                          target_id=int(obs.attrs["target_id"]), step=t)
-        sample.update(label, proprio_history=proprio.astype(np.float32), env_id=task_dir.name)
+                          target_id=int(obs.attrs["target_id"]))
         return sample

@@ -51,7 +51,8 @@ def check_settings(settings: EvalSettings) -> None:
     """One-line ValueErrors for bad values, before any env is built."""
     check_env_ids(list(settings.env_ids))
     for env_id in settings.env_ids:
-        make_policy(settings.policy, env_id, settings.action, settings.horizon, world_model_of(settings))
+        make_policy(settings.policy, env_id, settings.action, settings.horizon, world_model_of(settings),
+                    settings.query_every, settings.noise)
     parse_seeds(settings.seeds)
     latency = Latency.parse(settings.latency)
     parse_shard(settings.shard)
@@ -132,7 +133,8 @@ def make_eval_env(env_id: str, obs_mode: str, settings: EvalSettings, video_dir:
 
 def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_dir: Path | None) -> list[dict]:
     """Evaluate ``seeds`` of ``env_id`` in one env (one seed per sub-env); their records."""
-    policy = make_policy(settings.policy, env_id, settings.action, settings.horizon, world_model_of(settings))
+    policy = make_policy(settings.policy, env_id, settings.action, settings.horizon, world_model_of(settings),
+                    settings.query_every, settings.noise)
     start = time.perf_counter()
     env = make_eval_env(env_id, "state", settings, video_dir)
     rendered = not isinstance(policy, StepPolicy) and policy.obs_mode != "state"

@@ -40,6 +40,8 @@ from physmani_ms.policy.dynamics import WorldModelDynamics
 from physmani_ms.world_model.gaussians import RGBDFrame
 
 POLICY_NAMES = ("expert", "expert-trajectory", "expert-keyposes", "random")
+NOISES = ("fixed", "fresh")
+"""A checkpoint's head noise per query (:class:`CheckpointPolicy`)."""
 
 RANDOM_WORKSPACE = ((-0.3, 0.25), (-0.3, 0.3), (0.02, 0.35))
 """m, world x, y, z ranges of the random policy's keyposes: the table area the tasks use, in
@@ -189,40 +191,50 @@ class ExpertKeyposePolicy(ExpertTrajectoryPolicy):
 
 
 class CheckpointPolicy(TimedPolicy):
-    """A trained keypose policy (``physmani-ms train``'s checkpoint): point-cloud observations,
-    the episode's instruction (``data/instructions.py``, by seed) and the loop's proprioception
+    """A trained policy (``physmani-ms train``'s checkpoint): point-cloud observations, the
+    episode's instruction (``data/instructions.py``, by seed) and the loop's proprioception
     history (steps t - 2q, t - q, t), as in training; with the checkpoint's ``oracle`` dynamics,
     the live simulator's velocities; with ``world_model``, one online world model per env, fitted
     on the reset frame and updated on every step's frame (its update time is not charged as
-    latency: it runs between queries, as PhysMani's does). Today's model predicts the next
-    keypose without its time, so it answers in the ``keypose`` protocol only, due one step after
-    the query: the loop gets there as soon as the joint limits allow."""
+    latency: it runs between queries, as PhysMani's does). It answers in the protocol it was
+    trained for: a chunk of its J waypoints at offsets 1 ... J, or the next keypose at its
+    predicted offset. ``noise="fixed"`` (the default) draws each env's head noise from a
+    generator seeded with its episode seed at every query, so that a query is deterministic and
+    the policy does not jump between modes from one query to the next; ``"fresh"`` draws new
+    noise at each query from one generator per episode batch."""
 
     obs_mode = "pointcloud"
 
-    def __init__(self, path: str, env_id: str, action: str = "keypose", horizon: int = DEFAULT_HORIZON,
-                 world_model: Callable | None = None):
+    def __init__(self, path: str, env_id: str, action: str = "chunk", horizon: int = DEFAULT_HORIZON,
+                 world_model: Callable | None = None, query_every: int = 10, noise: str = "fixed"):
         from physmani_ms.policy.checkpoint import load_checkpoint, load_policy
 
         state = load_checkpoint(path)
         if env_id not in state["tasks"]:
             raise ValueError(f"checkpoint {path!r} was trained on {', '.join(state['tasks'])}, not {env_id!r}")
-        if action != "keypose":
-            raise ValueError(f"checkpoint {path!r} predicts untimed keyposes, not action {action!r}; "
-                             "allowed: --action keypose")
+        if noise not in NOISES:
+            raise ValueError(f"invalid noise {noise!r}; allowed: {', '.join(NOISES)}")
         super().__init__(action, horizon)
-        self.name, self.model = path, load_policy(state)
-        self.observes_every_step = self.model.config.dynamics == "world_model"
+        self.name, self.model, self.noise = path, load_policy(state), noise
+        config = self.model.config
+        trained = dict(action=config.action, query_every=config.query_every,
+                       **(dict(horizon=config.horizon) if config.action == "chunk" else {}))
+        asked = dict(action=action, query_every=query_every, horizon=horizon)
+        for key, value in trained.items():
+            if asked[key] != value:
+                raise ValueError(f"checkpoint {path!r} was trained with {key} {value!r}, not {asked[key]!r}; "
+                                 f"allowed: --{key.replace('_', '-')} {value}")
+        self.observes_every_step = config.dynamics == "world_model"
         if world_model is not None and not self.observes_every_step:
             raise ValueError(f"--world-model-preset and --world-model-set apply to a world_model checkpoint; {path!r} has "
-                             f"dynamics {self.model.config.dynamics!r}")
-        saved = self.model.config.world_model
+                             f"dynamics {config.dynamics!r}")
+        saved = config.world_model
         self.world_model = saved if world_model is None else world_model(saved)
 
     def reset(self, seeds: list[int], env_id: str) -> None:
         self.seeds = seeds
         self.instructions = [instruction_for(env_id, seed) for seed in seeds]
-        self.generator = torch.Generator().manual_seed(seeds[0])  # the flow noise: one stream per episode batch
+        self.generator = torch.Generator().manual_seed(seeds[0])  # fresh noise: one stream per episode batch
         self.world_models = ([WorldModelDynamics(self.world_model) for _ in seeds]
                              if self.observes_every_step else [])
 
@@ -244,17 +256,23 @@ class CheckpointPolicy(TimedPolicy):
         picked = full.select(env_ids)
         picked.proprio = torch.as_tensor(proprio, dtype=torch.float32, device=picked.xyz.device)
         device = next(self.model.parameters()).device
-        keyposes = self.model.select_action(picked.to(device), [self.instructions[i] for i in env_ids],
-                                            self.generator).cpu().numpy()
-        return [TimedAction.keypose(k[:7].astype(np.float64), bool(k[7] > 0.5), 1) for k in keyposes]
+        generator = ([torch.Generator().manual_seed(int(self.seeds[i])) for i in env_ids] if self.noise == "fixed"
+                     else self.generator)
+        waypoints, offsets = self.model.select_action(picked.to(device), [self.instructions[i] for i in env_ids],
+                                                      generator)
+        waypoints, offsets = waypoints.cpu().numpy().astype(np.float64), offsets.cpu().numpy()
+        return [TimedAction(k, w[:, :7], w[:, 7] > 0.5) for w, k in zip(waypoints, offsets)]
 
 
 def make_policy(name: str, env_id: str, action: str = "chunk", horizon: int = DEFAULT_HORIZON,
-                world_model: Callable | None = None) -> TimedPolicy | StepPolicy:
+                world_model: Callable | None = None, query_every: int = 10,
+                noise: str = "fixed") -> TimedPolicy | StepPolicy:
     """The policy called ``name`` (one of :data:`POLICY_NAMES`, or a checkpoint file) for
     ``env_id``, answering in protocol ``action`` (:data:`~physmani_ms.actions.ACTIONS`)
     with chunks of ``horizon`` waypoints. ``world_model`` (a world_model checkpoint only) maps
-    the checkpoint's saved world-model config to the one the loop runs (``EvalSettings.world_model``)."""
+    the checkpoint's saved world-model config to the one the loop runs (``EvalSettings.world_model``);
+    a checkpoint must be run with the ``action``, ``horizon`` and ``query_every`` it was trained
+    with, and takes ``noise`` (:data:`NOISES`)."""
     if action not in ACTIONS:
         raise ValueError(f"invalid action {action!r}; allowed: {', '.join(ACTIONS)}")
     if world_model is not None and not name.endswith(".pt"):
@@ -262,7 +280,7 @@ def make_policy(name: str, env_id: str, action: str = "chunk", horizon: int = DE
     if name == "expert":
         return ExpertPolicy(env_id)
     if name.endswith(".pt"):
-        return CheckpointPolicy(name, env_id, action, horizon, world_model)
+        return CheckpointPolicy(name, env_id, action, horizon, world_model, query_every, noise)
     policies = {"random": RandomPolicy, "expert-trajectory": ExpertTrajectoryPolicy,
                 "expert-keyposes": ExpertKeyposePolicy}
     if name not in policies:

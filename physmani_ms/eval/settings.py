@@ -7,8 +7,8 @@ from dataclasses import asdict, dataclass
 
 from physmani_ms.actions import DEFAULT_HORIZON
 
-RESULT_SETTINGS = ("policy", "action", "horizon", "latency", "query_every", "speed_scale", "variant", "world_model_preset",
-                   "world_model_set")
+RESULT_SETTINGS = ("policy", "action", "horizon", "latency", "query_every", "noise", "speed_scale", "variant",
+                   "world_model_preset", "world_model_set")
 """The settings an episode's result depends on: a resumed run must have the same ones."""
 
 
@@ -30,6 +30,9 @@ class EvalSettings:
     """Milliseconds charged per policy query in sim time (ceil(L / 50) steps), or 'measured'."""
     query_every: int = 10
     """Steps between policy queries (keypose: also at each arrival)."""
+    noise: str = "fixed"
+    """A checkpoint's head noise: fixed (seeded by the episode's seed at every query) or fresh
+    (new at each query)."""
     speed_scale: float | None = None
     """Override every task's fixture speed scale."""
     variant: str | None = None

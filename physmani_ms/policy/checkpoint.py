@@ -11,7 +11,7 @@ import torch
 
 from physmani_ms.atomic_io import atomic_path
 from physmani_ms.policy.config import PolicyConfig
-from physmani_ms.policy.model import KeyposePolicy
+from physmani_ms.policy.model import ActionPolicy
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -35,9 +35,9 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
-def load_policy(path: Path | dict) -> KeyposePolicy:
+def load_policy(path: Path | dict) -> ActionPolicy:
     """The model of a checkpoint file, or of a checkpoint dict already loaded, in eval mode."""
     state = load_checkpoint(path) if not isinstance(path, dict) else path
-    model = KeyposePolicy(PolicyConfig.from_dict(state["config"]))
+    model = ActionPolicy(PolicyConfig.from_dict(state["config"]))
     model.load_state_dict(state["model"])
     return model.eval()

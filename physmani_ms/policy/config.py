@@ -11,12 +11,15 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field, replace
 
+from physmani_ms.actions import ACTIONS, DEFAULT_HORIZON
 from physmani_ms.config_overrides import config_from_dict, config_to_dict
 from physmani_ms.world_model.config import WorldModelConfig, world_model_config
 
 log = logging.getLogger(__name__)
 
 HEADS = ("flow", "ddpm")
+OFFSET_SCALE = 50.0
+"""Steps: the keypose protocol's step offset is predicted divided by this."""
 DYNAMICS = ("none", "oracle", "world_model")
 
 
@@ -47,7 +50,15 @@ class PolicyConfig:
     """CLIP's BPE vocabulary file (bpe_simple_vocab_16e6.txt.gz): with ``clip_weights``, the
     instruction goes through the checkpoint's frozen text transformer; None: a learned embedding
     over the instructions' vocabulary."""
-    # action
+    # action (``physmani_ms/actions.py``)
+    action: str = "chunk"
+    """chunk: the J commanded TCP targets of steps t + 1 ... t + J, one trajectory token each
+    (3DFA's trajectory mode); keypose: the next keypose and its step offset (one token)."""
+    horizon: int = DEFAULT_HORIZON
+    """chunk: J, the waypoints predicted per query (16 = 800 ms)."""
+    query_every: int = 10
+    """Steps between the proprioception rows (t - 2q, t - q, t): the closed loop's query spacing,
+    which it must run with."""
     head: str = "flow"
     """flow: 3DFA's rectified flow; ddpm: 3D Diffuser Actor's denoising diffusion (heads.py)."""
     flow_steps: int = 10
@@ -58,6 +69,8 @@ class PolicyConfig:
     """Training flow times t ~ sigmoid(N(0, std))."""
     position_weight: float = 30.0
     rotation_weight: float = 10.0
+    offset_weight: float = 10.0
+    """keypose: weight of the L1 loss on the step offset (in units of :data:`OFFSET_SCALE` steps)."""
     workspace: tuple[tuple[float, float], ...] = ((-0.45, 0.45), (-0.5, 0.5), (-0.05, 0.6))
     """m, world x, y, z bounds that positions are normalised to [-1, 1] in (fixed, as PhysMani)."""
     # dynamics (the future-aware module, future_aware.py)
@@ -88,13 +101,18 @@ class PolicyConfig:
     batch_size: int = 8
     steps: int = 2400
     val_every: int = 200
+    val_samples: int = 256
+    """Validation samples, drawn once (fixed seed) uniformly among the val split's frames."""
     checkpoint_every: int = 200
     grad_clip: float = 10.0
 
     def check(self) -> None:
-        for name, allowed in (("head", HEADS), ("dynamics", DYNAMICS)):
+        for name, allowed in (("head", HEADS), ("dynamics", DYNAMICS), ("action", ACTIONS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"invalid {name} {getattr(self, name)!r}; allowed: {', '.join(allowed)}")
+        for name in ("horizon", "query_every", "val_samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"invalid {name} {getattr(self, name)}; allowed: an int >= 1")
         self.world_model.check()
         if self.clip_vocab is not None and self.clip_weights is None:
             raise ValueError(f"clip_vocab {self.clip_vocab!r} needs clip_weights, the checkpoint with the text weights")

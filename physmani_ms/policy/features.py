@@ -108,18 +108,19 @@ def write_oracle_features(task_dir: Path, count: int, progress: bool = True) -> 
 
 
 def _needed_steps(trajs: h5py.File, frames: h5py.File, name: str) -> np.ndarray:
-    """The env steps of an episode's training frames (``DemoDataset``'s keypose samples): its
-    rendered frames before its last keypose."""
-    last = trajs[name]["keyposes"]["step"][-1]
+    """The env steps of an episode's training frames (``DemoDataset``'s samples of either
+    action): its rendered frames before its last step."""
+    last = len(trajs[name]["actions"])
     steps = frames[name]["step"][:]
     return steps[steps < last].astype(np.int64)
 
 
-def _wm_file_matches(path: Path, config_json: str) -> bool:
+def _wm_file_matches(path: Path, config_json: str, steps: np.ndarray) -> bool:
+    """The file exists, was made with this config and holds these steps."""
     try:
         with h5py.File(path, "r") as f:
-            return f.attrs.get("config") == config_json
-    except OSError:
+            return f.attrs.get("config") == config_json and np.array_equal(f["step"][:], steps)
+    except (OSError, KeyError):
         return False
 
 
@@ -127,7 +128,7 @@ def write_world_model_features(task_dir: Path, config: WorldModelConfig, episode
                                progress: bool = True) -> list[dict]:
     """World-model features of ``episode_ids`` (default: every episode of ``task_dir``), one
     file each (see the module docstring), skipping those already there with this
-    config; returns each computed episode's cost (``episode``, ``seconds``, ``render_seconds``,
+    config and these frames; returns each computed episode's cost (``episode``, ``seconds``, ``render_seconds``,
     ``update_ms``, ``updates``, ``rollbacks``)."""
     task_dir = Path(task_dir)
     meta = json.loads((task_dir / "trajectory.json").read_text())
@@ -135,17 +136,20 @@ def write_world_model_features(task_dir: Path, config: WorldModelConfig, episode
     wanted = [e for e in meta["episodes"] if ids is None or e["episode_id"] in ids]
     out_dir = world_model_dir(task_dir, config)
     config_json = json.dumps(config_to_dict(config), sort_keys=True)
-    todo = [e for e in wanted if not _wm_file_matches(out_dir / f"traj_{e['episode_id']}.h5", config_json)]
+    with h5py.File(task_dir / "trajectory.h5", "r") as trajs, h5py.File(task_dir / "observations.h5", "r") as frames:
+        needs = {e["episode_id"]: _needed_steps(trajs, frames, f"traj_{e['episode_id']}") for e in wanted}
+    todo = [e for e in wanted
+            if not _wm_file_matches(out_dir / f"traj_{e['episode_id']}.h5", config_json, needs[e["episode_id"]])]
     costs = []
     if not todo:
         return costs
     out_dir.mkdir(parents=True, exist_ok=True)
     env = gym.make(meta["env_info"]["env_id"], obs_mode="pointcloud", control_mode="pd_joint_pos")
     try:
-        with h5py.File(task_dir / "trajectory.h5", "r") as trajs, h5py.File(task_dir / "observations.h5", "r") as frames:
+        with h5py.File(task_dir / "trajectory.h5", "r") as trajs:
             for episode in tqdm(todo, desc=f"{task_dir.name} world-model features", disable=not progress):
                 name = f"traj_{episode['episode_id']}"
-                needed = _needed_steps(trajs, frames, name)
+                needed = needs[episode["episode_id"]]
                 env.reset(seed=episode["episode_seed"])  # the scene's colours are drawn at reset, not in the state
                 dynamics = WorldModelDynamics(config)
                 centres, comps, update_ms, rollbacks, render_s = [], [], [], 0, 0.0

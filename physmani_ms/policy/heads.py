@@ -1,11 +1,11 @@
 """The action heads over the policy trunk: how a clean action becomes a training input and a
 target, and how inference turns noise back into an action. They hold no parameters; the trunk's
-:meth:`~physmani_ms.policy.model.KeyposePolicy.predict` is the network both call.
+:meth:`~physmani_ms.policy.model.ActionPolicy.predict` is the network both call.
 
-Actions x are [B, 9]: normalised xyz (workspace to [-1, 1]), then the 6D rotation. Each head
-draws its training noise on the CPU generator (``draw``, so that a run is reproducible on any
-device and a batch split over ranks gets the rows of one draw), and gives the trunk a per-sample
-``time`` [B]: the value :func:`~physmani_ms.policy.layers.sinusoids`
+Actions x are [B, J, 9]: J waypoints, each normalised xyz (workspace to [-1, 1]), then the 6D
+rotation. Each head draws its training noise on the CPU generator (``draw``, so that a run is
+reproducible on any device and a batch split over ranks gets the rows of one draw), and gives
+the trunk a per-sample ``time`` [B], shared by a sample's waypoints: the value :func:`~physmani_ms.policy.layers.sinusoids`
 embeds (which multiplies it by 1000).
 
 - :class:`RectifiedFlow` (``head="flow"``, 3D FlowMatch Actor): x_t = (1 - t) x_0 + t eps,
@@ -27,28 +27,50 @@ from typing import Callable
 import torch
 
 Predict = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-"""(x_t [B, 9], time [B]) -> the trunk's output [B, 9] (flow: velocity; ddpm: noise)."""
+"""(x_t [B, J, 9], time [B]) -> the trunk's output [B, J, 9] (flow: velocity; ddpm: noise)."""
 
 POSITION = slice(0, 3)
 ROTATION = slice(3, 9)
+
+
+Generators = torch.Generator | list[torch.Generator] | None
+"""Where a head's noise is drawn: one CPU generator, or one per sample (row b's noise from
+``generators[b]`` alone, so that a sample's draws do not depend on the rest of its batch)."""
+
+
+def randn(shape: tuple[int, ...], generator: Generators) -> torch.Tensor:
+    """Standard normal noise of ``shape`` [B, ...] on the CPU, from ``generator`` (see :data:`Generators`)."""
+    if isinstance(generator, list):
+        if len(generator) != shape[0]:
+            raise ValueError(f"{len(generator)} generators for {shape[0]} samples; allowed: one per sample")
+        return torch.cat([torch.randn((1, *shape[1:]), generator=g) for g in generator])
+    return torch.randn(shape, generator=generator)
+
+
+def _per_sample(values: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Per-sample ``values`` [B, ...] broadcast over the waypoints of ``like`` [B, J, 9]."""
+    return values.reshape(values.shape[0], *[1] * (like.ndim - values.ndim), *values.shape[1:])
 
 
 class RectifiedFlow:
     def __init__(self, steps: int, time_logit_std: float):
         self.steps, self.time_logit_std = steps, time_logit_std
 
-    def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
-        """The training noise of ``b`` samples (CPU tensors, leading dim b): flow times and eps."""
-        return dict(t=torch.sigmoid(torch.randn(b, generator=generator) * self.time_logit_std),
-                    eps=torch.randn((b, 9), generator=generator))
+    def draw(self, shape: tuple[int, ...], generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        """The training noise of actions of ``shape`` [B, J, 9] (CPU tensors, leading dim B):
+        flow times [B] and eps."""
+        return dict(t=torch.sigmoid(torch.randn(shape[0], generator=generator) * self.time_logit_std),
+                    eps=torch.randn(shape, generator=generator))
 
     def noisy(self, x0: torch.Tensor, noise: dict[str, torch.Tensor]):
-        """(x_t, time, target) for clean actions ``x0`` [B, 9] and :meth:`draw`'s ``noise``."""
+        """(x_t, time, target) for clean actions ``x0`` [B, J, 9] and :meth:`draw`'s ``noise``."""
         t, eps = noise["t"].to(x0.device), noise["eps"].to(x0.device)
-        return (1 - t[:, None]) * x0 + t[:, None] * eps, t, eps - x0
+        tt = _per_sample(t, x0)
+        return (1 - tt) * x0 + tt * eps, t, eps - x0
 
-    def sample(self, predict: Predict, shape: tuple[int, int], device, generator: torch.Generator | None):
-        x = torch.randn(shape, generator=generator).to(device)
+    def sample(self, predict: Predict, shape: tuple[int, ...], device, generator: Generators):
+        """Actions of ``shape`` [B, J, 9] from noise drawn on ``generator``."""
+        x = randn(shape, generator).to(device)
         for i in range(self.steps):
             t = torch.full((shape[0],), 1 - i / self.steps, device=device)
             x = x - predict(x, t) / self.steps
@@ -78,17 +100,19 @@ class DDPM:
     def _time(self, k: torch.Tensor) -> torch.Tensor:
         return k.float() / 1000
 
-    def draw(self, b: int, generator: torch.Generator | None) -> dict[str, torch.Tensor]:
-        return dict(k=torch.randint(0, self.steps, (b,), generator=generator),
-                    eps=torch.randn((b, 9), generator=generator))
+    def draw(self, shape: tuple[int, ...], generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+        """The training noise of actions of ``shape`` [B, J, 9]: steps k [B] and eps."""
+        return dict(k=torch.randint(0, self.steps, (shape[0],), generator=generator),
+                    eps=torch.randn(shape, generator=generator))
 
     def noisy(self, x0: torch.Tensor, noise: dict[str, torch.Tensor]):
         k, eps = noise["k"], noise["eps"].to(x0.device)
-        abar = self.alphas_cumprod[k].to(x0.device)
+        abar = _per_sample(self.alphas_cumprod[k].to(x0.device), x0)
         return abar.sqrt() * x0 + (1 - abar).sqrt() * eps, self._time(k).to(x0.device), eps
 
-    def sample(self, predict: Predict, shape: tuple[int, int], device, generator: torch.Generator | None):
-        x = torch.randn(shape, generator=generator).to(device)
+    def sample(self, predict: Predict, shape: tuple[int, ...], device, generator: Generators):
+        """Actions of ``shape`` [B, ..., 9] (the schedules are per last dimension)."""
+        x = randn(shape, generator).to(device)
         abars = self.alphas_cumprod.to(device)
         for k in range(self.steps - 1, -1, -1):
             eps = predict(x, self._time(torch.full((shape[0],), k)).to(device))
@@ -99,7 +123,7 @@ class DDPM:
             x = (abar_prev.sqrt() * beta * x0 + alpha.sqrt() * (1 - abar_prev) * x) / (1 - abar)
             if k > 0:
                 variance = ((1 - abar_prev) / (1 - abar) * beta).clamp_min(1e-20)
-                x = x + variance.sqrt() * torch.randn(shape, generator=generator).to(device)
+                x = x + variance.sqrt() * randn(shape, generator).to(device)
         return x
 
 

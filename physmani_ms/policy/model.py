@@ -1,8 +1,11 @@
-"""The keypose policy: a 3D FlowMatch Actor (3DFA) trunk with a rectified-flow or DDPM head.
+"""The policy: a 3D FlowMatch Actor (3DFA) trunk with a rectified-flow or DDPM head, predicting
+the timed action of ``physmani_ms/actions.py``.
 
 Inputs: a :class:`~physmani_ms.policy.observation.PolicyObservation` and instructions (words of
-``data/instructions.py``'s vocabulary). Output: the next keypose ``[B, 8]``: TCP position
-(world m), quaternion (wxyz) and gripper openness (1 open, 0 closed).
+``data/instructions.py``'s vocabulary). Output, by ``config.action``: ``waypoints`` [B, J, 8], each
+a TCP position (world m), quaternion (wxyz) and gripper openness (1 open, 0 closed), with their
+step ``offsets`` [B, J] from the query: for ``chunk`` the J commanded targets of steps t + 1 ...
+t + J (offsets 1 ... J), for ``keypose`` the next keypose (J = 1) and its predicted offset.
 
 1. A 2D encoder per camera: a small ResNet trained from scratch (strides 2..16), or CLIP RN50's
    frozen trunk from a local checkpoint (``clip.py``); an FPN to D channels at stride 8. Each
@@ -14,15 +17,17 @@ Inputs: a :class:`~physmani_ms.policy.observation.PolicyObservation` and instruc
    for the self-attention; cross-attention sees all valid tokens.
 4. The proprioception history (TCP xyz) attends to the scene (RoPE); flattened through an MLP
    and added to the flow-time embedding, it is the AdaLN condition.
-5. The noisy keypose (normalised xyz, 6D rotation) is one trajectory token at its (noisy)
-   position; it attends to language, then to the scene (RoPE + AdaLN), then self-attention over
-   [trajectory; sampled scene] (RoPE + AdaLN); position and rotation branches read it out, and
-   the openness logit is read from the position branch.
+5. Each noisy waypoint (normalised xyz, 6D rotation) is one trajectory token at its (noisy)
+   position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
+   to language, then to the scene (RoPE + AdaLN), then self-attention over [trajectory; sampled
+   scene] (RoPE + AdaLN); position and rotation branches read each out, and the openness logit
+   (and, for ``keypose``, the step offset) is read from the position branch.
 
-The head (``heads.py``) makes the noisy keypose and its target: 3DFA's rectified flow
+The head (``heads.py``) makes the noisy waypoints and their target: 3DFA's rectified flow
 (``head="flow"``, the trunk predicts a velocity) or 3DDA's DDPM (``head="ddpm"``, it predicts the
-noise). Loss, as both: 30 L1 on position + 10 L1 on rotation of the prediction against the
-target, + BCE on openness.
+noise), over all J waypoints at once. Loss, as both: 30 L1 on position + 10 L1 on rotation of the
+prediction against the target, + BCE on openness, over every waypoint; ``keypose`` adds
+``offset_weight`` L1 on the offset / :data:`~physmani_ms.policy.config.OFFSET_SCALE`.
 """
 
 from __future__ import annotations
@@ -32,9 +37,9 @@ from torch import nn
 
 from physmani_ms.data.instructions import PARAPHRASES
 from physmani_ms.policy import clip
-from physmani_ms.policy.config import PolicyConfig
+from physmani_ms.policy.config import OFFSET_SCALE, PolicyConfig
 from physmani_ms.policy.future_aware import FutureAwareModule
-from physmani_ms.policy.heads import make_head
+from physmani_ms.policy.heads import Generators, make_head
 from physmani_ms.policy.layers import AttentionLayer, density_sample, sinusoids
 from physmani_ms.policy.observation import PolicyObservation, from_pointcloud_obs
 from physmani_ms.rotations import quat_to_6d, sixd_to_quat
@@ -92,7 +97,7 @@ def _mlp(cin: int, dim: int, cout: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(cin, dim), nn.GELU(), nn.Linear(dim, cout))
 
 
-class KeyposePolicy(nn.Module):
+class ActionPolicy(nn.Module):
     def __init__(self, config: PolicyConfig):
         super().__init__()
         config.check()
@@ -117,13 +122,16 @@ class KeyposePolicy(nn.Module):
         self.proprio_scene = layers(config.proprio_layers)
         self.proprio_out = _mlp(3 * d, d, d)
         self.time_mlp = _mlp(d, d, d)
+        self.waypoints = config.horizon if config.action == "chunk" else 1
         self.trajectory_in = nn.Linear(ACTION_DIM, d)
+        self.waypoint_index = nn.Parameter(torch.randn(self.waypoints, d) * 0.02)
         self.trajectory_language = layers(config.trajectory_language_layers)
         self.trajectory_scene = layers(config.trajectory_scene_layers, adaln=True)
         self.self_attention = layers(config.self_attention_layers, adaln=True)
         self.position_branch = layers(config.branch_layers, adaln=True)
         self.rotation_branch = layers(config.branch_layers, adaln=True)
         self.position_out, self.rotation_out, self.open_out = _mlp(d, d, 3), _mlp(d, d, 6), _mlp(d, d, 1)
+        self.offset_out = _mlp(d, d, 1) if config.action == "keypose" else None
         self.head = make_head(config)
         lo, hi = torch.tensor(config.workspace, dtype=torch.float32).unbind(-1)
         self.register_buffer("workspace_lo", lo, persistent=False)
@@ -136,9 +144,9 @@ class KeyposePolicy(nn.Module):
     def denormalize_position(self, p: torch.Tensor) -> torch.Tensor:
         return (p + 1) / 2 * (self.workspace_hi - self.workspace_lo) + self.workspace_lo
 
-    def encode_action(self, keypose: torch.Tensor) -> torch.Tensor:
-        """[B, 8] keypose (xyz, wxyz, open) -> [B, 9] flow target (normalised xyz, 6D)."""
-        return torch.cat([self.normalize_position(keypose[:, :3]), quat_to_6d(keypose[:, 3:7])], dim=-1)
+    def encode_action(self, waypoints: torch.Tensor) -> torch.Tensor:
+        """[B, J, 8] waypoints (xyz, wxyz, open) -> [B, J, 9] head target (normalised xyz, 6D)."""
+        return torch.cat([self.normalize_position(waypoints[..., :3]), quat_to_6d(waypoints[..., 3:7])], dim=-1)
 
     # ---------------------------------------------------------------- trunk
     def encode_scene(self, obs: PolicyObservation, instructions: list[str]):
@@ -194,20 +202,22 @@ class KeyposePolicy(nn.Module):
                     sampled_mask=torch.gather(mask, 1, keep))
 
     def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
-        """The head's prediction [B, 9] (flow: velocity; ddpm: noise) and the openness logit [B]
-        for noisy actions ``x_t`` [B, 9] at head times ``t`` [B], given :meth:`context`."""
+        """The head's prediction [B, J, 9] (flow: velocity; ddpm: noise), the openness logits
+        [B, J] and the offset [B] (``keypose``, in :data:`OFFSET_SCALE` steps; else None) for noisy
+        actions ``x_t`` [B, J, 9] at head times ``t`` [B], given :meth:`context`."""
         tokens, pos, mask, language, lang_mask = (ctx[k] for k in ("tokens", "pos", "mask", "language", "lang_mask"))
         sampled, sampled_pos, sampled_mask = ctx["sampled"], ctx["sampled_pos"], ctx["sampled_mask"]
         cond = self.time_mlp(sinusoids(t, self.config.dim)) + ctx["proprio"]
-        traj = self.trajectory_in(x_t)[:, None]
-        traj_pos = self.denormalize_position(x_t[:, None, :3].clamp(-1.5, 1.5))
+        j = x_t.shape[1]
+        traj = self.trajectory_in(x_t) + self.waypoint_index
+        traj_pos = self.denormalize_position(x_t[..., :3].clamp(-1.5, 1.5))
         for layer in self.trajectory_language:
             traj = layer(traj, language, context_mask=lang_mask)
         for layer in self.trajectory_scene:
             traj = layer(traj, tokens, traj_pos, pos, mask, cond)
         joint = torch.cat([traj, sampled], dim=1)
         joint_pos = torch.cat([traj_pos, sampled_pos], dim=1)
-        joint_mask = torch.cat([torch.ones_like(sampled_mask[:, :1]), sampled_mask], dim=1)
+        joint_mask = torch.cat([torch.ones_like(sampled_mask[:, :1]).expand(-1, j), sampled_mask], dim=1)
         for layer in self.self_attention:
             joint = layer(joint, joint, joint_pos, joint_pos, joint_mask, cond)
         position, rotation = joint, joint
@@ -215,50 +225,64 @@ class KeyposePolicy(nn.Module):
             position = layer(position, position, joint_pos, joint_pos, joint_mask, cond)
         for layer in self.rotation_branch:
             rotation = layer(rotation, rotation, joint_pos, joint_pos, joint_mask, cond)
-        prediction = torch.cat([self.position_out(position[:, 0]), self.rotation_out(rotation[:, 0])], dim=-1)
-        return prediction, self.open_out(position[:, 0])[:, 0]
+        prediction = torch.cat([self.position_out(position[:, :j]), self.rotation_out(rotation[:, :j])], dim=-1)
+        offset = None if self.offset_out is None else self.offset_out(position[:, 0])[:, 0]
+        return prediction, self.open_out(position[:, :j])[..., 0], offset
 
     # ---------------------------------------------------------------- training and inference
     def draw_noise(self, b: int, generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
         """The training noise of ``b`` samples, drawn on the (CPU) ``generator``: which samples keep
         their velocities (whole-sample dropout) and the head's noise; rows can be sliced."""
         return dict(keep=torch.rand(b, generator=generator) >= self.config.velocity_dropout,
-                    **self.head.draw(b, generator))
+                    **self.head.draw((b, self.waypoints, ACTION_DIM), generator))
 
-    def forward(self, obs: PolicyObservation, instructions: list[str], keypose: torch.Tensor,
-                noise: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict]:
-        """The head's loss for target keyposes [B, 8] under :meth:`draw_noise`'s ``noise`` (B
-        rows); returns (loss, its parts). The forward pass, so that DDP syncs its gradients."""
-        x0 = self.encode_action(keypose)
+    def forward(self, obs: PolicyObservation, instructions: list[str], waypoints: torch.Tensor,
+                noise: dict[str, torch.Tensor], offsets: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+        """The head's loss for target ``waypoints`` [B, J, 8] (``keypose``: J = 1, with its step
+        ``offsets`` [B]) under :meth:`draw_noise`'s ``noise`` (B rows, its ``keep`` applied to the
+        velocity components); returns (loss, its parts). The forward pass, so that DDP syncs its
+        gradients."""
+        x0 = self.encode_action(waypoints)
         if obs.components is not None:
             keep = noise["keep"].float().to(x0.device)
             obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})
         x_t, t, target = self.head.noisy(x0, noise)
-        prediction, open_logit = self.predict(self.context(obs, instructions), x_t, t)
-        parts = dict(position=(prediction[:, :3] - target[:, :3]).abs().mean(),
-                     rotation=(prediction[:, 3:] - target[:, 3:]).abs().mean(),
-                     openness=nn.functional.binary_cross_entropy_with_logits(open_logit, keypose[:, 7]))
+        prediction, open_logit, offset = self.predict(self.context(obs, instructions), x_t, t)
+        parts = dict(position=(prediction[..., :3] - target[..., :3]).abs().mean(),
+                     rotation=(prediction[..., 3:] - target[..., 3:]).abs().mean(),
+                     openness=nn.functional.binary_cross_entropy_with_logits(open_logit, waypoints[..., 7]))
         total = (self.config.position_weight * parts["position"] + self.config.rotation_weight * parts["rotation"]
                  + parts["openness"])
+        if offset is not None:
+            parts["offset"] = (offset - offsets.float() / OFFSET_SCALE).abs().mean()
+            total = total + self.config.offset_weight * parts["offset"]
         return total, {k: float(v.detach()) for k, v in parts.items()}
 
     @torch.no_grad()
     def select_action(self, obs: PolicyObservation | dict, instructions: list[str],
-                      generator: torch.Generator | None = None) -> torch.Tensor:
-        """The next keypose [B, 8] (world xyz, wxyz, openness in {0, 1}). ``obs``: a
-        :class:`PolicyObservation`, or the dict of ``gym.make(id, obs_mode="pointcloud")`` as it
-        is (its proprioception history is then the current TCP alone; a dynamics source's
-        features need a ``PolicyObservation``, as the eval harness builds)."""
+                      generator: Generators = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(waypoints [B, J, 8], offsets [B, J])``: world xyz, wxyz and openness in {0, 1}, and
+        each waypoint's step offset from the query (``chunk``: 1 ... J; ``keypose``: the predicted
+        one, >= 1). The head's noise comes from ``generator`` (one, or one per sample): re-seeded
+        the same way, a query is deterministic. ``obs``: a :class:`PolicyObservation`, or the dict of
+        ``gym.make(id, obs_mode="pointcloud")`` as it is (its proprioception history is then the
+        current TCP alone; a dynamics source's features need a ``PolicyObservation``, as the eval
+        harness builds)."""
         if isinstance(obs, dict):
             obs = from_pointcloud_obs(obs).to(next(self.parameters()).device)
         ctx = self.context(obs, instructions)
-        logits = []
+        last = {}
 
         def predict(x_t, t):
-            prediction, open_logit = self.predict(ctx, x_t, t)
-            logits.append(open_logit)
+            prediction, last["open"], last["offset"] = self.predict(ctx, x_t, t)
             return prediction
 
-        x = self.head.sample(predict, (obs.rgb.shape[0], ACTION_DIM), obs.xyz.device, generator)
-        return torch.cat([self.denormalize_position(x[:, :3]), sixd_to_quat(x[:, 3:]),
-                          (logits[-1] > 0).float()[:, None]], dim=-1)
+        b = obs.rgb.shape[0]
+        x = self.head.sample(predict, (b, self.waypoints, ACTION_DIM), obs.xyz.device, generator)
+        waypoints = torch.cat([self.denormalize_position(x[..., :3]), sixd_to_quat(x[..., 3:]),
+                               (last["open"] > 0).float()[..., None]], dim=-1)
+        if last["offset"] is None:
+            offsets = torch.arange(1, self.waypoints + 1, device=x.device).expand(b, -1)
+        else:
+            offsets = (last["offset"] * OFFSET_SCALE).round().clamp_min(1).long()[:, None]
+        return waypoints, offsets

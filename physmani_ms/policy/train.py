@@ -1,4 +1,4 @@
-"""``physmani-ms train``: multi-task training of the keypose policy on demo datasets.
+"""``physmani-ms train``: multi-task training of the timed-action policy on demo datasets.
 
 ``RUN/`` holds
 - ``last.pt``: a ``torch.save`` dict ``{config, env_ids (as asked), episodes (train, val per
@@ -9,14 +9,21 @@
   rest of the epoch's order);
 - ``checkpoints/step_XXXXXXX.pt``: the same, the last 5 checkpoints (for the paper's best 3
   of the last 5, ``physmani-ms eval-checkpoints``);
-- ``best.pt``: the same, at the lowest validation loss so far (validation every ``val_every``
-  steps on the ``val`` split, with fixed noise, as the paper picks its checkpoint);
-- ``log.json`` (``{"train": [{step, loss, position, rotation, openness}], "val": [{step, loss}],
-  "val_keyposes": {position_cm, rotation_deg, openness_accuracy, ms_per_keyframe}}``, the last
-  for ``best.pt`` on the val split once training ends) and ``loss.png``.
+- ``best.pt``: the same, at the lowest validation position error so far (validation every
+  ``val_every`` steps on ``val_samples`` frames of the ``val`` split, ``validation.py``: fixed
+  samples, fixed noise, no velocity dropout);
+- ``log.json``: ``{"train": [{step, loss, position, rotation, openness[, offset]}], "val":
+  [{step, loss, position_cm, rotation_deg, openness}], "validation": {"step", "policy": {...},
+  "references": {"hold": {...}, "tcp_velocity", "mean", "target_offset", "target_velocity"}}}``,
+  the last once training ends: ``best.pt``'s waypoint errors and each reference predictor's
+  (``references.py``, fitted on the train split) on the same val samples, each with
+  ``position_cm``, ``rotation_deg``, ``openness`` and ``per_waypoint`` (the policy also
+  ``ms_per_sample``); and ``loss.png``.
 
-Samples are ``DemoDataset``'s keypose samples (the observation at a rendered step t, the
-proprioception at t - 20, t - 10 and t, the next keypose) turned into :class:`PolicyObservation` by :func:`from_keyframe`. On CUDA the step runs
+Samples are ``DemoDataset``'s samples of the config's ``action`` (the observation at a rendered
+step t, the proprioception at t - 2q, t - q and t, and the chunk of the J commanded targets of
+steps t + 1 ... t + J, or the next keypose and its offset) turned into :class:`PolicyObservation` by
+:func:`from_keyframe`. On CUDA the step runs
 under bf16 autocast; gradients are clipped to ``grad_clip`` everywhere. Under ``torchrun`` it is
 data-parallel (``distributed.py``): ``batch_size`` is the global batch, and rank 0 writes the run.
 """
@@ -39,19 +46,23 @@ from physmani_ms.policy import distributed
 from physmani_ms.policy.checkpoint import load_checkpoint, load_policy, save_checkpoint
 from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.features import load_features, write_oracle_features, write_world_model_features
-from physmani_ms.policy.model import KeyposePolicy
+from physmani_ms.policy.model import ActionPolicy
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
+from physmani_ms.policy.validation import (VAL_SEED, draw_samples, policy_predictions, reference_errors, targets,
+                                           waypoint_errors)
 
 SEED = 0
-VAL_SEED = 1234
 KEEP_CHECKPOINTS = 5  # the paper's protocol reads the last 5
+REFERENCE_TRAIN_SAMPLES = 4096
+"""Train samples (drawn uniformly) the reference predictors' means are fitted on."""
 
 
 @dataclass
 class Batch:
     obs: PolicyObservation
     instructions: list[str]
-    keyposes: torch.Tensor  # [B, 8]
+    waypoints: torch.Tensor  # [B, J, 8]
+    offsets: torch.Tensor | None  # [B] keypose step offsets; None for chunks
 
 
 def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
@@ -65,8 +76,21 @@ def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
         obs.gaussians = torch.stack([g for g, _ in feats]).float()
         obs.components = torch.stack([c for _, c in feats]).float()
     obs = obs.to(device)
-    keyposes = torch.as_tensor(np.stack([s["next_keyposes"][0] for s in samples]), dtype=torch.float32, device=device)
-    return Batch(obs, [s["instruction"] for s in samples], keyposes)
+    offsets = None
+    if dataset.action == "chunk":
+        waypoints = np.stack([s["waypoints"] for s in samples])
+    else:
+        waypoints = np.stack([s["next_keyposes"][:1] for s in samples])
+        offsets = torch.as_tensor(np.stack([s["keypose_offsets"][0] for s in samples]), device=device)
+    return Batch(obs, [s["instruction"] for s in samples], torch.as_tensor(waypoints, dtype=torch.float32, device=device),
+                 offsets)
+
+
+def demo_split(config: PolicyConfig, data: Path, split: str, env_ids: list[str], episodes: int | None) -> DemoDataset:
+    """The samples of ``split`` that ``config`` trains on: its action, horizon and query spacing."""
+    return DemoDataset(data, split, env_ids or None, config.action,
+                       horizon=config.horizon if config.action == "chunk" else 1, query_every=config.query_every,
+                       episodes=episodes)
 
 
 def write_features(config: PolicyConfig, samples: list[tuple[Path, str, int]], progress: bool = True) -> list[dict]:
@@ -95,38 +119,29 @@ def _param_groups(model: torch.nn.Module, lr: float, inherited: set[str] = froze
             for (plain, old), params in sorted(groups.items())]
 
 
-def validation_loss(model: KeyposePolicy, dataset: DemoDataset, batch_size: int, device) -> float:
-    """Mean loss over the whole split, with noise from a fixed seed (comparable across steps)."""
+def validation_loss(model: ActionPolicy, dataset: DemoDataset, indices: list[int], batch_size: int, device) -> float:
+    """Mean loss over ``indices``, with noise from a fixed seed (comparable across steps) and
+    every sample's velocities kept (no dropout)."""
     generator = torch.Generator().manual_seed(VAL_SEED)
-    total, count = 0.0, 0
+    total = 0.0
     with torch.no_grad():
-        for first in range(0, len(dataset), batch_size):
-            indices = list(range(first, min(first + batch_size, len(dataset))))
-            batch = make_batch(dataset, indices, device, model.config)
-            loss, _ = model(batch.obs, batch.instructions, batch.keyposes, model.draw_noise(len(indices), generator))
-            total, count = total + float(loss) * len(indices), count + len(indices)
-    return total / count
+        for first in range(0, len(indices), batch_size):
+            rows = indices[first:first + batch_size]
+            batch = make_batch(dataset, rows, device, model.config)
+            noise = dict(model.draw_noise(len(rows), generator), keep=torch.ones(len(rows), dtype=torch.bool))
+            loss, _ = model(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets)
+            total += float(loss) * len(rows)
+    return total / len(indices)
 
 
-def keypose_errors(model: KeyposePolicy, dataset: DemoDataset, batch_size: int, device) -> dict:
-    """The predicted next keypose against the demo's over a split: mean position error (cm),
-    mean rotation error (deg) and openness accuracy, with flow noise from a fixed seed; and the
-    mean inference time per keyframe (ms, batched as ``batch_size``)."""
-    generator = torch.Generator().manual_seed(VAL_SEED)
-    position, rotation, correct, seconds = [], [], [], 0.0
-    for first in range(0, len(dataset), batch_size):
-        batch = make_batch(dataset, list(range(first, min(first + batch_size, len(dataset)))), device, model.config)
-        start = time.perf_counter()
-        predicted = model.select_action(batch.obs, batch.instructions, generator)
-        seconds += time.perf_counter() - start
-        target = batch.keyposes
-        position += (100 * (predicted[:, :3] - target[:, :3]).norm(dim=-1)).tolist()
-        dot = (predicted[:, 3:7] * target[:, 3:7]).sum(-1).abs().clamp(max=1.0)
-        rotation += torch.rad2deg(2 * torch.arccos(dot)).tolist()
-        correct += (predicted[:, 7] == target[:, 7]).float().tolist()
-    return dict(position_cm=float(np.mean(position)), rotation_deg=float(np.mean(rotation)),
-                openness_accuracy=float(np.mean(correct)), ms_per_keyframe=1000 * seconds / len(dataset),
-                keyframes=len(dataset))
+def policy_errors(model: ActionPolicy, dataset: DemoDataset, indices: list[int], batch_size: int, device) -> dict:
+    """``model``'s waypoint errors on the samples ``indices`` (``validation.py``), and its
+    inference time per sample (``ms_per_sample``, batched as ``batch_size``)."""
+    predicted, offsets, ms = policy_predictions(model, dataset, indices, batch_size, device, make_batch)
+    truth, truth_offsets = targets(dataset, indices)
+    keypose = dataset.action == "keypose"
+    return dict(waypoint_errors(predicted, truth, offsets if keypose else None, truth_offsets if keypose else None),
+                ms_per_sample=ms, samples=len(indices))
 
 
 def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resume: bool = False,
@@ -142,17 +157,18 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     run = Path(run)
     ranks = distributed.start(config.batch_size)
     device = ranks.device
-    train_set = DemoDataset(data, "train", env_ids or None, "keypose", episodes=episodes[0])
-    val_set = DemoDataset(data, "val", env_ids or None, "keypose", episodes=episodes[1])
+    train_set = demo_split(config, data, "train", env_ids, episodes[0])
+    val_set = demo_split(config, data, "val", env_ids, episodes[1])
+    val_indices = draw_samples(len(val_set), config.val_samples)
     episodes = list(episodes)
     if len(train_set) == 0:
-        raise ValueError(f"no training keyframes under {str(data)!r} for {env_ids or 'any task'}")
+        raise ValueError(f"no training samples under {str(data)!r} for {env_ids or 'any task'}")
     tasks = sorted({task_dir.name for task_dir, _, _ in train_set.samples})
     if ranks.main:
         write_features(config, train_set.samples + val_set.samples, progress)
     ranks.barrier()
     torch.manual_seed(SEED)
-    model = KeyposePolicy(config).to(device)
+    model = ActionPolicy(config).to(device)
     inherited: set[str] = set()
     if init is not None:
         stage1 = load_checkpoint(init)
@@ -167,7 +183,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     optimizer = torch.optim.AdamW(_param_groups(model, config.lr, inherited, config.inherited_lr_scale),
                                   betas=(0.9, 0.95))
     generator = torch.Generator().manual_seed(SEED)
-    step, log, best_val, order = 0, dict(train=[], val=[]), float("inf"), []
+    step, log, best_val, order = 0, dict(train=[], val=[]), float("inf"), []  # best_val: position cm
     last = run / "last.pt"
     if resume and last.exists():
         state = load_checkpoint(last)
@@ -203,7 +219,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
             batch = make_batch(train_set, indices[rows], device, config)
             model.train()
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-                loss, parts = net(batch.obs, batch.instructions, batch.keyposes, noise)
+                loss, parts = net(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
@@ -217,11 +233,14 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
                 continue
             if step % config.val_every == 0 or step == config.steps:
                 model.eval()
-                val = validation_loss(model, val_set, config.batch_size, device) if len(val_set) else float("nan")
-                log["val"].append(dict(step=step, loss=val))
-                if val < best_val:
-                    best_val = val
-                    save_checkpoint(run / "best.pt", checkpoint())
+                if val_indices:
+                    errors = policy_errors(model, val_set, val_indices, config.batch_size, device)
+                    log["val"].append(dict(step=step, loss=validation_loss(model, val_set, val_indices, config.batch_size,
+                                                                           device),
+                                           **{k: errors[k] for k in ("position_cm", "rotation_deg", "openness")}))
+                    if errors["position_cm"] < best_val:
+                        best_val = errors["position_cm"]
+                        save_checkpoint(run / "best.pt", checkpoint())
             if step % config.checkpoint_every == 0 or step == config.steps:
                 state = checkpoint()
                 save_checkpoint(last, state)
@@ -232,9 +251,12 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     finally:
         bar.close()
         distributed.stop(ranks)
-    if ranks.main and step == config.steps and len(val_set) and log.get("val_keyposes", {}).get("step") != step:
-        errors = keypose_errors(load_policy(run / "best.pt").to(device), val_set, config.batch_size, device)
-        log["val_keyposes"] = dict(errors, step=step)
+    if ranks.main and step == config.steps and val_indices and log.get("validation", {}).get("step") != step:
+        train_indices = draw_samples(len(train_set), REFERENCE_TRAIN_SAMPLES, SEED)
+        log["validation"] = dict(
+            step=step, policy=policy_errors(load_policy(run / "best.pt").to(device), val_set, val_indices,
+                                            config.batch_size, device),
+            references=reference_errors(train_set, train_indices, val_set, val_indices, progress))
         write_log(run, log)
     return log
 
