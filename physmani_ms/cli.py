@@ -148,6 +148,9 @@ class Train:
     """Stage 2: start from this stage-1 (dynamics none) checkpoint, inherited weights at 0.1x lr."""
     steps: int | None = None
     """Override the preset's step count."""
+    set: tuple[str, ...] = ()
+    """Policy settings over the preset, KEY=VALUE with JSON values (PolicyConfig's fields, e.g.
+    lr=3e-4 warmup_steps=100 position_features=true)."""
     out: Path = Path("outputs/train/run")
     resume: bool = False
 
@@ -279,6 +282,7 @@ def _eval_checkpoints(args: EvalCheckpoints) -> None:
 
 
 def _train(args: Train) -> None:
+    from physmani_ms.config_overrides import apply_overrides, parse_overrides
     from physmani_ms.policy.config import policy_config
     from physmani_ms.policy.train import train
     from physmani_ms.world_model.config import world_model_from_flags
@@ -288,7 +292,9 @@ def _train(args: Train) -> None:
     overrides = dict(dynamics=args.dynamics, action=args.action, head=args.head, clip_weights=args.clip_weights, clip_vocab=args.clip_vocab,
                      world_model=world_model_from_flags(args.world_model_preset, args.world_model_set))
     overrides |= {k: getattr(args, k) for k in ("steps", "horizon") if getattr(args, k) is not None}
-    log = train(policy_config(args.preset, **overrides), args.data, list(args.env_ids), args.out, resume=args.resume,
+    config = apply_overrides(policy_config(args.preset, **overrides), parse_overrides(args.set, "lr=3e-4"))
+    config.check()
+    log = train(config, args.data, list(args.env_ids), args.out, resume=args.resume,
                 init=args.init, episodes=(args.train_episodes, args.val_episodes))
     val = log["val"][-1]["loss"] if log["val"] else float("nan")
     print(f"trained {log['train'][-1]['step'] if log['train'] else 0} steps; last val loss {val:.4f}; run: {args.out}")

@@ -40,6 +40,13 @@ class PolicyConfig:
     trajectory_scene_layers: int = 1
     self_attention_layers: int = 2
     branch_layers: int = 1
+    position_features: bool = False
+    """Each scene token's xyz (normalised to the workspace) through an MLP, added to its features
+    after the 2D encoder, so that attention's values carry where a token is (3DFA: RoPE alone)."""
+    proprio_features: bool = False
+    """The proprioception rows' poses (normalised xyz, 6D rotation) and finger openings through an
+    MLP, added to the AdaLN condition, so that the trunk reads where the TCP is (3DFA: the
+    history's xyz enters only as the RoPE positions of its slots)."""
     max_instruction_words: int = 16
     """Words of the learned instruction embedding (CLIP text: its 77 tokens)."""
     clip_weights: str | None = None
@@ -97,7 +104,14 @@ class PolicyConfig:
     inherited_lr_scale: float = 0.1
     """Stage 2: the learning rate of the parameters inherited from the stage-1 backbone, x lr."""
     # training
+    augment_yaw: float = 0.0
+    """rad: training samples turned by a yaw uniform in +-this about the vertical axis through the
+    workspace's centre, scene and label together (``augmentation.py``; 0: off)."""
+    augment_shift: float = 0.0
+    """m: and shifted by up to this along world x and y."""
     lr: float = 1e-4
+    warmup_steps: int = 0
+    """Steps of linear learning-rate warmup from 0 to ``lr`` (3DFA: none, a constant rate)."""
     batch_size: int = 8
     steps: int = 2400
     val_every: int = 200

@@ -9,14 +9,16 @@ t + J (offsets 1 ... J), for ``keypose`` the next keypose (J = 1) and its predic
 
 1. A 2D encoder per camera: a small ResNet trained from scratch (strides 2..16), or CLIP RN50's
    frozen trunk from a local checkpoint (``clip.py``); an FPN to D channels at stride 8. Each
-   stride-8 token is lifted to 3D at the mean of its valid pixels' points.
+   stride-8 token is lifted to 3D at the mean of its valid pixels' points (with
+   ``position_features``, that point through an MLP is added to its features).
 2. Language tokens: a learned word embedding, or CLIP's frozen text transformer (``clip.py``)
    through a linear map. Scene tokens attend to them; with ``dynamics`` other than ``none``, the
    future-aware module's dynamics tokens are added to them (``future_aware.py``).
 3. Density sampling keeps the ``sample_fraction`` of valid tokens sparsest in feature space,
    for the self-attention; cross-attention sees all valid tokens.
 4. The proprioception history (TCP xyz) attends to the scene (RoPE); flattened through an MLP
-   and added to the flow-time embedding, it is the AdaLN condition.
+   and added to the flow-time embedding, it is the AdaLN condition (with ``proprio_features``,
+   the three rows' poses and finger openings, normalised, through an MLP are added too).
 5. Each noisy waypoint (normalised xyz, 6D rotation) is one trajectory token at its (noisy)
    position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
    to language, then to the scene (RoPE + AdaLN), then self-attention over [trajectory; sampled
@@ -45,6 +47,7 @@ from physmani_ms.policy.observation import PolicyObservation, from_pointcloud_ob
 from physmani_ms.rotations import quat_to_6d, sixd_to_quat
 
 ACTION_DIM = 9  # normalised xyz + 6D rotation
+FINGER_OPENING = 0.08  # m, the Panda's fingers fully open (the proprioception's last value)
 STRIDE = 8
 
 VOCABULARY = ("<pad>", "<unk>", *sorted({w for options in PARAPHRASES.values() for p in options for w in p.split()}))
@@ -113,6 +116,7 @@ class ActionPolicy(nn.Module):
         else:
             self.words = nn.Embedding(len(VOCABULARY), d)
             self.word_positions = nn.Parameter(torch.zeros(config.max_instruction_words, d))
+        self.position_in = _mlp(3, d, d) if config.position_features else None
         layers = lambda n, adaln=False: nn.ModuleList(AttentionLayer(d, h, adaln) for _ in range(n))  # noqa: E731
         self.scene_language = layers(config.scene_language_layers)
         self.future = None if config.dynamics == "none" else FutureAwareModule(
@@ -121,6 +125,7 @@ class ActionPolicy(nn.Module):
         self.proprio_slots = nn.Parameter(torch.randn(3, d) * 0.02)
         self.proprio_scene = layers(config.proprio_layers)
         self.proprio_out = _mlp(3 * d, d, d)
+        self.proprio_in = _mlp(3 * 10, d, d) if config.proprio_features else None
         self.time_mlp = _mlp(d, d, d)
         self.waypoints = config.horizon if config.action == "chunk" else 1
         self.trajectory_in = nn.Linear(ACTION_DIM, d)
@@ -163,6 +168,8 @@ class ActionPolicy(nn.Module):
         pos = nn.functional.avg_pool2d(xyz, STRIDE) / count.clamp_min(1e-6)
         pos = pos.reshape(b, c, 3, h * w).permute(0, 1, 3, 2).reshape(b, c * h * w, 3)
         mask = (count.reshape(b, c * h * w) > 0)
+        if self.position_in is not None:
+            tokens = tokens + self.position_in(self.normalize_position(pos)) * mask[..., None]
         language, lang_mask = self.encode_language(instructions, tokens.device)
         for layer in self.scene_language:
             tokens = layer(tokens, language, context_mask=lang_mask)
@@ -190,15 +197,21 @@ class ActionPolicy(nn.Module):
         tokens, pos, mask, language, lang_mask = self.encode_scene(obs, instructions)
         b = tokens.shape[0]
         proprio = obs.proprio
-        history = proprio[:, -3:, :3] if proprio.shape[1] >= 3 else proprio[:, :1, :3].expand(b, 3, 3)
+        rows = proprio[:, -3:] if proprio.shape[1] >= 3 else proprio[:, :1].expand(b, 3, -1)
+        history = rows[..., :3]
         slots = self.proprio_slots.expand(b, -1, -1)
         for layer in self.proprio_scene:
             slots = layer(slots, tokens, history, pos, mask)
+        embedding = self.proprio_out(slots.reshape(b, -1))
+        if self.proprio_in is not None:
+            pose = torch.cat([self.normalize_position(history), quat_to_6d(rows[..., 3:7]),
+                              rows[..., 7:8] / FINGER_OPENING], dim=-1)
+            embedding = embedding + self.proprio_in(pose.reshape(b, -1))
         count = max(1, round(self.config.sample_fraction * tokens.shape[1]))
         keep = density_sample(tokens, mask, count, self.config.density_neighbours)
         gather = lambda t_: torch.gather(t_, 1, keep[..., None].expand(-1, -1, t_.shape[-1]))  # noqa: E731
         return dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
-                    proprio=self.proprio_out(slots.reshape(b, -1)), sampled=gather(tokens), sampled_pos=gather(pos),
+                    proprio=embedding, sampled=gather(tokens), sampled_pos=gather(pos),
                     sampled_mask=torch.gather(mask, 1, keep))
 
     def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):

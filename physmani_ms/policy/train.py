@@ -43,6 +43,7 @@ from physmani_ms.atomic_io import write_text_atomic
 from physmani_ms.data.dataset import DemoDataset
 from physmani_ms.figures import pyplot, save_png
 from physmani_ms.policy import distributed
+from physmani_ms.policy.augmentation import apply_motions, draw_motions
 from physmani_ms.policy.checkpoint import load_checkpoint, load_policy, save_checkpoint
 from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.features import load_features, write_oracle_features, write_world_model_features
@@ -115,8 +116,16 @@ def _param_groups(model: torch.nn.Module, lr: float, inherited: set[str] = froze
     groups: dict[tuple[bool, bool], list] = {}
     for name, param in model.named_parameters():
         groups.setdefault((param.ndim < 2 or "norm" in name, name in inherited), []).append(param)
-    return [dict(params=params, weight_decay=0.0 if plain else 5e-4, lr=lr * (inherited_scale if old else 1.0))
-            for (plain, old), params in sorted(groups.items())]
+    return [dict(params=params, weight_decay=0.0 if plain else 5e-4, peak_lr=lr * (inherited_scale if old else 1.0),
+                 lr=lr * (inherited_scale if old else 1.0)) for (plain, old), params in sorted(groups.items())]
+
+
+def set_learning_rate(optimizer: torch.optim.Optimizer, step: int, warmup_steps: int) -> None:
+    """Each group's rate for training step ``step`` (0-based): its peak, ramped linearly over
+    the first ``warmup_steps``."""
+    scale = min(1.0, (step + 1) / warmup_steps) if warmup_steps > 0 else 1.0
+    for group in optimizer.param_groups:
+        group["lr"] = group["peak_lr"] * scale
 
 
 def validation_loss(model: ActionPolicy, dataset: DemoDataset, indices: list[int], batch_size: int, device) -> float:
@@ -217,7 +226,13 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
             rows = ranks.rows(config.batch_size)  # this rank's share of the global batch and its noise
             noise = {k: v[rows] for k, v in model.draw_noise(config.batch_size, generator).items()}
             batch = make_batch(train_set, indices[rows], device, config)
+            if config.augment_yaw or config.augment_shift:
+                motions = draw_motions(config.batch_size, config.augment_yaw, config.augment_shift, generator)
+                centre = tuple(sum(bounds) / 2 for bounds in config.workspace[:2])
+                batch.obs, batch.waypoints = apply_motions(batch.obs, batch.waypoints,
+                                                           {k: v[rows] for k, v in motions.items()}, centre)
             model.train()
+            set_learning_rate(optimizer, step, config.warmup_steps)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
                 loss, parts = net(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets)
             optimizer.zero_grad(set_to_none=True)
