@@ -12,7 +12,9 @@ the last two, the simulator's state at step t (privileged: analysis references o
   index (position mean; rotation the sign-aligned normalised mean; openness the majority);
 - ``target_offset``: the pose of the body the phase acts on (:data:`BODIES`: the object to grasp
   before a close command has been sent, the moving target after) plus the train mean offset per
-  task, phase and index (position in the world frame, rotation in the body's frame), the
+  task, phase and index: the position in the world frame; the rotation in the body's frame
+  where that fits the train samples better than ``mean``'s world-frame rotation, else that one
+  (a symmetric body, such as a cube grasped at any of its four sides, has no one offset); the
   openness of ``mean``;
 - ``target_velocity``: the same with the body moved on to step t + k by its true velocity at t
   (linear, and the turn of its angular velocity), offsets fitted against that moved body: the
@@ -128,6 +130,11 @@ def _relative(body_q: np.ndarray, q: np.ndarray) -> np.ndarray:
     return _wxyz(_rotation(body_q).inv() * _rotation(q), q.shape[:-1])
 
 
+def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The angles (rad) between wxyz quaternions a and b [..., 4]."""
+    return 2 * np.arccos(np.clip(np.abs((a * b).sum(-1)), 0.0, 1.0))
+
+
 def _turned(q: np.ndarray, rotvec: np.ndarray, times: np.ndarray) -> np.ndarray:
     """Quaternions [N, 4] turned ``times`` [N, J] times by world-frame rotation vectors [N, 3]:
     [N, J, 4]."""
@@ -171,6 +178,19 @@ class ReferencePredictors:
                 moved_offset=(wp[..., :3] - p_moved[rows]).mean(0),
                 moved_turn=np.stack([_mean_quaternion(_relative(q_moved[rows, j], wp[:, j, 3:7]))
                                      for j in range(wp.shape[1])]))
+            table = self.tables[key]
+            world = _angles(np.broadcast_to(table["rotation"], wp[..., 3:7].shape), wp[..., 3:7]).mean()
+            for turn, body_q in (("turn", q_now[rows]), ("moved_turn", q_moved[rows])):
+                in_body = _angles(_product(body_q, np.broadcast_to(table[turn], wp[..., 3:7].shape)), wp[..., 3:7]).mean()
+                table[f"{turn}_in_body"] = bool(in_body < world)
+
+    def _rotations(self, tables: list[dict], turn: str, body_q: np.ndarray) -> np.ndarray:
+        """[N, J, 4]: per sample, its table's ``turn`` composed with ``body_q`` [N, J, 4] where
+        that fitted the train samples better, else the table's world-frame mean rotation."""
+        j = body_q.shape[1]
+        in_body = _product(body_q, np.stack([t[turn][:j] for t in tables]))
+        world = np.stack([t["rotation"][:j] for t in tables])
+        return np.where(np.array([t[f"{turn}_in_body"] for t in tables])[:, None, None], in_body, world)
 
     def _table(self, env_id: str, phase: int) -> dict[str, np.ndarray]:
         key = (task_name(env_id), int(phase))
@@ -198,8 +218,8 @@ class ReferencePredictors:
         out["mean"] = np.concatenate([stack("position"), stack("rotation"), openness], axis=-1)
         body_q = np.broadcast_to(states.body[:, None, 3:], (n, j, 4))
         out["target_offset"] = np.concatenate([
-            states.body[:, None, :3] + stack("offset"), _product(body_q, stack("turn")), openness], axis=-1)
+            states.body[:, None, :3] + stack("offset"), self._rotations(tables, "turn", body_q), openness], axis=-1)
         p_moved, q_moved = _moved_body(states, offsets)
         out["target_velocity"] = np.concatenate([
-            p_moved + stack("moved_offset"), _product(q_moved, stack("moved_turn")), openness], axis=-1)
+            p_moved + stack("moved_offset"), self._rotations(tables, "moved_turn", q_moved), openness], axis=-1)
         return out
