@@ -118,24 +118,26 @@ def test_a_state_observation_is_refused_in_one_line():
         from_pointcloud_obs({"agent": {}, "extra": {}})
 
 
-@pytest.mark.parametrize("action", ["chunk", "keypose"])
-def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch, action):
+@pytest.mark.parametrize("action, relative", [("chunk", False), ("keypose", False), ("chunk", True)])
+def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch, action, relative):
     """With the velocity of the straight path from a known x_0 (v = (x_t - x_0) / t, which is
     eps - x_0 along x_t = (1 - t) x_0 + t eps), ten Euler steps from noise end at x_0: every
-    waypoint comes back at its world position and rotation, a chunk at offsets 1 ... J and a
-    keypose at the offset its readout gives (11.4 steps -> 11)."""
-    model = ActionPolicy(policy_config("small", action=action, **TINY))
+    waypoint comes back at its world position and rotation (also from actions relative to a
+    turned TCP), a chunk at offsets 1 ... J and a keypose at the offset its readout gives (11.4
+    steps -> 11)."""
+    model = ActionPolicy(policy_config("small", action=action, relative_actions=relative, **TINY))
+    tcp = torch.tensor([[0.05, 0.1, 0.3, *_wxyz(Rotation.from_euler("xyz", [3.0, 0.2, -1.0]))]], dtype=torch.float32)
     j = 4 if action == "chunk" else 1
     rotations = Rotation.from_euler("xyz", [[0.3, -0.5, 2.0 + 0.2 * i] for i in range(j)])
     waypoints = torch.tensor([[[0.1 + 0.01 * i, -0.2, 0.15, *_wxyz(rotations[i]), float(i % 2)] for i in range(j)]],
                              dtype=torch.float32)
-    x0 = model.encode_action(waypoints)
+    x0 = model.encode_action(waypoints, tcp)
 
     def exact(ctx, x_t, t):
         offset = None if action == "chunk" else torch.full((x_t.shape[0],), 11.4 / OFFSET_SCALE)
         return (x_t - x0) / t[:, None, None], 10 * (waypoints[..., 7] - 0.5).expand(x_t.shape[0], -1), offset
 
-    monkeypatch.setattr(model, "context", lambda obs, instructions: {})
+    monkeypatch.setattr(model, "context", lambda obs, instructions: {"tcp": tcp})
     monkeypatch.setattr(model, "predict", exact)
     obs = type("Obs", (), dict(rgb=torch.zeros(1), xyz=torch.zeros(1)))()
     out, offsets = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))

@@ -66,6 +66,11 @@ class PolicyConfig:
     query_every: int = 10
     """Steps between the proprioception rows (t - 2q, t - q, t): the closed loop's query spacing,
     which it must run with."""
+    relative_actions: bool = False
+    """The head's actions as offsets from the current TCP pose (position / ``relative_scale``,
+    world frame; rotation q_tcp^-1 q in 6D), not world poses normalised to the workspace (3DFA)."""
+    relative_scale: float = 0.2
+    """m per unit of a relative action's position."""
     head: str = "flow"
     """flow: 3DFA's rectified flow; ddpm: 3D Diffuser Actor's denoising diffusion (heads.py)."""
     flow_steps: int = 10

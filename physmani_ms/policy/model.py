@@ -19,8 +19,8 @@ t + J (offsets 1 ... J), for ``keypose`` the next keypose (J = 1) and its predic
 4. The proprioception history (TCP xyz) attends to the scene (RoPE); flattened through an MLP
    and added to the flow-time embedding, it is the AdaLN condition (with ``proprio_features``,
    the three rows' poses and finger openings, normalised, through an MLP are added too).
-5. Each noisy waypoint (normalised xyz, 6D rotation) is one trajectory token at its (noisy)
-   position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
+5. Each noisy waypoint (normalised xyz, 6D rotation; with ``relative_actions``, its offset and
+   turn from the current TCP pose) is one trajectory token at its (noisy) world position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
    to language, then to the scene (RoPE + AdaLN), then self-attention over [trajectory; sampled
    scene] (RoPE + AdaLN); position and rotation branches read each out, and the openness logit
    (and, for ``keypose``, the step offset) is read from the position branch.
@@ -44,7 +44,7 @@ from physmani_ms.policy.future_aware import FutureAwareModule
 from physmani_ms.policy.heads import Generators, make_head
 from physmani_ms.policy.layers import AttentionLayer, density_sample, sinusoids
 from physmani_ms.policy.observation import PolicyObservation, from_pointcloud_obs
-from physmani_ms.rotations import quat_to_6d, sixd_to_quat
+from physmani_ms.rotations import quat_conjugate, quat_multiply, quat_to_6d, sixd_to_quat
 
 ACTION_DIM = 9  # normalised xyz + 6D rotation
 FINGER_OPENING = 0.08  # m, the Panda's fingers fully open (the proprioception's last value)
@@ -149,9 +149,27 @@ class ActionPolicy(nn.Module):
     def denormalize_position(self, p: torch.Tensor) -> torch.Tensor:
         return (p + 1) / 2 * (self.workspace_hi - self.workspace_lo) + self.workspace_lo
 
-    def encode_action(self, waypoints: torch.Tensor) -> torch.Tensor:
-        """[B, J, 8] waypoints (xyz, wxyz, open) -> [B, J, 9] head target (normalised xyz, 6D)."""
-        return torch.cat([self.normalize_position(waypoints[..., :3]), quat_to_6d(waypoints[..., 3:7])], dim=-1)
+    def encode_action(self, waypoints: torch.Tensor, tcp: torch.Tensor) -> torch.Tensor:
+        """[B, J, 8] waypoints (xyz, wxyz, open) -> [B, J, 9] head target: normalised xyz and 6D
+        rotation, or with ``relative_actions`` the offset from the current TCP pose ``tcp`` [B, 7]
+        (world frame, / ``relative_scale``) and the turn from its rotation (``q_tcp^-1 q``)."""
+        if not self.config.relative_actions:
+            return torch.cat([self.normalize_position(waypoints[..., :3]), quat_to_6d(waypoints[..., 3:7])], dim=-1)
+        turn = quat_multiply(quat_conjugate(tcp[:, None, 3:7]).expand_as(waypoints[..., 3:7]), waypoints[..., 3:7])
+        return torch.cat([(waypoints[..., :3] - tcp[:, None, :3]) / self.config.relative_scale, quat_to_6d(turn)], dim=-1)
+
+    def action_positions(self, x: torch.Tensor, tcp: torch.Tensor) -> torch.Tensor:
+        """World positions [B, J, 3] of actions ``x`` [B, J, >= 3] (:meth:`encode_action`'s form)."""
+        if not self.config.relative_actions:
+            return self.denormalize_position(x[..., :3])
+        return tcp[:, None, :3] + x[..., :3] * self.config.relative_scale
+
+    def decode_action(self, x: torch.Tensor, tcp: torch.Tensor) -> torch.Tensor:
+        """Actions ``x`` [B, J, 9] -> world poses [B, J, 7] (xyz, wxyz)."""
+        q = sixd_to_quat(x[..., 3:])
+        if self.config.relative_actions:
+            q = quat_multiply(tcp[:, None, 3:7].expand_as(q), q)
+        return torch.cat([self.action_positions(x, tcp), q], dim=-1)
 
     # ---------------------------------------------------------------- trunk
     def encode_scene(self, obs: PolicyObservation, instructions: list[str]):
@@ -211,7 +229,7 @@ class ActionPolicy(nn.Module):
         keep = density_sample(tokens, mask, count, self.config.density_neighbours)
         gather = lambda t_: torch.gather(t_, 1, keep[..., None].expand(-1, -1, t_.shape[-1]))  # noqa: E731
         return dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
-                    proprio=embedding, sampled=gather(tokens), sampled_pos=gather(pos),
+                    proprio=embedding, tcp=proprio[:, -1, :7], sampled=gather(tokens), sampled_pos=gather(pos),
                     sampled_mask=torch.gather(mask, 1, keep))
 
     def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
@@ -223,7 +241,7 @@ class ActionPolicy(nn.Module):
         cond = self.time_mlp(sinusoids(t, self.config.dim)) + ctx["proprio"]
         j = x_t.shape[1]
         traj = self.trajectory_in(x_t) + self.waypoint_index
-        traj_pos = self.denormalize_position(x_t[..., :3].clamp(-1.5, 1.5))
+        traj_pos = self.action_positions(x_t.clamp(-1.5, 1.5), ctx["tcp"])
         for layer in self.trajectory_language:
             traj = layer(traj, language, context_mask=lang_mask)
         for layer in self.trajectory_scene:
@@ -255,7 +273,7 @@ class ActionPolicy(nn.Module):
         ``offsets`` [B]) under :meth:`draw_noise`'s ``noise`` (B rows, its ``keep`` applied to the
         velocity components); returns (loss, its parts). The forward pass, so that DDP syncs its
         gradients."""
-        x0 = self.encode_action(waypoints)
+        x0 = self.encode_action(waypoints, obs.proprio[:, -1, :7])
         if obs.components is not None:
             keep = noise["keep"].float().to(x0.device)
             obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})
@@ -292,8 +310,7 @@ class ActionPolicy(nn.Module):
 
         b = obs.rgb.shape[0]
         x = self.head.sample(predict, (b, self.waypoints, ACTION_DIM), obs.xyz.device, generator)
-        waypoints = torch.cat([self.denormalize_position(x[..., :3]), sixd_to_quat(x[..., 3:]),
-                               (last["open"] > 0).float()[..., None]], dim=-1)
+        waypoints = torch.cat([self.decode_action(x, ctx["tcp"]), (last["open"] > 0).float()[..., None]], dim=-1)
         if last["offset"] is None:
             offsets = torch.arange(1, self.waypoints + 1, device=x.device).expand(b, -1)
         else:
