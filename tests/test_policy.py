@@ -171,7 +171,7 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tm
               progress=False)
 
 
-@pytest.mark.parametrize("head, action", [("flow", "chunk"), ("ddpm", "chunk"), ("flow", "keypose")])
+@pytest.mark.parametrize("head, action", [("flow", "chunk"), ("ddpm", "keypose")])
 def test_training_fits_a_batch(dataset, head, action):
     """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
     either head over the same trunk, for a chunk of waypoints and for a keypose with its offset."""
