@@ -206,6 +206,8 @@ def test_training_fits_a_batch(dataset, head, action):
      "invalid value 'many' for 'update.velocity_iters'; allowed: int"),
     (["--world-model-set", "known_poses=true"], "--world-model-preset and --world-model-set apply to --dynamics world_model, not 'none'"),
     (["--data", "/nonexistent/demos"], "dataset folder '/nonexistent/demos' does not exist"),
+    (["--set", "lr=fast"], "invalid value 'fast' for 'lr'; allowed: float"),
+    (["--action", "dance"], "invalid action 'dance'; allowed: chunk, keypose"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):
     assert main(["train", *argv, "--out", str(tmp_path / "run")]) == 2
