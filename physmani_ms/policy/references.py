@@ -130,9 +130,10 @@ def _relative(body_q: np.ndarray, q: np.ndarray) -> np.ndarray:
     return _wxyz(_rotation(body_q).inv() * _rotation(q), q.shape[:-1])
 
 
-def _angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """The angles (rad) between wxyz quaternions a and b [..., 4]."""
-    return 2 * np.arccos(np.clip(np.abs((a * b).sum(-1)), 0.0, 1.0))
+def quaternion_angles(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The angles (rad) between the rotations of wxyz quaternions a and b [..., 4] (normalised here)."""
+    dot = np.abs((a * b).sum(-1)) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    return 2 * np.arccos(np.clip(dot, 0.0, 1.0))
 
 
 def _turned(q: np.ndarray, rotvec: np.ndarray, times: np.ndarray) -> np.ndarray:
@@ -179,9 +180,9 @@ class ReferencePredictors:
                 moved_turn=np.stack([_mean_quaternion(_relative(q_moved[rows, j], wp[:, j, 3:7]))
                                      for j in range(wp.shape[1])]))
             table = self.tables[key]
-            world = _angles(np.broadcast_to(table["rotation"], wp[..., 3:7].shape), wp[..., 3:7]).mean()
+            world = quaternion_angles(np.broadcast_to(table["rotation"], wp[..., 3:7].shape), wp[..., 3:7]).mean()
             for turn, body_q in (("turn", q_now[rows]), ("moved_turn", q_moved[rows])):
-                in_body = _angles(_product(body_q, np.broadcast_to(table[turn], wp[..., 3:7].shape)), wp[..., 3:7]).mean()
+                in_body = quaternion_angles(_product(body_q, np.broadcast_to(table[turn], wp[..., 3:7].shape)), wp[..., 3:7]).mean()
                 table[f"{turn}_in_body"] = bool(in_body < world)
 
     def _rotations(self, tables: list[dict], turn: str, body_q: np.ndarray) -> np.ndarray:

@@ -49,7 +49,7 @@ from physmani_ms.policy.config import PolicyConfig
 from physmani_ms.policy.features import load_features, write_oracle_features, write_world_model_features
 from physmani_ms.policy.model import ActionPolicy
 from physmani_ms.policy.observation import PolicyObservation, from_keyframe
-from physmani_ms.policy.validation import (VAL_SEED, draw_samples, policy_predictions, reference_errors, targets,
+from physmani_ms.policy.validation import (VAL_SEED, draw_samples, policy_predictions, reference_errors,
                                            waypoint_errors)
 
 SEED = 0
@@ -146,8 +146,8 @@ def validation_loss(model: ActionPolicy, dataset: DemoDataset, indices: list[int
 def policy_errors(model: ActionPolicy, dataset: DemoDataset, indices: list[int], batch_size: int, device) -> dict:
     """``model``'s waypoint errors on the samples ``indices`` (``validation.py``), and its
     inference time per sample (``ms_per_sample``, batched as ``batch_size``)."""
-    predicted, offsets, ms = policy_predictions(model, dataset, indices, batch_size, device, make_batch)
-    truth, truth_offsets = targets(dataset, indices)
+    predicted, offsets, truth, truth_offsets, ms = policy_predictions(model, dataset, indices, batch_size, device,
+                                                                      make_batch)
     keypose = dataset.action == "keypose"
     return dict(waypoint_errors(predicted, truth, offsets if keypose else None, truth_offsets if keypose else None),
                 ms_per_sample=ms, samples=len(indices))

@@ -19,7 +19,7 @@ import time
 import numpy as np
 import torch
 
-from physmani_ms.policy.references import REFERENCES, ReferencePredictors, sample_states
+from physmani_ms.policy.references import REFERENCES, ReferencePredictors, quaternion_angles, sample_states
 
 VAL_SEED = 1234
 
@@ -36,9 +36,7 @@ def waypoint_errors(predicted: np.ndarray, target: np.ndarray, predicted_offsets
     with both offsets [N, J], ``offset_steps`` too."""
     predicted, target = np.asarray(predicted, dtype=np.float64), np.asarray(target, dtype=np.float64)
     position = 100 * np.linalg.norm(predicted[..., :3] - target[..., :3], axis=-1)
-    q, q_star = predicted[..., 3:7], target[..., 3:7]
-    dot = np.abs((q * q_star).sum(-1)) / (np.linalg.norm(q, axis=-1) * np.linalg.norm(q_star, axis=-1))
-    rotation = np.degrees(2 * np.arccos(np.clip(dot, 0.0, 1.0)))
+    rotation = np.degrees(quaternion_angles(predicted[..., 3:7], target[..., 3:7]))
     openness = (predicted[..., 7] > 0.5) == (target[..., 7] > 0.5)
     out = dict(position_cm=float(position.mean()), rotation_deg=float(rotation.mean()), openness=float(openness.mean()),
                per_waypoint=dict(position_cm=position.mean(0).tolist(), rotation_deg=rotation.mean(0).tolist()))
@@ -59,18 +57,22 @@ def targets(dataset, indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def policy_predictions(model, dataset, indices: list[int], batch_size: int, device, make_batch) -> tuple:
-    """``model``'s ``(waypoints [N, J, 8], offsets [N, J], ms per sample)`` on ``indices``, batched as
-    ``batch_size``, with noise from one generator seeded :data:`VAL_SEED`."""
+    """``model``'s ``(waypoints [N, J, 8], offsets [N, J])`` on ``indices``, batched as
+    ``batch_size`` with noise from one generator seeded :data:`VAL_SEED`; the batches' labels
+    (:func:`targets`' form); and the ms per sample."""
     generator = torch.Generator().manual_seed(VAL_SEED)
-    waypoints, offsets, seconds = [], [], 0.0
+    predicted, truth, seconds = [], [], 0.0
     for first in range(0, len(indices), batch_size):
         batch = make_batch(dataset, indices[first:first + batch_size], device, model.config)
         start = time.perf_counter()
         w, k = model.select_action(batch.obs, batch.instructions, generator)
         seconds += time.perf_counter() - start
-        waypoints.append(w.cpu().numpy())
-        offsets.append(k.cpu().numpy())
-    return np.concatenate(waypoints), np.concatenate(offsets), 1000 * seconds / max(1, len(indices))
+        predicted.append((w.cpu().numpy(), k.cpu().numpy()))
+        labels = batch.waypoints.cpu().numpy()
+        truth.append((labels, np.broadcast_to(np.arange(1, labels.shape[1] + 1), labels.shape[:2]) if batch.offsets is None
+                      else batch.offsets.cpu().numpy()[:, None]))
+    stacked = [np.concatenate([part[i] for part in rows]) for rows in (predicted, truth) for i in (0, 1)]
+    return (*stacked, 1000 * seconds / max(1, len(indices)))
 
 
 def reference_errors(train_set, train_indices: list[int], val_set, val_indices: list[int],
