@@ -1,5 +1,6 @@
-"""What makes the 3DFA trunk learn at small scale: each candidate change trained alone, on the same
-data and step budget as the `small` baseline, scored on the same val samples beside the
+"""What makes the 3DFA trunk learn at small scale: each candidate change trained alone over 3DFA's
+own training settings (``base``: ``small``'s architecture with ``THREE_DFA_TRAINING``), on the same
+data and step budget, scored on the same val samples beside the
 reference predictors (``physmani_ms/policy/validation.py``, ``references.py``).
 
     .venv/bin/python benchmarks/policy_candidates.py [--data outputs/demos]
@@ -16,7 +17,7 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from physmani_ms.policy.config import policy_config
+from physmani_ms.policy.config import THREE_DFA_TRAINING, policy_config
 from physmani_ms.policy.train import train
 
 from bench_report import machine, write_report
@@ -28,8 +29,9 @@ CANDIDATES = {
     "lr": dict(lr=5e-4, warmup_steps=100),
     "augment": dict(augment_yaw=0.5, augment_shift=0.05),
     "relative": dict(relative_actions=True),
+    "relative_lr": dict(relative_actions=True, lr=5e-4, warmup_steps=100),
 }
-"""Candidate -> its PolicyConfig settings over ``small``."""
+"""Candidate -> its PolicyConfig settings over ``base`` (``relative_lr`` is ``small``'s own)."""
 
 
 def _cells(errors: dict) -> str:
@@ -48,18 +50,18 @@ def main() -> None:
 
     rows = {}
     for name in args.candidates:
-        config = replace(policy_config("small", steps=args.steps), **CANDIDATES[name])
+        config = replace(policy_config("small", steps=args.steps, **THREE_DFA_TRAINING), **CANDIDATES[name])
         config.check()
         log = train(config, args.data, args.env_ids, args.runs / name, resume=True)
         rows[name] = dict(settings=CANDIDATES[name], validation=log["validation"], val=log["val"])
     references = rows[args.candidates[-1]]["validation"]["references"]
     samples = rows[args.candidates[-1]]["validation"]["policy"]["samples"]
     lines = [f"# Policy candidates, {', '.join(args.env_ids)} ({machine()})", "",
-             f"`small` preset, chunk protocol (J = 16), {args.steps} steps of batch 8 each, `best.pt` on the same "
+             f"`small`'s architecture, chunk protocol (J = 16), {args.steps} steps of batch 8 each, `best.pt` on the same "
              f"{samples} val samples (mean over samples and waypoints).", "",
              "| run | settings | position | rotation | openness |", "|---|---|---|---|---|"]
     for name, row in rows.items():
-        settings = " ".join(f"`{k}={v}`" for k, v in row["settings"].items()) or "(3DFA's, the default)"
+        settings = " ".join(f"`{k}={v}`" for k, v in row["settings"].items()) or "(3DFA's training)"
         lines.append(f"| {name} | {settings} | {_cells(row['validation']['policy'])} |")
     lines += ["", "Reference predictors on the same samples (fitted on the train split):", "",
               "| reference | position | rotation | openness |", "|---|---|---|---|"]

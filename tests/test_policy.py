@@ -337,16 +337,16 @@ def test_stage_two_starts_from_the_backbone_with_the_inherited_at_a_tenth(datase
     warmup of 4 steps has both at 2/4 of theirs after step 2."""
     config = policy_config("small", steps=2, **TINY)
     train(config, dataset, [ENV_ID], tmp_path / "stage1", progress=False)
-    stage2 = policy_config("small", steps=1, dynamics="oracle", dynamics_points=256, **TINY)
+    stage2 = policy_config("small", steps=1, warmup_steps=0, dynamics="oracle", dynamics_points=256, **TINY)
     train(stage2, dataset, [ENV_ID], tmp_path / "stage2", progress=False, init=tmp_path / "stage1" / "last.pt")
     state = load_checkpoint(tmp_path / "stage2" / "last.pt")
     groups = state["optimizer"]["param_groups"]
     lrs = sorted({round(g["lr"], 10) for g in groups})
-    assert lrs == [1e-5, 1e-4]
+    assert lrs == [round(stage2.lr / 10, 10), round(stage2.lr, 10)]
     warm = policy_config("small", steps=2, warmup_steps=4, dynamics="oracle", dynamics_points=256, **TINY)
     train(warm, dataset, [ENV_ID], tmp_path / "warm", progress=False, init=tmp_path / "stage1" / "last.pt")
     groups = load_checkpoint(tmp_path / "warm" / "last.pt")["optimizer"]["param_groups"]
-    assert sorted({round(g["lr"], 10) for g in groups}) == [5e-6, 5e-5]
+    assert sorted({round(g["lr"], 10) for g in groups}) == [round(warm.lr / 20, 10), round(warm.lr / 2, 10)]
     backbone = load_checkpoint(tmp_path / "stage1" / "last.pt")["model"]
     assert any(k.startswith("future.") for k in state["model"]) and not any(k.startswith("future.") for k in backbone)
     with pytest.raises(ValueError, match="stage 2 starts from a dynamics='none' backbone; it is dynamics='oracle'"):

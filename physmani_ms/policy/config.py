@@ -156,8 +156,13 @@ class PolicyConfig:
         return config_from_dict(cls, values)
 
 
+THREE_DFA_TRAINING = dict(relative_actions=False, lr=1e-4, warmup_steps=0)
+"""3DFA's action frame and rate, the fields' defaults and ``paper``'s (``small`` departs from them)."""
+
 PRESETS = {
-    "small": PolicyConfig(),
+    # small: actions relative to the TCP and a 5x rate after a warmup, measured to learn at CPU
+    # scale (docs/policy.md, "Timed chunks at small scale"); the architecture is 3DFA's
+    "small": PolicyConfig(relative_actions=True, lr=5e-4, warmup_steps=100),
     "paper": PolicyConfig(dim=120, heads=8, encoder_widths=(64, 128, 256), scene_language_layers=2,
                           proprio_layers=3, trajectory_language_layers=1, trajectory_scene_layers=2,
                           self_attention_layers=4, branch_layers=2, max_instruction_words=53,
