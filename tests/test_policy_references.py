@@ -76,7 +76,7 @@ def test_the_bodies_are_the_recorded_moving_target(pickcube_demos):
     the cube's recorded poses over the steps t - 1 and t + 1 (a few mm/s apart)."""
     dataset = DemoDataset(pickcube_demos, "train", action="chunk", horizon=J)
     indices = list(range(len(dataset)))
-    states = sample_states(dataset, indices, progress=False)
+    states = sample_states(dataset, indices, [dataset.labels(i) for i in indices], progress=False)
     assert len(indices) >= 4
     checked = 0
     for row, i in enumerate(indices):

@@ -76,10 +76,10 @@ class SampleStates:
     body_velocity: np.ndarray
 
 
-def sample_states(dataset, indices: list[int], progress: bool = True) -> SampleStates:
-    """The :class:`SampleStates` of ``dataset``'s samples ``indices``, the bodies read by
-    replaying each sample's recorded env state in a ``state``-mode env of its task."""
-    labels = [dataset.labels(i) for i in indices]
+def sample_states(dataset, indices: list[int], labels: list[dict], progress: bool = True) -> SampleStates:
+    """The :class:`SampleStates` of ``dataset``'s samples ``indices`` (``labels``: their
+    ``DemoDataset.labels``), the bodies read by replaying each sample's recorded env state in a
+    ``state``-mode env of its task."""
     body = np.zeros((len(indices), 7))
     velocity = np.zeros((len(indices), 6))
     by_task: dict[Path, list[int]] = {}

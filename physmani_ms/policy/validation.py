@@ -45,11 +45,10 @@ def waypoint_errors(predicted: np.ndarray, target: np.ndarray, predicted_offsets
     return out
 
 
-def targets(dataset, indices: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """The labels of ``indices``: waypoints [N, J, 8] and their offsets [N, J] (``chunk``:
-    1 ... J; ``keypose``: the next keypose and its offset, J = 1)."""
-    labels = [dataset.labels(i) for i in indices]
-    if dataset.action == "chunk":
+def targets(labels: list[dict], action: str) -> tuple[np.ndarray, np.ndarray]:
+    """The waypoints [N, J, 8] and offsets [N, J] of samples' ``labels`` (``DemoDataset.labels``)
+    for ``action`` (``chunk``: offsets 1 ... J; ``keypose``: the next keypose and its offset, J = 1)."""
+    if action == "chunk":
         waypoints = np.stack([lab["waypoints"] for lab in labels])
         return waypoints, np.broadcast_to(np.arange(1, waypoints.shape[1] + 1), waypoints.shape[:2]).copy()
     return (np.stack([lab["next_keyposes"][:1] for lab in labels]),
@@ -79,7 +78,10 @@ def reference_errors(train_set, train_indices: list[int], val_set, val_indices: 
                      progress: bool = True) -> dict:
     """Each reference predictor (:data:`~physmani_ms.policy.references.REFERENCES`), fitted on
     the train samples ``train_indices``, scored on the val samples ``val_indices``."""
-    fitted = ReferencePredictors(sample_states(train_set, train_indices, progress), *targets(train_set, train_indices))
-    truth, offsets = targets(val_set, val_indices)
-    predicted = fitted.predict(sample_states(val_set, val_indices, progress), offsets)
+    train_labels = [train_set.labels(i) for i in train_indices]
+    val_labels = [val_set.labels(i) for i in val_indices]
+    fitted = ReferencePredictors(sample_states(train_set, train_indices, train_labels, progress),
+                                 *targets(train_labels, train_set.action))
+    truth, offsets = targets(val_labels, val_set.action)
+    predicted = fitted.predict(sample_states(val_set, val_indices, val_labels, progress), offsets)
     return {name: waypoint_errors(predicted[name], truth) for name in REFERENCES}
