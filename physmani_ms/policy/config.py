@@ -156,8 +156,9 @@ class PolicyConfig:
         return config_from_dict(cls, values)
 
 
-THREE_DFA_TRAINING = dict(relative_actions=False, lr=1e-4, warmup_steps=0)
-"""3DFA's action frame and rate, the fields' defaults and ``paper``'s (``small`` departs from them)."""
+THREE_DFA_TRAINING = {name: PolicyConfig.__dataclass_fields__[name].default
+                      for name in ("relative_actions", "lr", "warmup_steps")}
+"""3DFA's action frame and rate: the fields' defaults, and ``paper``'s (``small`` departs from them)."""
 
 PRESETS = {
     # small: actions relative to the TCP and a 5x rate after a warmup, measured to learn at CPU

@@ -45,12 +45,17 @@ def waypoint_errors(predicted: np.ndarray, target: np.ndarray, predicted_offsets
     return out
 
 
+def chunk_offsets(waypoints: np.ndarray) -> np.ndarray:
+    """The step offsets [N, J] of chunks ``waypoints`` [N, J, 8]: 1 ... J in every row."""
+    return np.broadcast_to(np.arange(1, waypoints.shape[1] + 1), waypoints.shape[:2]).copy()
+
+
 def targets(labels: list[dict], action: str) -> tuple[np.ndarray, np.ndarray]:
     """The waypoints [N, J, 8] and offsets [N, J] of samples' ``labels`` (``DemoDataset.labels``)
     for ``action`` (``chunk``: offsets 1 ... J; ``keypose``: the next keypose and its offset, J = 1)."""
     if action == "chunk":
         waypoints = np.stack([lab["waypoints"] for lab in labels])
-        return waypoints, np.broadcast_to(np.arange(1, waypoints.shape[1] + 1), waypoints.shape[:2]).copy()
+        return waypoints, chunk_offsets(waypoints)
     return (np.stack([lab["next_keyposes"][:1] for lab in labels]),
             np.stack([lab["keypose_offsets"][:1] for lab in labels]))
 
@@ -68,8 +73,7 @@ def policy_predictions(model, dataset, indices: list[int], batch_size: int, devi
         seconds += time.perf_counter() - start
         predicted.append((w.cpu().numpy(), k.cpu().numpy()))
         labels = batch.waypoints.cpu().numpy()
-        truth.append((labels, np.broadcast_to(np.arange(1, labels.shape[1] + 1), labels.shape[:2]) if batch.offsets is None
-                      else batch.offsets.cpu().numpy()[:, None]))
+        truth.append((labels, chunk_offsets(labels) if batch.offsets is None else batch.offsets.cpu().numpy()[:, None]))
     stacked = [np.concatenate([part[i] for part in rows]) for rows in (predicted, truth) for i in (0, 1)]
     return (*stacked, 1000 * seconds / max(1, len(indices)))
 
