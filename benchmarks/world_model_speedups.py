@@ -7,6 +7,10 @@ settings, on the same recorded expert streams, in one process.
 
 Tracking is ``wm-eval``'s horizon 0 (the target's Gaussians after each update against frame 0's
 target points carried by the simulator's pose): its mean and worst ``traj_err`` over the stream.
+The bodies that the simulator never moves (the table, the ground, fixtures): the worst one's
+Gaussians' mean distance from their canonical place at the end and at any update, and the mean
+speed of their velocities (``velocity_components``: ``f_vel``'s, zero where the model holds them
+still; ``wm-eval``'s ``still_drift_*`` and ``still_speed_cm_s``).
 Time is the mean of ``UpdateReport.ms`` over the stream's updates (the canonical fit excluded).
 Absolute times belong to the machine; compare the ratios to ``small`` in the same run. Writes
 ``world_model_speedups.{json,md}`` under --out; streams are cached under ``<out>/streams``.
@@ -32,6 +36,8 @@ VARIANTS = {
     "2 views per iteration (not 4)": {"update.views": 2},
     "the four together": {"recovery.icp_points": 512, "recovery.refit_iters": 2, "update.history_gaussians": 450,
                           "update.views": 2},
+    "still bodies held": {"update.hold_still": True},
+    "no still bodies held": {"update.hold_still": False},
 }
 
 
@@ -52,16 +58,21 @@ def main() -> None:
             settings = WorldModelEvalSettings((env_id,), horizon=1, frames=args.frames, methods=("ours",),
                                               overrides=VARIANTS[name])
             result = evaluate_stream(stream, settings)
-            tracking = result.samples["ours"]["0"]["traj_err"]
+            tracking, drift, speed = (result.samples["ours"]["0"]["traj_err"], result.still_drift["ours"],
+                                      result.still_speed["ours"])
             rows[(env_id, name)] = dict(ms=sum(result.ms["ours"]) / len(result.ms["ours"]),
-                                        traj_err=sum(tracking) / len(tracking), traj_err_max=max(tracking))
+                                        traj_err=sum(tracking) / len(tracking), traj_err_max=max(tracking),
+                                        still_drift_end=drift[-1], still_drift_max=max(drift),
+                                        still_speed=sum(speed) / len(speed))
     lines = [f"# World-model speed-ups, each alone ({machine()}, seed {args.seed}, {args.frames} frames)", "",
-             f"| task | variant | ms / update | x {args.variants[0]} | tracking mean (cm) | tracking max (cm) |",
-             "|---|---|---:|---:|---:|---:|"]
+             f"| task | variant | ms / update | x {args.variants[0]} | tracking mean (cm) | tracking max (cm) "
+             "| still bodies' drift, end / max (mm) | their speed (cm/s) |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     for (env_id, name), row in rows.items():
         base = rows[(env_id, args.variants[0])]["ms"]  # the first variant asked for (small by default)
         lines.append(f"| {env_id} | {name} | {row['ms']:.0f} | {row['ms'] / base:.2f} | {100 * row['traj_err']:.2f} | "
-                     f"{100 * row['traj_err_max']:.2f} |")
+                     f"{100 * row['traj_err_max']:.2f} | {1000 * row['still_drift_end']:.1f} / "
+                     f"{1000 * row['still_drift_max']:.1f} | {100 * row['still_speed']:.2f} |")
     write_report(args.out, "world_model_speedups", {"seed": args.seed, "frames": args.frames, "machine": machine(),
                                                    "rows": [dict(env_id=e, variant=v, **r) for (e, v), r in rows.items()]},
                  "\n".join(lines))

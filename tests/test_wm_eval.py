@@ -65,7 +65,8 @@ def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
         methods = summary["methods"]
         assert set(methods) == {"ours", "ours_action", "static", "const_vel", "freegave_online", "ours_field"}
         for name in ("ours", "freegave_online"):
-            assert set(methods[name]) == {"h0", "h1", "h5", "ms_per_update", "collapses", "relocations"}
+            assert set(methods[name]) == {"h0", "h1", "h5", "ms_per_update", "collapses", "relocations",
+                                          "still_drift_max_cm", "still_drift_end_cm", "still_speed_cm_s"}
             assert set(methods[name]["h1"]) == {"psnr", "ssim", "logrmse", "target_psnr", "traj_err", "track_err"}
             assert set(methods[name]["h0"]) == {"traj_err", "track_err", "traj_err_max"}
             assert methods[name]["ms_per_update"] > 0
@@ -73,6 +74,9 @@ def test_wm_eval_writes_the_issue_json_and_its_table(wm_eval_run):
             # A centroid is never farther from the truth's than the points are on average.
             assert methods[name]["h1"]["traj_err"] <= methods[name]["h1"]["track_err"] + 1e-9
         assert methods["freegave_online"]["relocations"] == 0  # FreeGave as published: no relocation
+        # The bodies the simulator never moves (table, ground, the robot's base) are held by ours
+        # from the first update (update.hold_still).
+        assert methods["ours"]["still_drift_max_cm"] < 0.01 and methods["ours"]["still_speed_cm_s"] < 0.01
         # Ours' tracking, against the simulator's pose of the cube (frame 0's cube pixels attached
         # to it): the centroid within 1 cm after every update, as measured on 60-frame streams.
         assert methods["ours"]["h0"]["traj_err"] < 0.01 and methods["ours"]["h0"]["traj_err_max"] < 0.015

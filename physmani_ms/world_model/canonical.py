@@ -19,6 +19,7 @@ from physmani_ms.world_model.gaussians import Gaussians, RGBDFrame, as_frame
 from physmani_ms.world_model.known_bodies import KnownBodies, PoseMap, check_known_poses
 from physmani_ms.world_model.losses import neighbour_distances, render_loss, rigidity_neighbours
 from physmani_ms.world_model.rasterizer import render
+from physmani_ms.world_model.still_bodies import StillBodies
 from physmani_ms.world_model.velocity_field import LabelCodes
 
 
@@ -55,7 +56,11 @@ class CanonicalStage:
         self.rest_distances = None if self.neighbours is None else neighbour_distances(self.canonical_means, self.neighbours)
         self.time = 0.0
         self.known = KnownBodies(self.gaussians.labels, known_poses, self.device)
+        unknown = set(self.gaussians.labels.unique().tolist()) - set(self.known.ids.tolist())
+        self.still_bodies = (StillBodies(raw.to("cpu"), unknown, update.still_depth_tol, update.still_fraction,
+                                         update.still_min_pixels) if update.hold_still else None)
         self.history_rows = self._history_rows()
+        self.held = torch.zeros(len(self.gaussians), dtype=torch.bool, device=self.device)
         self.history = [self.current()]
         self._make_online_optimisers()
         return loss

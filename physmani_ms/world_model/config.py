@@ -1,6 +1,6 @@
 """The online world model's settings, one sub-config per stage, and its named presets.
 
-Units: metres, seconds, radians; image sizes in px. ``small`` is the CPU-sized default (about 1-1.5
+Units: metres, seconds, radians; image sizes in px. ``small`` is the CPU-sized default (about 0.7-1.0
 s per update on 2 cores at 64x64 with the native rasteriser; ``docs/world_model.md``, "Time per
 update"); ``paper`` holds the paper's Appendix A.1 numbers. What each of ours' additions over the
 paper's update does, and what it was measured to give, is in ``docs/world_model.md``.
@@ -76,6 +76,10 @@ class UpdateConfig:
     velocity_window: int = 5  # committed past frames that f_vel must also carry; 0 = off
     lambda_history: float = 3.0  # weight of the history term (m)
     history_gaussians: int = 0  # the history term (and the refit) on a fixed random subset of this many Gaussians; 0 = all
+    hold_still: bool = True  # ids a frame shows still since the model last took their motion are held (still_bodies.py)
+    still_depth_tol: float = 0.002  # m; a pixel's depth change beyond this is evidence of motion
+    still_fraction: float = 0.01  # an id is still with at most this fraction of its pixels in evidence ...
+    still_min_pixels: int = 16  # ... and at least this many pixels seen
     divergence_factor: float = 20.0  # a loss over this times the update's first rolls it back
     max_speed: float = 10.0  # m/s; a Gaussian moved faster than this rolls the update back
 
@@ -140,7 +144,7 @@ PRESETS: dict[str, WorldModelConfig] = {
 # and its forecast through f_vel (known poses are off by default).
 PAPER_UPDATE: dict[str, Any] = {
     "update.label_codes": False, "update.lambda_points": 0.0, "update.lambda_rigidity": 0.0,
-    "update.velocity_window": 0, "recovery.relocate_error": 0.0, "canonical.register": False,
+    "update.velocity_window": 0, "update.hold_still": False, "recovery.relocate_error": 0.0, "canonical.register": False,
     "canonical.offset_points": False, "canonical.native_init": False, "forecast_velocity": "field",
 }
 

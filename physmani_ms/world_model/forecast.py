@@ -6,7 +6,8 @@ Forecasts move the Gaussians by ``forecast_velocity``: ``"track"`` (ours, the de
 segmentation id at the constant rigid velocity of its own committed track over the history, which
 forecast better than ``f_vel`` on every expert stream measured (``docs/world_model.md``);
 ``"field"`` (the paper) integrates ``f_vel`` at the future times; ``"held"`` integrates its
-components at the present time, held constant. The Gaussians of known poses are held.
+components at the present time, held constant. The Gaussians of known poses are held, and so are
+those the last update held still (``update.hold_still``).
 
 Given the robot's plan (``predict(h, robot=...)``: each link's pose at the present and at each of
 the next h frame intervals, e.g. the forward kinematics of the joint targets the executor will
@@ -107,9 +108,9 @@ class ForecastStage:
     def velocity_components(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Current positions [N, 3] (m) and basic velocity components V_t [N, 6]
         ([v_x, v_y, v_z, w_z, w_y, w_x], m/s and rad/s); zero for the Gaussians of known poses,
-        whose motion the model does not forecast."""
+        whose motion the model does not forecast, and for those it holds still (:attr:`held`)."""
         components = self.field.from_codes(self.codes(), self.time)
-        return self.gaussians.means.detach().clone(), components.masked_fill(self.known.mask[:, None], 0.0)
+        return self.gaussians.means.detach().clone(), components.masked_fill((self.known.mask | self.held)[:, None], 0.0)
 
     @torch.no_grad()
     def track_twists(self) -> Twists:
@@ -132,7 +133,7 @@ class ForecastStage:
         state = now = self.current()
         held = self.field.from_codes(self.codes(), self.time) if mode == "held" else None
         twists = self.track_twists() if mode == "track" else None
-        known = self.known.mask[:, None]
+        known = (self.known.mask | self.held)[:, None]
         out = []
         for _ in range(horizon_steps):
             if mode == "track":

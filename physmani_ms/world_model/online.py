@@ -52,6 +52,7 @@ from physmani_ms.world_model.gaussians import Gaussians, RGBDFrame, as_frame, re
 from physmani_ms.world_model.known_bodies import KnownBodies, PoseMap, check_known_poses
 from physmani_ms.world_model.recovery import RecoveryStage
 from physmani_ms.world_model.rigid_fit import rigid_fits
+from physmani_ms.world_model.still_bodies import StillBodies
 from physmani_ms.world_model.update import UpdateStage
 from physmani_ms.world_model.velocity_field import LabelCodes, VelocityField
 
@@ -87,6 +88,9 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
         self.gaussians: Gaussians | None = None
         self.canonical_means: torch.Tensor | None = None  # g_0 [N, 3], the input of f_vel
         self.known: KnownBodies | None = None  # made with the canonical Gaussians
+        self.still_bodies: StillBodies | None = None  # with update.hold_still, made with the canonical Gaussians
+        self.held: torch.Tensor | None = None  # [N] bool: the Gaussians of the ids the last update held still
+        self.held_history: list[torch.Tensor] = []  # held of the update that made each committed state after the oldest
         self.point_offsets: dict[int, torch.Tensor] = {}  # id -> [3] m, with canonical.offset_points (seen_points)
         self.label_codes: LabelCodes | None = None  # made with the canonical Gaussians
         self.history: list[Forecast] = []  # the committed states of the last velocity_window frames, oldest first
@@ -108,7 +112,14 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
         is known, in a robot's case its links (``env.unwrapped.agent.robot.links``; their poses come
         from forward kinematics of ``qpos``). Their Gaussians are carried rigidly by each body's
         pose change instead of through ``f_vel``, which then learns only the rest of the scene's
-        motion; forecasts hold them where they are, unless ``predict`` is given the robot's plan."""
+        motion; forecasts hold them where they are, unless ``predict`` is given the robot's plan.
+
+        With ``update.hold_still``, the ids that the frame shows still (:class:`StillBodies`) are
+        held where they are through the update, as known bodies are: their points leave the point
+        term and the recovery's ICP, and until the next update forecasts hold them and
+        :meth:`velocity_components` gives them no velocity. The history term leaves out every
+        Gaussian held in any of its intervals: a body at rest that starts to move would otherwise
+        teach ``f_vel`` its rest, and the static slot would take every id."""
         if self.gaussians is None:
             raise RuntimeError("fit_canonical(frame) must run before update()")
         if not t > self.time:
@@ -116,14 +127,16 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
         check_known_poses(self.config.known_poses, known_poses)
         next_poses = self.known.pose_table(known_poses)
         start = time.perf_counter()
-        frame = as_frame(frame)
-        seen = self.seen_points(frame)  # once: the point term's sample and the recovery after the update
-        frame = self.prepare(frame)
+        raw = as_frame(frame).to("cpu")
+        still, moving = self.still_bodies.judge(raw) if self.still_bodies is not None else (set(), set())
+        seen = self.seen_points(raw, leave_out=still)  # once: the point term's sample and the recovery after the update
+        frame = self.prepare(raw)
         snapshot = copy.deepcopy([obj.state_dict() for obj in self._stateful()]), self.time
         losses: list[float] = []
         before = self.gaussians.means.detach().clone()
         carried = self.known.carry(self.gaussians.means, self.gaussians.quats, next_poses)
-        reason = self._optimise(frame, t, losses, carried, seen) or self._diverged(before, t)
+        held = self._held(still)
+        reason = self._optimise(frame, t, losses, carried, seen, held) or self._diverged(before, t)
         first, last = (losses[0], losses[-1]) if losses else (math.nan, math.nan)
         if reason is not None:
             for obj, state in zip(self._stateful(), snapshot[0]):
@@ -134,8 +147,21 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
             return UpdateReport(t, first, last, 1000 * (time.perf_counter() - start), rolled_back=True, reason=reason)
         self._commit(frame, t)
         self.known.poses = next_poses
+        if self.still_bodies is not None:
+            self.still_bodies.commit(raw, moving)
         collapsed, relocated = self.recover_lost(seen)
         return UpdateReport(t, first, last, 1000 * (time.perf_counter() - start), collapsed=collapsed, relocated=relocated)
+
+    @torch.no_grad()
+    def _held(self, still: set[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """Marks the Gaussians of the ``still`` ids as :attr:`held`; returns their rows [n] and
+        present means [n, 3] and quats [n, 4], at which the update holds them (None if none)."""
+        self.held = torch.isin(self.gaussians.labels, torch.tensor(sorted(still), dtype=self.gaussians.labels.dtype,
+                                                                    device=self.device))
+        if not still:
+            return None
+        rows = self.held.nonzero()[:, 0]
+        return rows, self.gaussians.means[rows].clone(), self.gaussians.quats[rows].clone()
 
     def _diverged(self, before: torch.Tensor, t: float) -> str | None:
         """Why the optimised model must be rolled back, judged after the iterations: a Gaussian
@@ -158,6 +184,8 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
         """A successful update with the (prepared) ``frame`` at ``t`` becomes the model's present."""
         self.time = t
         self.history = [*self.history, self.current()][-(self.config.update.velocity_window + 1):]
+        intervals = len(self.history) - 1
+        self.held_history = [*self.held_history, self.held][-intervals:] if intervals else []
 
     @torch.no_grad()
     def _fresh_field(self) -> VelocityField:
@@ -178,7 +206,7 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
         ``obs_mode="pointcloud"`` observation dict of one env (env 0 of the batch)."""
         return resample(as_frame(frame), self.config.image_size).to(self.device)
 
-    def seen_points(self, frame: RGBDFrame | dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def seen_points(self, frame: RGBDFrame | dict, leave_out=()) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The frame's back-projected points (world [M, 3] m, colours [M, 3], ids [M]; on the CPU)
         that the point term and the ICP take: at the frame's own resolution with
         ``native_points``, else at the model's ``image_size``, whose few pixels of a small target
@@ -187,10 +215,13 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
         (:meth:`_point_offsets`), each id's points are moved back by its offset, turned with the
         body (:meth:`_offsets_now`), so that the point term and the ICP hold each body's Gaussians
         where the photometric fit put them against its points, instead of taking that offset out
-        as if it were a motion."""
+        as if it were a motion. The points of the ids ``leave_out`` are left out."""
         frame = as_frame(frame)
         cfg = self.config
         points, colours, labels = (frame if cfg.native_points else resample(frame, cfg.image_size)).to("cpu").backproject()
+        if leave_out:
+            keep = ~torch.isin(labels, torch.tensor(sorted(leave_out), dtype=labels.dtype))
+            points, colours, labels = points[keep], colours[keep], labels[keep]
         if self.point_offsets:
             table = torch.zeros(max(int(labels.max()) if len(labels) else 0, max(self.point_offsets)) + 1, 3)
             for label, offset in self._offsets_now().items():

@@ -23,28 +23,40 @@ from physmani_ms.world_model.losses import point_loss, rigidity_loss
 
 
 class UpdateStage:
-    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried, seen) -> str | None:
+    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried, seen, held=None) -> str | None:
         """T iterations on f_vel and the pose at t' through the integration t' -> t, the move
         to t, then T' iterations on every Gaussian property with f_vel frozen; the Gaussians of
-        known poses are placed at ``carried`` (:meth:`KnownBodies.carry`) throughout. Returns why
-        the update diverged, or None."""
+        known poses are placed at ``carried`` (:meth:`KnownBodies.carry`) throughout, and those of
+        still ids at ``held`` (rows, means, quats; :meth:`WorldModel._held`), to which the
+        refinement's moves of them are undone. Returns why the update diverged, or None."""
         cfg, g = self.config.update, self.gaussians
         views = torch.arange(len(frame.viewmats), device=self.device)
         observed = self._observed_points(seen) if cfg.lambda_points > 0 else None
+
+        def place(means, quats):
+            means, quats = self.known.place(means, quats, carried)
+            if held is None:
+                return means, quats
+            return means.index_put((held[0],), held[1]), quats.index_put((held[0],), held[2])
+
         for it in range(cfg.velocity_iters):
             codes = self.codes()
-            means, quats = self.known.place(*self._integrate(g.means, g.quats, self.time, t, codes), carried)
+            means, quats = place(*self._integrate(g.means, g.quats, self.time, t, codes))
             loss = self._loss(frame, self._views(views, it), means, quats) + self._geometry_loss(means, observed, codes)
             if reason := self._step(loss, [self._velocity_optimizer, self._pose_optimizer], losses):
                 return reason
         with torch.no_grad():
-            means, quats = self.known.place(*self._integrate(g.means, g.quats, self.time, t), carried)
+            means, quats = place(*self._integrate(g.means, g.quats, self.time, t))
             g.means.copy_(means)
             g.quats.copy_(quats)
         for it in range(cfg.refine_iters):
             loss = self._loss(frame, self._views(views, cfg.velocity_iters + it))
             if reason := self._step(loss, [self._refine_optimizer], losses):
                 return reason
+        if held is not None:
+            with torch.no_grad():
+                g.means[held[0]] = held[1]
+                g.quats[held[0]] = held[2]
         return None
 
     def _step(self, loss: torch.Tensor, optimizers: list, losses: list[float]) -> str | None:
@@ -112,8 +124,10 @@ class UpdateStage:
         carried to its time through ``f_vel``: f_vel must reproduce the model's own recent track,
         not only the last frame interval, so that its present velocity is not one interval's.
         Over the Gaussians of :attr:`history_rows` (each one's track depends on its own code and
-        position alone, so a subset is an unbiased sample of the whole)."""
-        rows = self.history_rows
+        position alone, so a subset is an unbiased sample of the whole) but those held now or in
+        any of the history's intervals (:attr:`held`, :attr:`held_history`)."""
+        held = torch.stack([self.held, *self.held_history]).any(0)
+        rows = self.history_rows[~held[self.history_rows]]
         means, loss = self.history[0].means[rows], 0.0
         for before, after in zip(self.history, self.history[1:]):
             means, _ = self._integrate(means, None, before.time, after.time, codes[rows])

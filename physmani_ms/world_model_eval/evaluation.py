@@ -44,6 +44,7 @@ from physmani_ms.world_model.config import WorldModelConfig, world_model_config
 from physmani_ms.world_model.gaussians import resample
 from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.rasterizer import Render
+from physmani_ms.world_model.velocity_field import velocity
 from physmani_ms.world_model_eval import ground_truth, metrics
 from physmani_ms.world_model_eval.freegave import FreeGaveOnline
 from physmani_ms.world_model_eval.lpips import LPIPS
@@ -100,7 +101,11 @@ class EpisodeResult:
     lists over frames k (h = 0: the state after the update at k), ``ms[method]`` per update,
     ``collapses[method]`` the ids recovered from a static-slot collapse, ``relocations[method]``
     those moved back onto their points without one, ``psnr_over_time[method]``
-    the mean PSNR over horizons per k."""
+    the mean PSNR over horizons per k; ``still_drift[method]`` and ``still_speed[method]`` per
+    update, over the bodies that the simulator never moves (``Stream.still_ids``): the largest of
+    their Gaussians' mean distances from their canonical places (m) and the mean speed of their
+    Gaussians' velocities (m/s; ``WorldModel.velocity_components``, zero where the model holds
+    them still)."""
 
     seed: int
     dt: float
@@ -109,6 +114,8 @@ class EpisodeResult:
     collapses: dict = field(default_factory=dict)
     relocations: dict = field(default_factory=dict)
     psnr_over_time: dict = field(default_factory=dict)
+    still_drift: dict = field(default_factory=dict)
+    still_speed: dict = field(default_factory=dict)
 
     def add(self, method: str, h: int, values: dict) -> None:
         per_h = self.samples.setdefault(method, {}).setdefault(str(h), {})
@@ -182,6 +189,7 @@ class Forecaster:
 
     def __init__(self, name: str):
         self.name, self.ms, self.collapsed, self.relocated = name, [], [], []
+        self.still_drift, self.still_speed = [], []
 
     def start(self, truth: EpisodeTruth, config: WorldModelConfig) -> None:
         self.truth = truth
@@ -212,6 +220,8 @@ class ModelForecaster(Forecaster):
         g = self.model.gaussians
         self.target = g.labels == truth.stream.target_id
         self.attached = truth.attach(g.means[self.target].detach().cpu(), g.labels[self.target].cpu())
+        labels = g.labels.cpu()
+        self.still = [labels == i for i in truth.stream.still_ids().tolist() if bool((labels == i).any())]
 
     def observe(self, k: int) -> None:
         stream = self.truth.stream
@@ -219,6 +229,12 @@ class ModelForecaster(Forecaster):
         self.ms.append(report.ms)
         self.collapsed.extend(report.collapsed)
         self.relocated.extend(report.relocated)
+        if self.still:
+            g, components = (x.detach().cpu() for x in self.model.velocity_components())
+            drift = torch.linalg.norm(g - self.model.canonical_means.cpu(), dim=-1)
+            speed = torch.linalg.norm(velocity(components, g), dim=-1)
+            self.still_drift.append(max(float(drift[m].mean()) for m in self.still))
+            self.still_speed.append(float(speed[torch.stack(self.still).any(0)].mean()))
 
     def now(self, k: int) -> Prediction:
         return Prediction(self.model.current().means[self.target].cpu(), self.attached.at(k))
@@ -382,6 +398,8 @@ def evaluate_stream(stream: Stream, settings: WorldModelEvalSettings, figure_dir
             result.ms[method.name] = method.ms
             result.collapses[method.name] = method.collapsed
             result.relocations[method.name] = method.relocated
+            result.still_drift[method.name] = method.still_drift
+            result.still_speed[method.name] = method.still_speed
     if figures is not None:
         figures.write()
     return result
@@ -395,7 +413,8 @@ def _nanmean(values: list[float]) -> float | None:
 
 def aggregate(settings: WorldModelEvalSettings, env_id: str, episodes: list[EpisodeResult]) -> dict:
     """One task's summary: ``{"methods": {NAME: {"h0": {...}, "h1": {METRIC: value}, ...,
-    "ms_per_update", "collapses", "relocations"}}}`` (``h0``: tracking after each update, with its worst
+    "ms_per_update", "collapses", "relocations", "still_drift_max_cm", "still_drift_end_cm",
+    "still_speed_cm_s"}}}`` (``h0``: tracking after each update, with its worst
     ``traj_err_max``) plus the settings, the LPIPS note and episode 0's ``psnr_over_time``."""
     methods = {}
     for name in settings.methods:
@@ -417,6 +436,12 @@ def aggregate(settings: WorldModelEvalSettings, env_id: str, episodes: list[Epis
             entry["ms_per_update"] = sum(times) / len(times)
             entry["collapses"] = sum(len(ep.collapses.get(name, [])) for ep in episodes)
             entry["relocations"] = sum(len(ep.relocations.get(name, [])) for ep in episodes)
+        drifts = [d for ep in episodes for d in ep.still_drift.get(name, [])]
+        if drifts:
+            entry["still_drift_max_cm"] = 100 * max(drifts)
+            entry["still_drift_end_cm"] = 100 * max(ep.still_drift[name][-1] for ep in episodes if ep.still_drift.get(name))
+            speeds = [v for ep in episodes for v in ep.still_speed.get(name, [])]
+            entry["still_speed_cm_s"] = 100 * sum(speeds) / len(speeds)
         methods[name] = entry
     return {
         "env_id": env_id, "preset": settings.preset, "overrides": settings.overrides, "stream": settings.stream,

@@ -93,8 +93,9 @@ class FreeGaveOnline(WorldModel):
         super()._commit(frame, t)
         self.frames.append((t, frame))
 
-    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried, seen) -> str | None:
-        """FreeGave's joint step over the window; it has no known poses (``carried``) and no point term (``seen``)."""
+    def _optimise(self, frame: RGBDFrame, t: float, losses: list[float], carried, seen, held=None) -> str | None:
+        """FreeGave's joint step over the window; it has no known poses (``carried``), no point
+        term (``seen``) and holds no still bodies (``held``)."""
         cfg = self.config.update
         window = [*self.frames, (t, frame)]
         views = torch.arange(len(frame.viewmats), device=self.device)

@@ -72,6 +72,16 @@ class Stream:
             raise ValueError(f"segmentation ids {missing} have no recorded body; recorded: {sorted(lookup)}")
         return self.poses[k][torch.tensor([lookup[int(i)] for i in ids], dtype=torch.long)]
 
+    def still_ids(self, tol: float = 1e-3) -> torch.Tensor:
+        """The segmentation ids of the bodies that never move over the stream: each frame's pose
+        within ``tol`` (m, and rad of turn) of frame 0's."""
+        if self.poses is None:
+            raise ValueError(f"stream {self.env_id} seed {self.seed} has no recorded body poses")
+        moved = torch.linalg.norm(self.poses[:, :, :3] - self.poses[:1, :, :3], dim=-1)
+        cos = (self.poses[:, :, 3:] * self.poses[:1, :, 3:]).sum(-1).abs().clamp(max=1.0)
+        still = ((moved <= tol) & (2 * torch.acos(cos) <= tol)).all(0)
+        return self.body_ids[still]
+
     def robot_poses(self, k: int) -> dict[int, torch.Tensor]:
         """Frame k's pose [7] of each robot link, by segmentation id (``WorldModel``'s ``known_poses``)."""
         if self.robot_ids is None:
