@@ -11,9 +11,10 @@ part has no loss of its own), and counted as often as an update runs it:
   (projection and compositing of the iteration's views); the L1 + SSIM losses on RGB and depth
   (Eq. 4); the point, rigidity and history terms; the Adam steps of f_vel and the pose;
 - per refinement iteration (T'): the rasteriser, the losses and the Adam step of every property;
-- once: the back-projection of the frame's points (``seen_points``, at the frame's resolution,
-  with the points offsets), the rollback snapshot, and the recovery after the update (the ICP of
-  every id onto its points, and f_vel's refit to the history where it moves one).
+- once: the still bodies' verdicts (``StillBodies.judge``), the back-projection of the frame's
+  points (``seen_points``, at the frame's resolution, with the points offsets, without the still
+  ids' points), the rollback snapshot, and the recovery after the update (the ICP of every id
+  not held onto its points, and f_vel's refit to the history where it moves one).
 
 The parts' sum against the whole update's time leaves Python and autograd overhead. Writes
 world_model_profile.{json,md} under --out.
@@ -104,7 +105,10 @@ def main() -> None:
         for opt in velocity_optimizers:
             opt.step()
 
-    observed = model._observed_points(model.seen_points(stream.frames[k]))
+    raw = stream.frames[k]
+    still = model.still_bodies.judge(raw)[0] if model.still_bodies is not None else set()
+    seen = model.seen_points(raw, leave_out=still)
+    observed = model._observed_points(seen)
 
     def point_term():
         point_loss(means, g.labels, *observed).backward()
@@ -122,9 +126,10 @@ def main() -> None:
         copy.deepcopy([obj.state_dict() for obj in model._stateful()])
 
     def seen_points():
-        model.seen_points(stream.frames[k])
+        model.seen_points(raw, leave_out=still)
 
-    seen = model.seen_points(stream.frames[k])
+    def still_bodies():
+        model.still_bodies.judge(raw)
 
     def recovery():
         copy.deepcopy(model).recover_lost(seen)
@@ -145,6 +150,7 @@ def main() -> None:
     per_update["Adam (f_vel and the pose)"] = (mean_ms(optimiser, args.repeats), T)
     model.gaussians.means.grad = torch.zeros_like(model.gaussians.means)
     per_update["Adam (every property)"] = (mean_ms(refine_optimiser, args.repeats), T_refine)
+    per_update["still bodies (judge)"] = (mean_ms(still_bodies, args.repeats) if model.still_bodies is not None else 0.0, 1)
     per_update["back-projection (seen_points)"] = (mean_ms(seen_points, args.repeats), 1)
     per_update["rollback snapshot"] = (mean_ms(snapshot, args.repeats), 1)
     per_update["recovery (ICP, refit)"] = (max(0.0, mean_ms(recovery, args.repeats) - mean_ms(copy_only, args.repeats)), 1)

@@ -27,17 +27,16 @@ from bench_report import machine, write_report
 from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, evaluate_stream
 from physmani_ms.world_model_eval.streams import cached_stream
 
-VARIANTS = {
+CUTS = {"update.views": 4, "update.history_gaussians": 0, "recovery.icp_points": 0, "recovery.refit_iters": None}
+VARIANTS = {  # each undoes one of small's cuts for the CPU (docs/world_model.md, "Time per update")
     "small": {},
-    "ICP on at most 512 points per id": {"recovery.icp_points": 512},
-    "f_vel refit after a move in 2 steps (not T = 8)": {"recovery.refit_iters": 2},
-    "both": {"recovery.icp_points": 512, "recovery.refit_iters": 2},
-    "history term on 450 of the 1800 Gaussians": {"update.history_gaussians": 450},
-    "2 views per iteration (not 4)": {"update.views": 2},
-    "the four together": {"recovery.icp_points": 512, "recovery.refit_iters": 2, "update.history_gaussians": 450,
-                          "update.views": 2},
-    "still bodies held": {"update.hold_still": True},
+    "every view per iteration (4, not 2)": {"update.views": 4},
+    "the history term on every Gaussian (not 450)": {"update.history_gaussians": 0},
+    "ICP on every point (not 512 per id)": {"recovery.icp_points": 0},
+    "f_vel refit after a move in T = 8 steps (not 2)": {"recovery.refit_iters": None},
+    "none of the four cuts": CUTS,
     "no still bodies held": {"update.hold_still": False},
+    "no cuts, no still bodies held": {**CUTS, "update.hold_still": False},
 }
 
 

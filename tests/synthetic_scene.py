@@ -16,8 +16,13 @@ from physmani_ms.world_model_eval.streams import Stream
 TARGET_ID = 1
 DT = 0.05  # s between the scene's frames
 # The small preset's settings over which the world-model tests and the collapse benchmark fit
-# this scene: its frames' own 48 px, fewer Gaussians and a shorter canonical stage.
-SYNTHETIC = {"image_size": None, "canonical.num_gaussians": 800, "canonical.densify_to": 900, "canonical.iters": 100, "canonical.densify_at": 80}
+# this scene: its frames' own 48 px, fewer Gaussians and a shorter canonical stage, and none of
+# small's four cuts for the CPU's time (measured on the simulator's streams), which this small
+# scene does not need: every view per iteration, the whole history term, the ICP on every point,
+# the refit in T steps.
+SYNTHETIC = {"image_size": None, "canonical.num_gaussians": 800, "canonical.densify_to": 900, "canonical.iters": 100,
+             "canonical.densify_at": 80, "update.views": 4, "update.history_gaussians": 0, "recovery.icp_points": 0,
+             "recovery.refit_iters": None}
 
 
 def look_at(eye, target=(0.0, 0.0, 0.05)) -> torch.Tensor:

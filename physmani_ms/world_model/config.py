@@ -1,7 +1,7 @@
 """The online world model's settings, one sub-config per stage, and its named presets.
 
-Units: metres, seconds, radians; image sizes in px. ``small`` is the CPU-sized default (about 0.7-1.0
-s per update on 2 cores at 64x64 with the native rasteriser; ``docs/world_model.md``, "Time per
+Units: metres, seconds, radians; image sizes in px. ``small`` is the CPU-sized default (about 0.55 s per
+update on 2 cores at 64x64 with the native rasteriser; ``docs/world_model.md``, "Time per
 update"); ``paper`` holds the paper's Appendix A.1 numbers. What each of ours' additions over the
 paper's update does, and what it was measured to give, is in ``docs/world_model.md``.
 
@@ -60,7 +60,7 @@ class UpdateConfig:
 
     velocity_iters: int = 8  # T
     refine_iters: int = 2  # T'
-    views: int = 4  # cameras per iteration, cycling through all of them
+    views: int = 2  # cameras per iteration, cycling through all of them
     integration_steps: int = 1  # RK2 steps per frame interval
     lr_velocity: float = 5e-3  # f_weight; f_code gets code_lr_ratio times this
     code_lr_ratio: float = 1.0
@@ -75,7 +75,7 @@ class UpdateConfig:
     rigidity_neighbours: int = 8  # k of the canonical same-id neighbourhoods
     velocity_window: int = 5  # committed past frames that f_vel must also carry; 0 = off
     lambda_history: float = 3.0  # weight of the history term (m)
-    history_gaussians: int = 0  # the history term (and the refit) on a fixed random subset of this many Gaussians; 0 = all
+    history_gaussians: int = 450  # the history term (and the refit) on a fixed random subset of this many Gaussians; 0 = all
     hold_still: bool = True  # ids a frame shows still since the model last took their motion are held (still_bodies.py)
     still_depth_tol: float = 0.002  # m; a pixel's depth change beyond this is evidence of motion
     still_fraction: float = 0.01  # an id is still with at most this fraction of its pixels in evidence ...
@@ -95,8 +95,8 @@ class RecoveryConfig:
     relocate_rotation: bool = True  # the ICP fits a rigid motion (False: a translation)
     max_spin: float = 2.0  # rad/s; the ICP turns an id by at most this times frame_dt per update
     icp_steps: int = 5  # of relocation, collapse recovery, canonical registration and point offsets
-    icp_points: int = 0  # the recovery's ICP takes at most this many of each id's points, evenly spaced; 0 = all
-    refit_iters: int | None = None  # steps of f_vel on the history after a move; None = update.velocity_iters
+    icp_points: int = 512  # the recovery's ICP takes at most this many of each id's points, evenly spaced; 0 = all
+    refit_iters: int | None = 2  # steps of f_vel on the history after a move; None = update.velocity_iters
 
 
 @dataclass(frozen=True)
@@ -132,12 +132,15 @@ class WorldModelConfig:
 PRESETS: dict[str, WorldModelConfig] = {
     "small": WorldModelConfig(),
     # The paper's Appendix A.1: 25k -> 30k Gaussians, 3500 canonical iterations (densified at
-    # 3000) on one view each, T = 50, T' = 7, full resolution.
+    # 3000) on one view each, T = 50, T' = 7, full resolution; none of small's four cuts for
+    # the CPU (every view per iteration, the whole history term, the ICP on every point, the
+    # refit in T steps).
     "paper": WorldModelConfig(
         image_size=None,
         canonical=CanonicalConfig(num_gaussians=25_000, densify_to=30_000, iters=3500, densify_at=3000, init_scale=0.04,
                                   min_per_label=0, views=1),
-        update=UpdateConfig(velocity_iters=50, refine_iters=7)),
+        update=UpdateConfig(velocity_iters=50, refine_iters=7, views=4, history_gaussians=0),
+        recovery=RecoveryConfig(icp_points=0, refit_iters=None)),
 }
 
 # Settings over a preset that turn every one of ours' additions off, leaving the paper's update
