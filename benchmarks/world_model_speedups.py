@@ -28,13 +28,15 @@ from physmani_ms.world_model_eval.evaluation import WorldModelEvalSettings, eval
 from physmani_ms.world_model_eval.streams import cached_stream
 
 CUTS = {"update.views": 4, "update.history_gaussians": 0, "recovery.icp_points": 0, "recovery.refit_iters": None}
-VARIANTS = {  # each undoes one of small's cuts for the CPU (docs/world_model.md, "Time per update")
+VARIANTS = {  # each undoes one of small's cuts for the CPU (docs/world_model.md, "Time per update"), or cuts more
     "small": {},
     "every view per iteration (4, not 2)": {"update.views": 4},
     "the history term on every Gaussian (not 450)": {"update.history_gaussians": 0},
     "ICP on every point (not 512 per id)": {"recovery.icp_points": 0},
     "f_vel refit after a move in T = 8 steps (not 2)": {"recovery.refit_iters": None},
     "none of the four cuts": CUTS,
+    "T = 6 velocity iterations (not 8)": {"update.velocity_iters": 6},
+    "T' = 1 refinement (not 2)": {"update.refine_iters": 1},
     "no still bodies held": {"update.hold_still": False},
     "no cuts, no still bodies held": {**CUTS, "update.hold_still": False},
 }

@@ -103,3 +103,18 @@ def test_the_table_that_relocation_slides_is_held_and_the_block_still_tracked():
     assert kept < 1e-6, kept  # measured: 0 (at the default fraction the table is not held: 3.1 mm)
     # Measured: the block's worst moment 0.65 cm held, 1.02 cm with the table slid.
     assert kept_errors < 0.015, kept_errors
+
+
+def test_frames_without_segmentation_hold_nothing():
+    scene_ = RigidScene(velocity=(0.6, 0.0, 0.0))
+    frames = [scene_.frame(k * DT) for k in range(3)]
+    for frame in frames:
+        frame.segmentation = None
+    # canonical.offset_points off: its offsets table does not take the unknown id -1 (a separate bug).
+    model = WorldModel(world_model_config("small", {**SYNTHETIC, "canonical.offset_points": False}))
+    model.fit_canonical(frames[0])
+    before = model.gaussians.means.detach().clone()
+    for k in (1, 2):
+        assert not model.update(frames[k], k * DT).rolled_back
+    assert model.still_bodies is None and not bool(model.held.any())
+    assert float(torch.linalg.norm(model.gaussians.means.detach() - before, dim=-1).max()) > 0  # nothing pinned

@@ -58,7 +58,8 @@ class CanonicalStage:
         self.known = KnownBodies(self.gaussians.labels, known_poses, self.device)
         unknown = set(self.gaussians.labels.unique().tolist()) - set(self.known.ids.tolist())
         self.still_bodies = (StillBodies(raw.to("cpu"), unknown, update.still_depth_tol, update.still_fraction,
-                                         update.still_min_pixels) if update.hold_still else None)
+                                         update.still_min_pixels)
+                             if update.hold_still and raw.segmentation is not None else None)  # no ids: none held
         self.history_rows = self._history_rows()
         self.held = torch.zeros(len(self.gaussians), dtype=torch.bool, device=self.device)
         self.history = [self.current()]

@@ -76,7 +76,7 @@ class UpdateConfig:
     velocity_window: int = 5  # committed past frames that f_vel must also carry; 0 = off
     lambda_history: float = 3.0  # weight of the history term (m)
     history_gaussians: int = 450  # the history term (and the refit) on a fixed random subset of this many Gaussians; 0 = all
-    hold_still: bool = True  # ids a frame shows still since the model last took their motion are held (still_bodies.py)
+    hold_still: bool = True  # ids a frame shows still since the model last took their motion are held (still_bodies.py; segmented frames)
     still_depth_tol: float = 0.002  # m; a pixel's depth change beyond this is evidence of motion
     still_fraction: float = 0.01  # an id is still with at most this fraction of its pixels in evidence ...
     still_min_pixels: int = 16  # ... and at least this many pixels seen

@@ -59,8 +59,7 @@ class StillBodies:
 
     def __init__(self, frame: RGBDFrame, ids, tol: float, fraction: float, min_pixels: int):
         if frame.segmentation is None:
-            raise ValueError("update.hold_still needs segmented frames; allowed: frames with segmentation, "
-                             "or update.hold_still=false")
+            raise ValueError("StillBodies needs a segmented frame; allowed: an RGBDFrame with segmentation")
         self.tol, self.fraction, self.min_pixels = tol, fraction, min_pixels
         self.reference = {int(label): frame for label in ids}
 
