@@ -110,8 +110,7 @@ def test_frames_without_segmentation_hold_nothing():
     frames = [scene_.frame(k * DT) for k in range(3)]
     for frame in frames:
         frame.segmentation = None
-    # canonical.offset_points off: its offsets table does not take the unknown id -1 (a separate bug).
-    model = WorldModel(world_model_config("small", {**SYNTHETIC, "canonical.offset_points": False}))
+    model = WorldModel(world_model_config("small", SYNTHETIC))
     model.fit_canonical(frames[0])
     before = model.gaussians.means.detach().clone()
     for k in (1, 2):

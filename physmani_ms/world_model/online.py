@@ -222,11 +222,11 @@ class WorldModel(CanonicalStage, UpdateStage, RecoveryStage, ForecastStage):
         if leave_out:
             keep = ~torch.isin(labels, torch.tensor(sorted(leave_out), dtype=labels.dtype))
             points, colours, labels = points[keep], colours[keep], labels[keep]
-        if self.point_offsets:
-            table = torch.zeros(max(int(labels.max()) if len(labels) else 0, max(self.point_offsets)) + 1, 3)
+        if self.point_offsets:  # row id + 1: unsegmented frames' points have id -1
+            table = torch.zeros(max(int(labels.max()) if len(labels) else 0, max(self.point_offsets)) + 2, 3)
             for label, offset in self._offsets_now().items():
-                table[label] = offset
-            points = points - table[labels]
+                table[label + 1] = offset
+            points = points - table[labels + 1]
         return points, colours, labels
 
     @torch.no_grad()
