@@ -110,7 +110,12 @@ class ForecastStage:
         ([v_x, v_y, v_z, w_z, w_y, w_x], m/s and rad/s); zero for the Gaussians of known poses,
         whose motion the model does not forecast, and for those it holds still (:attr:`held`)."""
         components = self.field.from_codes(self.codes(), self.time)
-        return self.gaussians.means.detach().clone(), components.masked_fill((self.known.mask | self.held)[:, None], 0.0)
+        return self.gaussians.means.detach().clone(), components.masked_fill(self._unforecast()[:, None], 0.0)
+
+    def _unforecast(self) -> torch.Tensor:
+        """[N] bool: the Gaussians whose motion the model does not forecast, of known poses or held
+        still by the last update (:attr:`held`)."""
+        return self.known.mask | self.held
 
     @torch.no_grad()
     def track_twists(self) -> Twists:
@@ -133,7 +138,7 @@ class ForecastStage:
         state = now = self.current()
         held = self.field.from_codes(self.codes(), self.time) if mode == "held" else None
         twists = self.track_twists() if mode == "track" else None
-        known = (self.known.mask | self.held)[:, None]
+        known = self._unforecast()[:, None]
         out = []
         for _ in range(horizon_steps):
             if mode == "track":

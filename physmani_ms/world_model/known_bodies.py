@@ -16,6 +16,13 @@ from physmani_ms.rotations import quat_conjugate, quat_multiply, quat_to_matrix
 PoseMap = dict[int, torch.Tensor]  # segmentation id -> world pose [7]
 
 
+def pin(means: torch.Tensor, quats: torch.Tensor, rows: torch.Tensor, at_means: torch.Tensor,
+        at_quats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``means``/``quats`` [N, 3 / 4] with the ``rows`` [n] replaced by ``at_means``/``at_quats``
+    [n, 3 / 4], out of place, so that gradients reach the other rows only."""
+    return means.index_put((rows,), at_means.to(means)), quats.index_put((rows,), at_quats.to(quats))
+
+
 def check_known_poses(required: bool, known_poses: PoseMap | None) -> None:
     """``known_poses`` must be given exactly when the config's ``known_poses`` is on."""
     if required and not known_poses:
@@ -62,4 +69,4 @@ class KnownBodies:
         """``means``/``quats`` [N, 3 / 4] with the known rows replaced by ``carried`` (:meth:`carry`)."""
         if carried is None:
             return means, quats
-        return means.index_put((self.rows,), carried[0].to(means)), quats.index_put((self.rows,), carried[1].to(quats))
+        return pin(means, quats, self.rows, *carried)

@@ -19,6 +19,7 @@ import torch
 
 from physmani_ms.world_model.gaussians import RGBDFrame
 from physmani_ms.world_model.integrator import integrate
+from physmani_ms.world_model.known_bodies import pin
 from physmani_ms.world_model.losses import point_loss, rigidity_loss
 
 
@@ -35,9 +36,7 @@ class UpdateStage:
 
         def place(means, quats):
             means, quats = self.known.place(means, quats, carried)
-            if held is None:
-                return means, quats
-            return means.index_put((held[0],), held[1]), quats.index_put((held[0],), held[2])
+            return (means, quats) if held is None else pin(means, quats, *held)
 
         for it in range(cfg.velocity_iters):
             codes = self.codes()

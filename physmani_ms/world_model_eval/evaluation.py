@@ -222,6 +222,7 @@ class ModelForecaster(Forecaster):
         self.attached = truth.attach(g.means[self.target].detach().cpu(), g.labels[self.target].cpu())
         labels = g.labels.cpu()
         self.still = [labels == i for i in truth.stream.still_ids().tolist() if bool((labels == i).any())]
+        self.any_still = torch.stack(self.still).any(0) if self.still else None
 
     def observe(self, k: int) -> None:
         stream = self.truth.stream
@@ -234,7 +235,7 @@ class ModelForecaster(Forecaster):
             drift = torch.linalg.norm(g - self.model.canonical_means.cpu(), dim=-1)
             speed = torch.linalg.norm(velocity(components, g), dim=-1)
             self.still_drift.append(max(float(drift[m].mean()) for m in self.still))
-            self.still_speed.append(float(speed[torch.stack(self.still).any(0)].mean()))
+            self.still_speed.append(float(speed[self.any_still].mean()))
 
     def now(self, k: int) -> Prediction:
         return Prediction(self.model.current().means[self.target].cpu(), self.attached.at(k))
