@@ -1,4 +1,5 @@
-"""Where the time of one world-model update goes, on a recorded stream of a real task.
+"""Where the time of one world-model update goes, on a recorded stream of a real task (cached
+under ``<out>/streams``, as ``world_model_speedups.py`` keeps them).
 
     .venv/bin/python benchmarks/world_model_profile.py [--env-id ID] [--preset small] [--rasterizer native] \
         [--set KEY=VALUE ...]
@@ -7,7 +8,8 @@ After the canonical fit and a few warm-up updates, one update is taken apart, ea
 alone on the model's current state (forward + backward, with random output gradients where a
 part has no loss of its own), and counted as often as an update runs it:
 
-- per velocity-stage iteration (T of them): f_vel and the RK2 step from t' to t; the rasteriser
+- per velocity-stage iteration (T of them): f_vel and the RK2 step from t' to t of the Gaussians
+  not held still; the rasteriser
   (projection and compositing of the iteration's views); the L1 + SSIM losses on RGB and depth
   (Eq. 4); the point, rigidity and history terms; the Adam steps of f_vel and the pose;
 - per refinement iteration (T'): the rasteriser, the losses and the Adam step of every property;
@@ -34,7 +36,7 @@ from physmani_ms.world_model.config import world_model_config
 from physmani_ms.world_model.losses import point_loss, render_loss, rigidity_loss
 from physmani_ms.world_model.online import WorldModel
 from physmani_ms.world_model.rasterizer import render
-from physmani_ms.world_model_eval.streams import record_stream
+from physmani_ms.world_model_eval.streams import cached_stream
 
 from bench_report import write_report
 
@@ -64,16 +66,19 @@ def main() -> None:
     parser.add_argument("--warm-updates", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--updates", type=int, default=5, help="whole updates timed after the parts")
+    parser.add_argument("--frames", type=int, default=60, help="of the cached stream, whose first frames are taken")
     parser.add_argument("--out", type=Path, default=Path("outputs/bench"))
     args = parser.parse_args()
 
-    stream = record_stream(args.env_id, args.seed, args.warm_updates + 2 + args.updates)
+    stream = cached_stream(args.out / "streams", args.env_id, args.seed, args.frames)
+    stream.frames = stream.frames[:args.warm_updates + 2 + args.updates]
     model = WorldModel(world_model_config(args.preset, {"rasterizer": args.rasterizer,
                                                         **parse_overrides(args.set, "recovery.icp_points=512")}))
     model.fit_canonical(stream.frames[0])
     k = args.warm_updates + 1
     for j in range(1, k):
         model.update(stream.frames[j], j * stream.dt)
+    whole = copy.deepcopy(model)  # the whole updates are timed on it: the parts' optimiser steps change the model
     frame, t = model.prepare(stream.frames[k]), k * stream.dt
     g, cfg = model.gaussians, model.config
     views = model._views(torch.arange(len(frame.viewmats)), 0)
@@ -81,8 +86,10 @@ def main() -> None:
     gen = torch.Generator().manual_seed(0)
     velocity_optimizers = [model._velocity_optimizer, model._pose_optimizer]
 
+    moving = (~model.held).nonzero()[:, 0]  # f_vel carries the Gaussians not held still
+
     def field_and_integrator():
-        backward_from(model._integrate(g.means, g.quats, model.time, t), gen)
+        backward_from(model._integrate(g.means[moving], g.quats[moving], model.time, t, model.codes(moving)), gen)
 
     with torch.no_grad():
         means, quats = model._integrate(g.means, g.quats, model.time, t)
@@ -116,8 +123,10 @@ def main() -> None:
     def rigidity_term():
         rigidity_loss(means, model.neighbours, model.rest_distances).backward()
 
+    codes = model.codes().detach().requires_grad_(True)  # f_code runs once per iteration, in the field's part
+
     def history_term():
-        model._history_loss(model.codes()).backward()
+        model._history_loss(codes).backward()
 
     def refine_optimiser():
         model._refine_optimizer.step()
@@ -156,7 +165,7 @@ def main() -> None:
     per_update["recovery (ICP, refit)"] = (max(0.0, mean_ms(recovery, args.repeats) - mean_ms(copy_only, args.repeats)), 1)
     update_ms = []
     for j in range(k, len(stream.frames)):
-        update_ms.append(model.update(stream.frames[j], j * stream.dt).ms)
+        update_ms.append(whole.update(stream.frames[j], j * stream.dt).ms)
     update = sum(update_ms) / len(update_ms)
     parts = {name: ms * times for name, (ms, times) in per_update.items()}
     parts["Python and autograd overhead"] = update - sum(parts.values())

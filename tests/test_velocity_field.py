@@ -103,3 +103,21 @@ def test_integrating_a_rigid_rotation_matches_the_closed_form_to_second_order():
     orders = [math.log2(errors[i] / errors[i + 1]) for i in range(2)]
     assert all(1.8 < p < 2.3 for p in orders), (errors, orders)
     assert errors[-1] < 1e-3
+
+
+def test_one_call_for_many_times_gives_each_times_components_and_integration():
+    """f_vel's time MLP evaluated once for all of an integration's times (the update's path) gives
+    what one call per time gives (the reference), and so does the integration through them."""
+    torch.manual_seed(1)
+    field = VelocityField().double()
+    g0 = torch.rand(40, 3, dtype=torch.float64)
+    codes = field.codes(g0)
+    times = torch.tensor([0.1, 0.125, 0.15, 0.175], dtype=torch.float64)  # two RK2 steps from 0.1 to 0.2
+    batched = field.from_codes(codes, times)
+    assert batched.shape == (4, 40, 6)
+    for k, t in enumerate(times.tolist()):
+        torch.testing.assert_close(batched[k], codes @ field.weights(t), rtol=1e-12, atol=1e-12)
+    q0 = torch.nn.functional.normalize(torch.randn(40, 4, dtype=torch.float64), dim=-1)
+    one_by_one = integrate(lambda t: codes @ field.weights(float(t)), g0, q0, 0.1, 0.2, 2)
+    for got, want in zip(integrate(batched, g0, q0, 0.1, 0.2, 2), one_by_one):
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)

@@ -1,7 +1,7 @@
 """Advancing Gaussians through the velocity field: FreeGave's interleaved RK2 midpoint step.
 
 For a step of ``dt`` from time ``t`` (positions ``g`` [N, 3], rotations ``q`` [N, 4] wxyz, and
-``components(t)`` -> [N, 6] basic velocity components, see ``velocity_field``):
+``V(t)`` [N, 6] basic velocity components, see ``velocity_field``):
 
     v1    = V(t) . B(g)
     g_mid = g + dt/2 * v1
@@ -40,12 +40,20 @@ def angular_velocity(components: torch.Tensor) -> torch.Tensor:
     return components[:, [5, 4, 3]]
 
 
-def rk2_step(components: Components, g: torch.Tensor, q: torch.Tensor | None, t: float, dt: float
+def rk2_times(t0, t1, steps: int) -> list:
+    """The 2 * ``steps`` times at which :func:`integrate` reads the velocity components, in the
+    order it reads them: ``t0 + k dt`` and ``t0 + (k + 1/2) dt`` for k = 0 ... steps - 1, with
+    ``dt = (t1 - t0) / steps`` (floats or 0-d tensors, as ``t0`` and ``t1`` are)."""
+    dt = (t1 - t0) / steps
+    return [t0 + (k + half) * dt for k in range(steps) for half in (0.0, 0.5)]
+
+
+def rk2_step(v_start: torch.Tensor, v_mid: torch.Tensor, g: torch.Tensor, q: torch.Tensor | None, dt
              ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """One interleaved midpoint step from ``t`` to ``t + dt``; returns (g', q'). Positions do
-    not depend on rotations, so ``q=None`` advances the positions alone (q' is None)."""
-    g_mid = g + 0.5 * dt * velocity(components(t), g)
-    v_mid = components(t + 0.5 * dt)
+    """One interleaved midpoint step of ``dt``, given the components [N, 6] at its start and
+    its midpoint; returns (g', q'). Positions do not depend on rotations, so ``q=None`` advances
+    the positions alone (q' is None)."""
+    g_mid = g + 0.5 * dt * velocity(v_start, g)
     g_next = g + dt * velocity(v_mid, g_mid)
     if q is None:
         return g_next, None
@@ -53,11 +61,14 @@ def rk2_step(components: Components, g: torch.Tensor, q: torch.Tensor | None, t:
     return g_next, torch.nn.functional.normalize(q_next, dim=-1)
 
 
-def integrate(components: Components, g: torch.Tensor, q: torch.Tensor | None, t0, t1,
+def integrate(components: Components | torch.Tensor, g: torch.Tensor, q: torch.Tensor | None, t0, t1,
               steps: int) -> tuple[torch.Tensor, torch.Tensor | None]:
     """``steps`` equal RK2 steps from ``t0`` to ``t1`` (floats or 0-d tensors, s; t1 < t0
-    integrates backwards); positions alone with ``q=None``."""
+    integrates backwards); positions alone with ``q=None``. ``components`` is a function of time
+    -> [N, 6], or its values at :func:`rk2_times` stacked [2 * steps, N, 6] (so that ``f_vel``'s
+    time MLP runs once for all of them, :meth:`VelocityField.from_codes`)."""
+    values = components if isinstance(components, torch.Tensor) else [components(t) for t in rk2_times(t0, t1, steps)]
     dt = (t1 - t0) / steps
     for k in range(steps):
-        g, q = rk2_step(components, g, q, t0 + k * dt, dt)
+        g, q = rk2_step(values[2 * k], values[2 * k + 1], g, q, dt)
     return g, q

@@ -177,7 +177,7 @@ class RecoveryStage:
         if cfg.velocity_window == 0 or len(self.history) < 2:
             return
         for _ in range(cfg.velocity_iters if steps is None else steps):
-            loss = self._history_loss(self.codes())
+            loss = self._history_loss()
             self._velocity_optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self._velocity_optimizer.step()

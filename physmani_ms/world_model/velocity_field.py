@@ -107,14 +107,17 @@ class VelocityField(nn.Module):
         return self.code_head(self.code_out(h))
 
     def weights(self, t: float | torch.Tensor) -> torch.Tensor:
-        """Time -> [K (+ 1), 6] per-slot velocity components; the static slot's row is zero."""
-        t = torch.as_tensor(t, dtype=self.code_in.weight.dtype, device=self.code_in.weight.device).reshape(1, 1)
-        w = self.weight_mlp(positional_encoding(t, self.config.time_freqs)).reshape(self.config.num_codes, 6)
-        return torch.cat([w, torch.zeros_like(w[:1])], dim=0) if self.config.static_slot else w
+        """Time (s; a float or 0-d tensor, or [M] times) -> [K (+ 1), 6] per-slot velocity
+        components (or [M, K (+ 1), 6], one MLP call for all M); the static slot's row is zero."""
+        t = torch.as_tensor(t, dtype=self.code_in.weight.dtype, device=self.code_in.weight.device)
+        w = self.weight_mlp(positional_encoding(t.reshape(-1, 1), self.config.time_freqs)).reshape(-1, self.config.num_codes, 6)
+        if self.config.static_slot:
+            w = torch.cat([w, torch.zeros_like(w[:, :1])], dim=1)
+        return w if t.dim() else w[0]
 
     def from_codes(self, codes: torch.Tensor, t: float | torch.Tensor) -> torch.Tensor:
-        """V_t [N, 6] from slot weights ``codes`` [N, K (+ 1)] (see :meth:`codes`), which depend on
-        g_0 only: an integration over several times computes them once."""
+        """V_t [N, 6] (or [M, N, 6] for [M] times) from slot weights ``codes`` [N, K (+ 1)] (see
+        :meth:`codes`), which depend on g_0 only: an integration over several times computes them once."""
         return codes @ self.weights(t)
 
     def forward(self, g0: torch.Tensor, t: float | torch.Tensor, offsets: torch.Tensor | None = None) -> torch.Tensor:
