@@ -1,13 +1,15 @@
 """The world model's figures for the issue report, in one run (resumable):
 
-1. **Streams**: ``--episodes`` expert streams of ``--frames`` frames per task (default: the four
-   of the issue, Pick Cube and Deposit Rubbish moving linearly, Insert Peg and Place Cup
-   rotating), recorded once and cached under ``<out>/streams``.
+1. **Streams**: ``--episodes`` expert streams (seeds ``--seed``, +1, ...) of ``--frames`` frames
+   per task (default: the eight normal ids, five seeds each), recorded once and cached under
+   ``<out>/streams``.
 2. **Ablation**: ours (and ``static``, its reconstruction held still) on the same streams, for
    the paper's update alone and for each of ours' additions alone and together
    (``ABLATIONS``): tracking after each update and traj_err at +5/+10 against the truth.
-3. **Table 2**: every method (ours, static, const_vel, freegave_online) with the ``small``
-   preset on the same streams; figures of episode 0 per task.
+3. **Table 2**: every method (``--methods``, default all of ``wm-eval``'s) with the ``small``
+   preset on the same streams; figures of episode 0 per task; and the table against issue 33's
+   goals, ours / static at +5 and +10 over all seeds with the spread of the seeds' own ratios
+   (:func:`goals_table`).
 4. **Time**: ms per update of ours on one stream, in one process: ``small`` (native and torch
    rasterisers, and ``compile=True``) and ``paper`` (its canonical stage shortened to
    ``--paper-canonical-iters``, which leaves the Gaussian count and the update's cost as they
@@ -16,7 +18,7 @@
    true centroid, and a spin-blind tracker where the target has a spin axis
    (:mod:`physmani_ms.world_model_eval.forecast_bounds`).
 
-    .venv/bin/python benchmarks/world_model.py [--env-ids A B] [--episodes 3] [--frames 60]
+    .venv/bin/python benchmarks/world_model.py [--env-ids A B] [--episodes 5] [--frames 60]
 
 Writes ``<out>/world_model.{json,md}``, ``<out>/bounds.md``, ``<out>/ablation.md``, ``<out>/wm_eval.{json,md}`` and
 ``<out>/<env_id>/*.png``. Each (config, episode) result is cached under ``<out>/episodes``.
@@ -44,7 +46,8 @@ from physmani_ms.world_model_eval.streams import cached_stream
 from bench_report import write_report
 
 HORIZONS = (1, 5, 10)  # of the bounds (section 5)
-TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1")
+TASKS = ("PhysManiPickCube-v1", "PhysManiDepositRubbish-v1", "PhysManiInsertPeg-v1", "PhysManiPlaceCup-v1",
+         "PhysManiPushButton-v1", "PhysManiDropHoop-v1", "PhysManiBeatBuzz-v1", "PhysManiRemoveCup-v1")  # the normal ids
 
 
 def paper_update_with(*names: str) -> dict:
@@ -88,18 +91,20 @@ ABLATIONS = {
 
 
 
-def run(settings: WorldModelEvalSettings, streams: dict, out: Path, tag: str, figures: bool = False) -> dict:
+def run(settings: WorldModelEvalSettings, streams: dict, out: Path, tag: str, figures: bool = False) -> tuple[dict, dict]:
     """Every task's summary (:func:`aggregate`) of ``settings`` over ``streams`` (per task, its
-    streams of seeds ``settings.seed``, +1, ...), cached per episode under ``<out>/episodes/<tag>``."""
+    streams of seeds ``settings.seed``, +1, ...), and each episode's alone ({env_id: [summary per
+    seed]}), cached per episode under ``<out>/episodes/<tag>``."""
     fitted = sum(m.fitted for m in forecasters(settings.methods))
-    tasks = {}
+    tasks, per_seed = {}, {}
     for env_id in settings.env_ids:
         by_seed = {stream.seed: stream for stream in streams[env_id]}
         with tqdm(total=fitted * settings.episodes * (settings.frames - 2), desc=f"{tag} {env_id}", leave=False) as bar:
             episodes = cached_episodes(settings, env_id, by_seed.__getitem__, out / "episodes" / tag,
                                        out / env_id if figures else None, bar)
         tasks[env_id] = aggregate(settings, env_id, episodes)
-    return tasks
+        per_seed[env_id] = [aggregate(settings, env_id, [episode]) for episode in episodes]
+    return tasks, per_seed
 
 
 def update_ms(stream, config) -> list[float]:
@@ -215,10 +220,57 @@ def bounds_table(results: dict, window: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def ratio(summary: dict, method: str, h: int) -> float:
+    """``method``'s traj_err over static's at +``h`` in a summary of :func:`aggregate` (nan where either is missing)."""
+    def error(name: str) -> float:
+        return summary["methods"].get(name, {}).get(f"h{h}", {}).get("traj_err") or float("nan")
+    return error(method) / error("static")
+
+
+def best_bound(bound: dict, h: int = 10) -> float:
+    """The lowest error over static's at +``h`` of any forecast from the true past motion (:func:`bounds`'s rules, and
+    the spin-blind tracker's where the task has one)."""
+    candidates = [bound[rule][h] / bound["static"][h] for rule in RULES[1:]]
+    if "spin_blind" in bound:
+        candidates.append(bound["spin_blind"]["forecast"][h] / bound["spin_blind"]["static"][h])
+    return min(candidates)
+
+
+def goal_at_10(bound: dict) -> float:
+    """Issue 33's goal for ours / static at +10: 0.6, or 1.15x the best past-motion bound where that is over 0.52."""
+    best = best_bound(bound)
+    return 1.15 * best if best > 0.52 else 0.6
+
+
+def goals_table(tasks: dict, per_seed: dict, bound: dict) -> str:
+    """Per task: ours / static at +5 and +10 over all seeds' samples, with the lowest and highest
+    of the seeds' own ratios; the goal at +10; ``ours_action`` / static at +10; tracking mean and
+    worst; ms per update. Then the mean of ours / static at +10 over the tasks (goal <= 0.45)."""
+    def cell(env_id: str, method: str, h: int) -> str:
+        seeds = [ratio(summary, method, h) for summary in per_seed[env_id]]
+        return f"{ratio(tasks[env_id], method, h):.2f} ({min(seeds):.2f}-{max(seeds):.2f})"
+
+    lines = ["Ratios of traj_err over all the seeds' samples, in brackets the lowest and the highest of the seeds' own "
+             "ratios. The goal at +10 is 0.6, or 1.15x `bounds.md`'s best past-motion bound where that is over 0.52.\n",
+             "| task | seeds | ours / static +5 | ours / static +10 | goal +10 | met | ours_action / static +10 | "
+             "tracking mean / max (cm) | ms / update |", "|---|---|---|---|---:|---|---|---|---:|"]
+    at_10 = []
+    for env_id, summary in tasks.items():
+        ours, goal = summary["methods"]["ours"], goal_at_10(bound[env_id])
+        at_10.append(ratio(summary, "ours", 10))
+        action = cell(env_id, "ours_action", 10) if "ours_action" in summary["methods"] else "–"
+        lines.append(f"| {env_id.removeprefix('PhysMani').removesuffix('-v1')} | {summary['seeds']} | {cell(env_id, 'ours', 5)} | "
+                     f"{cell(env_id, 'ours', 10)} | {goal:.2f} | {'yes' if at_10[-1] <= goal else 'no'} | {action} | "
+                     f"{100 * ours['h0']['traj_err']:.2f} / {100 * ours['h0']['traj_err_max']:.2f} | {ours['ms_per_update']:.0f} |")
+    mean = sum(at_10) / len(at_10)
+    lines += ["", f"Mean of ours / static at +10 over the {len(at_10)} tasks: {mean:.2f} (goal <= 0.45: {'met' if mean <= 0.45 else 'not met'})."]
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env-ids", nargs="+", default=list(TASKS))
-    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames", type=int, default=60)
     parser.add_argument("--ablations", nargs="*", default=list(ABLATIONS), help="names from ABLATIONS (none: skip)")
@@ -250,7 +302,7 @@ def main() -> None:
         print(bounds_table(bound, window))
         return
 
-    tasks = run(WorldModelEvalSettings(**base, methods=tuple(args.methods)), streams, args.out, "table2", figures=True)
+    tasks, per_seed = run(WorldModelEvalSettings(**base, methods=tuple(args.methods)), streams, args.out, "table2", figures=True)
     combined = {"tasks": tasks}
     write_text_atomic(args.out / "wm_eval.json", json.dumps(combined, indent=2))
     write_text_atomic(args.out / "wm_eval.md", report.forecast_table(combined))
@@ -259,18 +311,20 @@ def main() -> None:
 
     few = {env_id: s[:args.ablation_episodes] for env_id, s in streams.items()}
     ablation = {name: run(WorldModelEvalSettings(**dict(base, episodes=args.ablation_episodes), methods=("ours", "static"),
-                                       overrides=ABLATIONS[name]), few, args.out, f"ablation_{i}")
+                                       overrides=ABLATIONS[name]), few, args.out, f"ablation_{i}")[0]
                 for i, name in enumerate(ABLATIONS) if name in args.ablations}
     if ablation:
         write_text_atomic(args.out / "ablation.md", ablation_table(ablation))
 
     timing = None if args.no_timing else cached_timing(args, streams[args.env_ids[0]][0], tasks)
-    lines = [report.forecast_table(combined), "## Ablation (ours and static on the same streams)\n"]
+    lines = [report.forecast_table(combined), "## Against the goals, with the spread over seeds\n", goals_table(tasks, per_seed, bound),
+             "## Ablation (ours and static on the same streams)\n"]
     lines.append(ablation_table(ablation) if ablation else "(not run)\n")
     lines += ["## Bounds: forecasts from the true past motion\n", bounds_table(bound, window)]
     lines.append("## Time per update\n")
     lines += timing_lines(timing, args) if timing else ["(not run: --no-timing)", ""]
-    write_report(args.out, "world_model", {"timing": timing, "tasks": tasks, "ablation": ablation, "bounds": bound},
+    write_report(args.out, "world_model", {"timing": timing, "tasks": tasks, "per_seed": per_seed, "ablation": ablation,
+                                           "bounds": bound},
                  "\n".join(lines) + "\n")
 
 
