@@ -36,7 +36,7 @@ class UpdateStage:
 
         moving = (~self.held).nonzero()[:, 0]  # the rows that f_vel carries; the held ones stay pinned
 
-        def carry(codes=None):
+        def carry(codes):
             """Every Gaussian at t: those of ``moving`` through f_vel (slot weights ``codes`` of
             those rows), then the known and held ones placed."""
             means, quats = self._integrate(g.means[moving], g.quats[moving], self.time, t, codes)
