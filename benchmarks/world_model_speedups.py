@@ -37,6 +37,8 @@ VARIANTS = {  # each undoes one of small's cuts for the CPU (docs/world_model.md
     "none of the four cuts": CUTS,
     "T = 6 velocity iterations (not 8)": {"update.velocity_iters": 6},
     "T' = 1 refinement (not 2)": {"update.refine_iters": 1},
+    "T = 7 velocity iterations (not 8)": {"update.velocity_iters": 7},
+    "1 view per iteration (not 2)": {"update.views": 1},
     "no still bodies held": {"update.hold_still": False},
     "no cuts, no still bodies held": {**CUTS, "update.hold_still": False},
 }

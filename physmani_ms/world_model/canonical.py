@@ -140,7 +140,7 @@ class CanonicalStage:
             {"params": code_params, "lr": cfg.lr_velocity * cfg.code_lr_ratio},
             {"params": self.field.weight_mlp.parameters(), "lr": cfg.lr_velocity},
             *([{"params": self.label_codes.parameters(), "lr": cfg.lr_label_codes}] if self.label_codes else []),
-        ])
+        ], foreach=True)  # f_vel's ~30 tensors in one call per group: the same numbers as the loop's, in less time
         self._refine_optimizer = self._property_optimizer()
 
     def _loss(self, frame: RGBDFrame, views: torch.Tensor, means=None, quats=None) -> torch.Tensor:

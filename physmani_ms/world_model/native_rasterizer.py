@@ -14,13 +14,16 @@ It follows gsplat's design in two kernels, each with a hand-written backward:
 
 Work is spread over ``torch.get_num_threads()`` threads, by blocks of Gaussians and by
 (camera, tile); per-Gaussian gradients are summed in a fixed order, so results do not depend on
-the thread count. Conventions and shapes are ``rasterizer.rasterize``'s; float32 and float64.
+the thread count. The threads are torch's own OpenMP pool: with a pool of its own, the kernel
+waited on the cores that torch's idle OpenMP threads spin on after each op, and an update of the
+world model took 1.2-1.4x longer (``docs/world_model/experiments.md``, round 15). Conventions and
+shapes are ``rasterizer.rasterize``'s; float32 and float64.
 
-The build needs a C++ compiler and ninja (the ``ninja`` package from PyPI, installed with
-physmani-ms) and no GPU toolkit. ``make setup`` builds it, as does ``physmani-ms build-native``;
-otherwise the first call does (about 40 s on 2 cores). The library lands in torch's extension
-cache (``$TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``) and is rebuilt when
-the source changes.
+The build needs a C++ compiler with OpenMP (g++'s ``-fopenmp``) and ninja (the ``ninja`` package
+from PyPI, installed with physmani-ms) and no GPU toolkit. ``make setup`` builds it, as does
+``physmani-ms build-native``; otherwise the first call does (about 40 s on 2 cores). The library
+lands in torch's extension cache (``$TORCH_EXTENSIONS_DIR``, by default
+``~/.cache/torch_extensions``) and is rebuilt when the source changes.
 """
 
 from __future__ import annotations
@@ -54,7 +57,8 @@ def build(verbose: bool = False):
     from torch.utils.cpp_extension import load
 
     try:
-        return load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=["-O3"], verbose=verbose)
+        return load(EXTENSION_NAME, [str(SOURCE)], extra_cflags=["-O3", "-fopenmp"], extra_ldflags=["-fopenmp"],
+                    verbose=verbose)
     except (RuntimeError, OSError) as err:  # a compiler or linker error; its output is in the chained error
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise NativeBuildError(f"building the native CPU rasteriser failed ({first}); run `physmani-ms "

@@ -16,18 +16,16 @@
 // only where the pixel lies inside the Gaussian's box.
 //
 // Work items are blocks of Gaussians (projection) and (camera, tile) (compositing); threads take
-// them from a shared counter. Each item writes only its own outputs, and the compositing backward
-// its own slice of per-entry gradients, which are summed per Gaussian afterwards in a fixed order:
-// results do not depend on the number of threads.
+// them one at a time (parallel_items). Each item writes only its own outputs, and the compositing
+// backward its own slice of per-entry gradients, which are summed per Gaussian afterwards in a
+// fixed order: results do not depend on the number of threads.
 
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
-#include <thread>
 #include <vector>
 
 namespace {
@@ -41,18 +39,14 @@ struct Constants {
 };
 
 // Runs fn(item) for every item in [0, n) on at::get_num_threads() threads (torch.set_num_threads),
-// each taking the next item from a shared counter. Plain std::thread: no OpenMP runtime is linked.
+// each taking the next item as it finishes one. The threads are OpenMP's, the same pool as torch's
+// own ops (the extension links libgomp by soname, which resolves to the one torch has loaded): a
+// pool of its own would wait for cores that torch's idle OpenMP threads spin on after each op.
 template <typename F>
 void parallel_items(int64_t n, const F& fn) {
-  std::atomic<int64_t> next{0};
-  auto work = [&] {
-    for (int64_t item = next++; item < n; item = next++) fn(item);
-  };
-  const int64_t workers = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n));
-  std::vector<std::thread> threads;
-  for (int64_t t = 1; t < workers; ++t) threads.emplace_back(work);
-  work();
-  for (auto& t : threads) t.join();
+  const int workers = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), n)));
+#pragma omp parallel for schedule(dynamic, 1) num_threads(workers)
+  for (int64_t item = 0; item < n; ++item) fn(item);
 }
 
 struct Bins {
