@@ -55,8 +55,9 @@ def paper_update_with(*names: str) -> dict:
     return {**PAPER_UPDATE, **{name: setting(world_model_config("small"), name) for name in names}}
 
 
+SMALL_UPDATE = world_model_config("small").update
 ABLATIONS = {
-    "paper's update (T=8, T'=2)": PAPER_UPDATE,
+    f"paper's update (T={SMALL_UPDATE.velocity_iters}, T'={SMALL_UPDATE.refine_iters})": PAPER_UPDATE,
     "+ label codes": paper_update_with("update.label_codes"),
     "+ rigidity": paper_update_with("update.lambda_rigidity"),
     "+ point term": paper_update_with("update.lambda_points"),

@@ -51,7 +51,7 @@ def test_forecast_of_a_translating_block_beats_holding_it_still(scene, translate
     by the default forecast (the block's own track) and by f_vel (the paper's), must be within
     half of static's error, in the median over seeds 0-4. Static's error is the whole 15 cm the
     block moves (plus the current lag); the margin asks the forecast to have recovered at least
-    half of that displacement, leaving room for what 6 frames of T = 8 iterations at 48 px cannot
+    half of that displacement, leaving room for what 6 frames of T = 7 iterations at 48 px cannot
     pin down (the canonical fit's ~1 cm offset of the target Gaussians, the remaining velocity
     error). f_vel's forecast varies with the seed: its ratio was 0.17-0.50 and 0.22-0.71 over seeds 0-5
     with two earlier versions of the model (two of six seeds over 0.5 with each; the track's

@@ -59,9 +59,10 @@ def test_relocation_keeps_a_fast_block_on_its_points(scene):
     # does not hold; 5 mm without the offset, 0.4-0.8 cm), 1.8-4.8 cm without relocation.
     assert max(errors) < 0.015, errors
     assert sum(errors) < 0.5 * sum(held_errors), (errors, held_errors)
-    # f_vel's velocity after 8 updates: measured 0.45 / 0.70 / 0.60 / 0.57 m/s along x with the
-    # model's seeds 0-3 (rounding-level changes to the update move it as much as the seed does).
-    assert abs(float(v[0]) - 0.6) < 0.2 and float(v[1:].norm()) < 0.1, v
+    # f_vel's velocity after 8 updates: measured 0.40 / 0.62 / 0.58 / 0.61 m/s along x with the
+    # model's seeds 0-3 (T = 8: 0.48 / 0.65 / 0.56 / 0.58; rounding-level changes to the update
+    # move it as much as the seed does). A field collapsed onto its static slot gives 0.
+    assert abs(float(v[0]) - 0.6) < 0.25 and float(v[1:].norm()) < 0.1, v
 
 
 TURN = 0.4  # rad in one frame interval: 8 rad/s

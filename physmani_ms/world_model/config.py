@@ -58,7 +58,7 @@ class UpdateConfig:
     then T' iterations on every Gaussian property; the terms of ours in the velocity stage; and
     the checks that roll an update back."""
 
-    velocity_iters: int = 8  # T
+    velocity_iters: int = 7  # T (8 before round 16; docs/world_model/experiments.md)
     refine_iters: int = 2  # T'
     views: int = 2  # cameras per iteration, cycling through all of them
     integration_steps: int = 1  # RK2 steps per frame interval

@@ -127,10 +127,12 @@ class RecoveryStage:
         threshold = self.config.recovery.collapse_static
         if not self.field.config.static_slot:
             return set()
-        static = self.codes().detach()[:, -1]
         if self.label_codes is None:
-            return set(labels) if float(static.mean()) > threshold else set()
-        return {label for label in labels if float(static[self.gaussians.labels == label].mean()) > threshold}
+            return set(labels) if float(self.codes().detach()[:, -1].mean()) > threshold else set()
+        ids = torch.tensor(sorted(labels), dtype=self.gaussians.labels.dtype, device=self.device)
+        rows = torch.isin(self.gaussians.labels, ids).nonzero()[:, 0]  # f_code on these rows alone
+        static, mine = self.codes(rows).detach()[:, -1], self.gaussians.labels[rows]
+        return {label for label in labels if float(static[mine == label].mean()) > threshold}
 
     @torch.no_grad()
     def _icp(self, seen, mine: dict[int, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -16,8 +16,6 @@ Points [M, 3] in any one frame (m); quaternions wxyz.
 
 from __future__ import annotations
 
-import functools
-
 import torch
 
 from physmani_ms.rotations import quat_to_matrix
@@ -38,19 +36,22 @@ def rigid_fits(source: torch.Tensor, target: torch.Tensor, groups: torch.Tensor,
     if source.shape != target.shape or source.ndim != 2 or source.shape[-1] != 3 or len(source) == 0:
         raise ValueError(f"rigid_fit needs two [M, 3] point sets with M >= 1; got {tuple(source.shape)} and {tuple(target.shape)}")
     source, target = source.double(), target.double()
-    group_sum = functools.partial(group_sums, groups=groups, num_groups=num_groups)
-    count = group_sum(torch.ones_like(source[:, 0]))
-    cs, ct = group_means(source, groups, num_groups), group_means(target, groups, num_groups)
-    a, b = source - cs[groups], target - ct[groups]
-    S = group_sum(a[:, :, None] * b[:, None, :])  # S[g, i, j] = sum over the group of a_i b_j
-    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz = S.reshape(num_groups, 9).unbind(-1)
+    # Each index_add_ below sums every column of a row in the same order, so one call over stacked
+    # columns gives the sums of separate calls (and is several times cheaper at these sizes).
+    sums = group_sums(torch.cat([torch.ones_like(source[:, :1]), source, target], -1), groups, num_groups)
+    count = sums[:, 0]
+    cs, ct = (sums[:, 1:] / count.clamp_min(1)[:, None]).split(3, -1)
+    a, b = source - cs.index_select(0, groups), target - ct.index_select(0, groups)
+    spread = (a.square().sum(-1) + b.square().sum(-1)) / 2
+    sums = group_sums(torch.cat([(a[:, :, None] * b[:, None, :]).reshape(-1, 9), spread[:, None]], -1), groups, num_groups)
+    sxx, sxy, sxz, syx, syy, syz, szx, szy, szz, spread = sums.unbind(-1)  # S[g, i, j] = sum over the group of a_i b_j
     N = torch.stack([
         torch.stack([sxx + syy + szz, syz - szy, szx - sxz, sxy - syx], -1),
         torch.stack([syz - szy, sxx - syy - szz, sxy + syx, szx + sxz], -1),
         torch.stack([szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy], -1),
         torch.stack([sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz], -1),
     ], -2)
-    N[:, 0, 0] += damping * group_sum((a.square().sum(-1) + b.square().sum(-1)) / 2) + (count == 0)  # empty: identity
+    N[:, 0, 0] += damping * spread + (count == 0)  # empty: identity
     q = torch.linalg.eigh(N).eigenvectors[..., -1]
     q = torch.where(q[:, :1] >= 0, q, -q)
     t = ct - torch.einsum("gij,gj->gi", quat_to_matrix(q), cs)
