@@ -37,7 +37,7 @@ def rigid_fits(source: torch.Tensor, target: torch.Tensor, groups: torch.Tensor,
         raise ValueError(f"rigid_fit needs two [M, 3] point sets with M >= 1; got {tuple(source.shape)} and {tuple(target.shape)}")
     source, target = source.double(), target.double()
     # Each index_add_ below sums every column of a row in the same order, so one call over stacked
-    # columns gives the sums of separate calls (and is several times cheaper at these sizes).
+    # columns gives the same sums as one call per quantity.
     sums = group_sums(torch.cat([torch.ones_like(source[:, :1]), source, target], -1), groups, num_groups)
     count = sums[:, 0]
     cs, ct = (sums[:, 1:] / count.clamp_min(1)[:, None]).split(3, -1)
