@@ -1,7 +1,7 @@
 """The online world model's settings, one sub-config per stage, and its named presets.
 
-Units: metres, seconds, radians; image sizes in px. ``small`` is the CPU-sized default (about 0.3 s per
-update on 2 cores at 64x64 with the native rasteriser; ``docs/world_model.md``, "Time per
+Units: metres, seconds, radians; image sizes in px. ``small`` is the CPU-sized default (0.16-0.42 s per
+update on 2 cores at 64x64 with the native rasteriser, by the machine; ``docs/world_model.md``, "Time per
 update"); ``paper`` holds the paper's Appendix A.1 numbers. What each of ours' additions over the
 paper's update does, and what it was measured to give, is in ``docs/world_model.md``.
 
