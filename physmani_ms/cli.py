@@ -111,6 +111,19 @@ class EvalCheckpoints:
 
 
 @dataclass
+class EvalCompare:
+    """Two policies' closed-loop success on the seeds both ran, paired: per task and over all, the
+    difference A - B with its 95% interval (Newcombe's, for paired proportions)."""
+
+    a: tyro.conf.Positional[Path]
+    """Policy A's eval summary JSON."""
+    b: tyro.conf.Positional[Path]
+    """Policy B's eval summary JSON."""
+    json: Path = Path("outputs/eval/compare.json")
+    """The comparison JSON; its Markdown table goes beside it (.md)."""
+
+
+@dataclass
 class Train:
     """Train the timed-action policy on demo datasets (multi-task); RUN/ gets last.pt, best.pt
     (lowest validation position error), log.json (with the reference predictors' errors on the
@@ -281,6 +294,23 @@ def _eval_checkpoints(args: EvalCheckpoints) -> None:
     print(best_of_table(result))
 
 
+def _eval_compare(args: EvalCompare) -> None:
+    from physmani_ms.atomic_io import write_text_atomic
+    from physmani_ms.eval.report import paired_comparison, paired_table
+
+    summaries = []
+    for path in (args.a, args.b):
+        try:
+            summaries.append(json.loads(Path(path).read_text()))
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"{str(path)!r} is not an eval summary JSON ({type(err).__name__})") from None
+    result = paired_comparison(*summaries)
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(args.json, json.dumps(result, indent=2) + "\n")
+    write_text_atomic(args.json.with_suffix(".md"), paired_table(result) + "\n")
+    print(paired_table(result))
+
+
 def _train(args: Train) -> None:
     from physmani_ms.config_overrides import apply_overrides, parse_overrides
     from physmani_ms.policy.config import policy_config
@@ -353,7 +383,7 @@ def _build_native(args: BuildNative) -> None:
 
 COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
             "expert": (Expert, _expert), "eval": (Eval, _eval), "eval-merge": (EvalMerge, _eval_merge),
-            "eval-checkpoints": (EvalCheckpoints, _eval_checkpoints),
+            "eval-checkpoints": (EvalCheckpoints, _eval_checkpoints), "eval-compare": (EvalCompare, _eval_compare),
             "train": (Train, _train), "wm-features": (WmFeatures, _wm_features), "collect": (Collect, _collect),
             "dataset-info": (DatasetInfo, _dataset_info), "build-native": (BuildNative, _build_native)}
 

@@ -3,6 +3,8 @@ paper's Table 1 layout: success per task and the mean), and the merge of shards.
 
 :func:`best_of_checkpoints` is the paper's protocol over several checkpoints' summaries: per
 task, the mean and standard deviation over the ``best`` (3) by mean success of the ``last`` (5).
+:func:`paired_comparison` compares two policies' summaries on the seeds both ran: per task and
+over all, the difference of their success rates with Newcombe's 95% interval for paired data.
 
 Summary JSON: ``{"settings": {...}, "episodes": [{"env_id", "seed", "success", "steps",
 "failure", "decision_steps", "charged_latency_steps", "measured_latency_ms", "planning_s",
@@ -142,6 +144,69 @@ def best_of_checkpoints(paths: list[Path], best: int = 3, last: int = 5) -> dict
     return dict(checkpoints=kept, chosen=[kept[i] for i in sorted(order)],
                 success_rate={e: stats([s["success_rate"][e] for s in chosen]) for e in env_ids[0]},
                 mean_success_rate=stats([s["mean_success_rate"] for s in chosen]))
+
+
+def paired_difference_interval(both: int, only_a: int, only_b: int, neither: int,
+                               z: float = 1.96) -> tuple[float, float, float]:
+    """The difference of two success rates measured on the same episodes, rate A - rate B, with
+    its 95% interval: Newcombe's hybrid score interval for paired proportions (Stat. Med. 17:2635,
+    1998, method 10, with the phi correction of Altman et al., Statistics with Confidence, 2000,
+    ch. 6), from the Wilson limits of both rates and the pairs' phi correlation.
+    ``both``, ``only_a``, ``only_b``, ``neither``: the counts of pairs by which policies
+    succeeded. Returns ``(difference, low, high)``, fractions in [-1, 1]."""
+    n = both + only_a + only_b + neither
+    if n == 0:
+        return 0.0, -1.0, 1.0
+    pa, pb = (both + only_a) / n, (both + only_b) / n
+    la, ua = wilson_interval(both + only_a, n, z)
+    lb, ub = wilson_interval(both + only_b, n, z)
+    spread = (both + only_a) * (only_b + neither) * (both + only_b) * (only_a + neither)
+    cross = both * neither - only_a * only_b
+    cross = max(0.0, cross - n / 2) if cross > 0 else cross  # Newcombe's correction of a positive phi
+    phi = cross / np.sqrt(spread) if spread else 0.0
+    below = np.sqrt(max(0.0, (pa - la) ** 2 - 2 * phi * (pa - la) * (ub - pb) + (ub - pb) ** 2))
+    above = np.sqrt(max(0.0, (ua - pa) ** 2 - 2 * phi * (ua - pa) * (pb - lb) + (pb - lb) ** 2))
+    difference = pa - pb
+    return float(difference), float(max(-1.0, difference - below)), float(min(1.0, difference + above))
+
+
+def paired_comparison(a: dict, b: dict) -> dict:
+    """Summaries ``a`` and ``b`` (two policies' ``eval`` summaries) on the (env id, seed) pairs both
+    hold: per task and over all of them, ``{"episodes", "a", "b", "both", "only_a", "only_b",
+    "neither", "difference", "interval"}`` (rates and the difference A - B as fractions). A
+    one-line ValueError when they share no episode."""
+    outcome = lambda summary: {(e["env_id"], e["seed"]): bool(e["success"]) for e in summary["episodes"]}  # noqa: E731
+    in_a, in_b = outcome(a), outcome(b)
+    shared = sorted(set(in_a) & set(in_b))
+    if not shared:
+        raise ValueError(f"the two summaries share no (env id, seed): {len(in_a)} and {len(in_b)} episodes, "
+                         "evaluate both on the same --env-ids and --seeds")
+
+    def compare(keys: list) -> dict:
+        pairs = [(in_a[k], in_b[k]) for k in keys]
+        counts = dict(both=sum(x and y for x, y in pairs), only_a=sum(x and not y for x, y in pairs),
+                      only_b=sum(y and not x for x, y in pairs), neither=sum(not (x or y) for x, y in pairs))
+        difference, low, high = paired_difference_interval(**counts)
+        return dict(episodes=len(keys), a=float(np.mean([x for x, _ in pairs])), b=float(np.mean([y for _, y in pairs])),
+                    **counts, difference=difference, interval=[low, high])
+
+    env_ids = sorted({env_id for env_id, _ in shared})
+    return dict(a=a["settings"].get("policy"), b=b["settings"].get("policy"),
+                per_task={env_id: compare([k for k in shared if k[0] == env_id]) for env_id in env_ids},
+                all=compare(shared))
+
+
+def paired_table(result: dict) -> str:
+    """The Markdown table of :func:`paired_comparison`."""
+    lines = [f"# Paired success: A `{result['a']}` against B `{result['b']}`, on the seeds both ran", "",
+             "| env id | episodes | A | B | A - B [95%] | only A / only B |", "|---|---|---|---|---|---|"]
+    rows = list(result["per_task"].items()) + [("**all**", result["all"])]
+    for name, row in rows:
+        low, high = row["interval"]
+        lines.append(f"| {name} | {row['episodes']} | {100 * row['a']:.1f}% | {100 * row['b']:.1f}% | "
+                     f"{100 * row['difference']:+.1f} [{100 * low:+.0f}, {100 * high:+.0f}] | "
+                     f"{row['only_a']} / {row['only_b']} |")
+    return "\n".join(lines)
 
 
 def best_of_table(result: dict) -> str:
