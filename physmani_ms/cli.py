@@ -124,6 +124,19 @@ class EvalCompare:
 
 
 @dataclass
+class VideoStrip:
+    """A frame strip of episode videos (eval --video's MP4s): one row per video, frames evenly
+    spaced over the episode, as one PNG."""
+
+    videos: tyro.conf.Positional[tuple[Path, ...]]
+    out: Path = Path("outputs/eval/strip.png")
+    frames: int = 8
+    """Frames per row, the first and the last included."""
+    labels: tuple[str, ...] = ()
+    """A title per row (default: the file names)."""
+
+
+@dataclass
 class Train:
     """Train the timed-action policy on demo datasets (multi-task); RUN/ gets last.pt, best.pt
     (lowest validation position error), log.json (with the reference predictors' errors on the
@@ -311,6 +324,12 @@ def _eval_compare(args: EvalCompare) -> None:
     print(paired_table(result))
 
 
+def _video_strip(args: VideoStrip) -> None:
+    from physmani_ms.eval.frame_strip import frame_strip
+
+    print(f"frame strip: {frame_strip(list(args.videos), args.out, args.frames, list(args.labels) or None)}")
+
+
 def _train(args: Train) -> None:
     from physmani_ms.config_overrides import apply_overrides, parse_overrides
     from physmani_ms.policy.config import policy_config
@@ -384,6 +403,7 @@ def _build_native(args: BuildNative) -> None:
 COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval, _wm_eval),
             "expert": (Expert, _expert), "eval": (Eval, _eval), "eval-merge": (EvalMerge, _eval_merge),
             "eval-checkpoints": (EvalCheckpoints, _eval_checkpoints), "eval-compare": (EvalCompare, _eval_compare),
+            "video-strip": (VideoStrip, _video_strip),
             "train": (Train, _train), "wm-features": (WmFeatures, _wm_features), "collect": (Collect, _collect),
             "dataset-info": (DatasetInfo, _dataset_info), "build-native": (BuildNative, _build_native)}
 
