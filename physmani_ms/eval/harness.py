@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict
@@ -163,6 +164,13 @@ def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_di
     return records
 
 
+def share_cores(workers: int) -> None:
+    """A worker's torch threads: its share of the machine's cores, at least 1. Each process would
+    otherwise start one thread per core, and ``workers`` of them oversubscribe the cores, which
+    slows the world model's OpenMP rasteriser most."""
+    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) // workers))
+
+
 def _run_job(settings: EvalSettings, json_path: Path, env_id: str, seed: int) -> dict:
     """One CPU episode, its record written at once (atomically); run in a worker process."""
     record = run_episodes(settings, env_id, [seed], videos_dir(json_path, settings))[0]
@@ -201,7 +209,8 @@ def evaluate(settings: EvalSettings, json_path: Path, progress: bool = True) -> 
                 bar.update(1)
         else:
             context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(settings.workers, mp_context=context) as pool:
+            with ProcessPoolExecutor(settings.workers, mp_context=context, initializer=share_cores,
+                                     initargs=(settings.workers,)) as pool:
                 for future in as_completed([pool.submit(_run_job, settings, json_path, *job) for job in todo]):
                     future.result()
                     bar.update(1)
