@@ -82,11 +82,11 @@ def main() -> None:
     backbone_ms = rows.get("stage 2 (none)", rows["stage 1 (none)"])["ms_per_sample"]
     task_dirs = sorted({task_dir for task_dir, _, _ in val.samples})
     where = machine()
+    demos = lambda n, split: f"every {split} demo" if n is None else f"the first {n} {split} demos"  # noqa: E731
     lines = [f"# Policy dynamics sources, {', '.join(args.env_ids)} ({where})", "",
              f"Stage 1: {args.stage1_steps} steps on every train demo; stage 2: {args.stage2_steps} steps on "
-             f"{'every train demo' if args.train_episodes is None else f'the first {args.train_episodes} train demos'}"
-             f" per task. Validation: {'every val demo' if args.val_episodes is None else f'the first {args.val_episodes} val demos'}"
-             f" per task, {len(indices)} samples. Settings over `small`: {' '.join(args.set) or 'none'}.", "",
+             f"{demos(args.train_episodes, 'train')} per task. Validation: {demos(args.val_episodes, 'val')} per task, "
+             f"{len(indices)} samples. Settings over `small`: {' '.join(args.set) or 'none'}.", "",
              "| policy (`best.pt`) | position | rotation | openness | ms / sample | x backbone |",
              "|---|---|---|---|---|---|"]
     for name, row in rows.items():

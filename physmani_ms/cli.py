@@ -309,15 +309,9 @@ def _eval_checkpoints(args: EvalCheckpoints) -> None:
 
 def _eval_compare(args: EvalCompare) -> None:
     from physmani_ms.atomic_io import write_text_atomic
-    from physmani_ms.eval.report import paired_comparison, paired_table
+    from physmani_ms.eval.report import load_summary, paired_comparison, paired_table
 
-    summaries = []
-    for path in (args.a, args.b):
-        try:
-            summaries.append(json.loads(Path(path).read_text()))
-        except (OSError, json.JSONDecodeError) as err:
-            raise ValueError(f"{str(path)!r} is not an eval summary JSON ({type(err).__name__})") from None
-    result = paired_comparison(*summaries)
+    result = paired_comparison(load_summary(args.a), load_summary(args.b))
     args.json.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(args.json, json.dumps(result, indent=2) + "\n")
     write_text_atomic(args.json.with_suffix(".md"), paired_table(result) + "\n")

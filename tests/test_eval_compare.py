@@ -31,7 +31,7 @@ def exact_coverage(n: int, probs: np.ndarray) -> float:
 @pytest.mark.parametrize("n", [10, 20])
 def test_interval_covers_the_true_difference_95_percent_of_the_time(n):
     """Over 20 random joint distributions, the exact coverage is 0.95 on average and never far
-    below (Wald's interval, the textbook one, averages 0.88 at n = 10 and dips to 0.65)."""
+    below."""
     rng = np.random.default_rng(0)
     coverages = [exact_coverage(n, rng.dirichlet(np.ones(4))) for _ in range(20)]
     assert np.mean(coverages) == pytest.approx(0.95, abs=0.012)

@@ -102,6 +102,14 @@ def write_summary(summary: dict, json_path: Path) -> None:
     write_text_atomic(json_path.with_suffix(".md"), success_table(summary) + "\n")
 
 
+def load_summary(path: Path) -> dict:
+    """An eval summary JSON; a one-line ValueError naming a file that is missing or not JSON."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{str(path)!r} is not an eval summary JSON ({type(err).__name__})") from None
+
+
 def merge_summaries(paths: list[Path]) -> dict:
     """One summary from the shards' summary JSONs: the same settings (their shard aside), each
     (env id, seed) once; a one-line ValueError naming the file that does not fit."""
@@ -109,11 +117,11 @@ def merge_summaries(paths: list[Path]) -> dict:
         raise ValueError("no summary files to merge; give the shards' --json files")
     settings, episodes = None, {}
     for path in paths:
+        summary = load_summary(path)
         try:
-            summary = json.loads(Path(path).read_text())
             shard_settings = {k: v for k, v in summary["settings"].items() if k != "shard"}
             shard_episodes = summary["episodes"]
-        except (OSError, json.JSONDecodeError, KeyError, TypeError) as err:
+        except (KeyError, TypeError) as err:
             raise ValueError(f"{str(path)!r} is not an eval summary JSON ({type(err).__name__})") from None
         if settings is not None and shard_settings != settings:
             raise ValueError(f"{str(path)!r} was evaluated with other settings than {str(paths[0])!r}")
@@ -187,8 +195,9 @@ def paired_comparison(a: dict, b: dict) -> dict:
         counts = dict(both=sum(x and y for x, y in pairs), only_a=sum(x and not y for x, y in pairs),
                       only_b=sum(y and not x for x, y in pairs), neither=sum(not (x or y) for x, y in pairs))
         difference, low, high = paired_difference_interval(**counts)
-        return dict(episodes=len(keys), a=float(np.mean([x for x, _ in pairs])), b=float(np.mean([y for _, y in pairs])),
-                    **counts, difference=difference, interval=[low, high])
+        return dict(episodes=len(keys), a=(counts["both"] + counts["only_a"]) / len(keys),
+                    b=(counts["both"] + counts["only_b"]) / len(keys), **counts, difference=difference,
+                    interval=[low, high])
 
     env_ids = sorted({env_id for env_id, _ in shared})
     return dict(a=a["settings"].get("policy"), b=b["settings"].get("policy"),
