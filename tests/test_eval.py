@@ -117,6 +117,33 @@ def test_keyposes_are_reached_after_the_charged_latency(latency_ms):
         env.close()
 
 
+def test_the_reach_to_the_cube_matches_a_replay_of_the_commanded_actions():
+    """The record's reach (the TCP to the cube's centre as each action is sent: at the first
+    closing action, and its least value up to then) against a fresh env of the same seed
+    stepped with the logged actions, measured there before each step."""
+    policy = FixedKeyposes([(_pose([0.0, 0.1, 0.2]), True, 25), (_pose([0.05, -0.05, 0.12]), False, 45)])
+    env = _env()
+    try:
+        record = run_closed_loop(env, policy, ENV_ID, [0], 10, Latency.parse("0"))[0]
+        actions = np.stack(env.actions)
+    finally:
+        env.close()
+    first_close = int(np.flatnonzero(actions[:, 7] == -1)[0])
+    replay = _env()
+    try:
+        replay.reset(seed=0)
+        distances = []
+        for action in actions[:first_close + 1]:
+            task = replay.unwrapped
+            distances.append(float(np.linalg.norm(task.agent.tcp_pose.p[0].numpy() - task.cube.pose.p[0].numpy())))
+            replay.step(action)
+    finally:
+        replay.close()
+    assert min(distances) < distances[0] - 0.05  # the arm came closer on its way
+    assert record["grasp_miss_mm"] == pytest.approx(1000 * distances[-1], abs=0.06)
+    assert record["closest_mm"] == pytest.approx(1000 * min(distances), abs=0.06)
+
+
 def test_a_planning_failure_holds_the_arm_and_is_counted():
     far = _pose([1.5, 0.0, 0.2])  # 2 m from the robot's base: out of reach
     env = _env(max_episode_steps=45)  # 5 queries, each a failed screw and RRT-Connect plan

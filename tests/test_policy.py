@@ -171,12 +171,38 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tm
               progress=False)
 
 
-@pytest.mark.parametrize("head, action", [("flow", "chunk"), ("ddpm", "keypose")])
-def test_training_fits_a_batch(dataset, head, action):
+@pytest.mark.parametrize("stride", [8, 4])
+def test_scene_tokens_sit_at_the_mean_of_their_pixels_points(dataset, stride):
+    """Each scene token's position is the mean of the valid points of its stride x stride pixel
+    block, and it is masked where the block has none: against a loop over the blocks in float64."""
+    config = policy_config("small", token_stride=stride, **TINY)
+    batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1], torch.device("cpu"))
+    with torch.no_grad():
+        _, pos, mask, _, _ = ActionPolicy(config).encode_scene(batch.obs, batch.instructions)
+    xyz, valid = batch.obs.xyz.double().numpy(), batch.obs.valid.numpy()
+    b, cameras, height, width, _ = xyz.shape
+    expected_pos, expected_mask = [], []
+    for row in range(b):
+        for camera in range(cameras):
+            for i in range(0, height, stride):
+                for j in range(0, width, stride):
+                    keep = valid[row, camera, i:i + stride, j:j + stride]
+                    points = xyz[row, camera, i:i + stride, j:j + stride][keep]
+                    expected_mask.append(len(points) > 0)
+                    expected_pos.append(points.mean(0) if len(points) else np.zeros(3))
+    expected_pos, expected_mask = np.array(expected_pos).reshape(b, -1, 3), np.array(expected_mask).reshape(b, -1)
+    assert pos.shape[1] == cameras * (height // stride) * (width // stride)
+    np.testing.assert_array_equal(mask.numpy(), expected_mask)
+    np.testing.assert_allclose(pos.numpy()[expected_mask], expected_pos[expected_mask], atol=1e-5)
+
+
+@pytest.mark.parametrize("head, action, stride", [("flow", "chunk", 8), ("ddpm", "keypose", 8), ("flow", "chunk", 4)])
+def test_training_fits_a_batch(dataset, head, action, stride):
     """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
-    either head over the same trunk, for a chunk of waypoints and for a keypose with its offset."""
+    either head over the same trunk, for a chunk of waypoints and for a keypose with its offset,
+    and with 4 px tokens."""
     torch.manual_seed(0)
-    config = policy_config("small", head=head, action=action, **TINY)
+    config = policy_config("small", head=head, action=action, token_stride=stride, **TINY)
     model = ActionPolicy(config)
     batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1, 2, 3], torch.device("cpu"))
     assert batch.waypoints.shape == (4, 4 if action == "chunk" else 1, 8)
@@ -208,6 +234,7 @@ def test_training_fits_a_batch(dataset, head, action):
     (["--data", "/nonexistent/demos"], "dataset folder '/nonexistent/demos' does not exist"),
     (["--set", "lr=fast"], "invalid value 'fast' for 'lr'; allowed: float"),
     (["--action", "dance"], "invalid action 'dance'; allowed: chunk, keypose"),
+    (["--set", "token_stride=2"], "invalid token_stride 2; allowed: 4, 8"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):
     assert main(["train", *argv, "--out", str(tmp_path / "run")]) == 2

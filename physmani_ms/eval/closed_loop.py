@@ -25,7 +25,12 @@ env's episode ends at its first success (ManiSkill's ``success_once``) or when i
 Each record (:meth:`_EnvLoop.record`) counts the planned segments, the late arrivals (a planned
 segment or keypose that arrives after its step) and their steps late, and the IK error of the
 commanded pose against its waypoint; ``failure`` classifies an unsolved episode as ``planning
-failure``, else ``late arrival``, else ``task not solved in time``.
+failure``, else ``late arrival``, else ``task not solved in time``. It measures the reach too:
+the distance (mm) from the TCP to the origin of the body to grasp (the first of the task's
+:data:`~physmani_ms.policy.references.BODIES`), both at the step an action is sent, as
+``grasp_miss_mm`` at the first action that commands the gripper closed (None if none does), and
+as ``closest_mm``, its least value over the actions before that one and up to it (over the
+whole episode if none closes).
 """
 
 from __future__ import annotations
@@ -41,8 +46,10 @@ from physmani_ms.actions import TimedAction, proprio_rows
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import TimedPolicy
 from physmani_ms.experts.base import CLOSED, OPEN
+from physmani_ms.experts import task_name
 from physmani_ms.experts.planning import (JOINT_VELOCITY_LIMITS, PANDA_MAX_JOINT_VELOCITY, ArmPlanner, JointPath,
                                          angle_between)
+from physmani_ms.policy.references import BODIES
 
 ONE_STEP_REACH = 3.0 * PANDA_MAX_JOINT_VELOCITY
 """rad/s: an IK solution that moves any joint faster than this in one control step is planned to.
@@ -106,6 +113,18 @@ class _EnvLoop:
     late_steps: int = 0
     ik_error_mm: list[float] = field(default_factory=list)
     ik_error_deg: list[float] = field(default_factory=list)
+    closest_mm: float | None = None
+    grasp_miss_mm: float | None = None
+
+    def reach(self, distance_m: float, closing: bool) -> None:
+        """The TCP's distance to the body to grasp as an action is sent, and whether that action
+        commands the gripper closed; kept up to the first that does (see the module docstring)."""
+        if self.grasp_miss_mm is not None:
+            return
+        mm = 1000 * distance_m
+        self.closest_mm = mm if self.closest_mm is None else min(self.closest_mm, mm)
+        if closing:
+            self.grasp_miss_mm = mm
 
     def wants_query(self, t: int, query_every: int) -> bool:
         return not self.done and (t % query_every == 0 or self.arrived)
@@ -237,8 +256,13 @@ class _EnvLoop:
                     planning_s=round(self.planning_s, 3), planning_failures=self.planning_failures,
                     planned_segments=self.planned_segments, late_arrivals=self.late_arrivals,
                     late_steps=self.late_steps, ik_steps=len(self.ik_error_mm),
+                    closest_mm=_rounded(self.closest_mm), grasp_miss_mm=_rounded(self.grasp_miss_mm),
                     ik_error_mm=quantiles(self.ik_error_mm), ik_error_deg=quantiles(self.ik_error_deg),
                     executor_ms_per_step=round(1000 * self.executor_s / max(1, self.steps), 3))
+
+
+def _rounded(mm: float | None) -> float | None:
+    return None if mm is None else round(mm, 1)
 
 
 def _gripper(gripper_open) -> float:
@@ -263,6 +287,7 @@ def run_closed_loop(env, policy: TimedPolicy, env_id: str, seeds: list[int], que
         observer.reset(seed=seeds if n > 1 else seeds[0])
     policy.reset(seeds, env_id)
     planner = ArmPlanner(task)
+    grasped = getattr(task, BODIES[task_name(env_id)][0])
     qpos = task.agent.robot.get_qpos()[:, :7].cpu().numpy().astype(np.float64)
     loops = [_EnvLoop(policy.action, planner, target=qpos[i].copy()) for i in range(n)]
     proprio = [_proprio(task)]  # [N, 8] after each step taken
@@ -295,6 +320,10 @@ def run_closed_loop(env, policy: TimedPolicy, env_id: str, seeds: list[int], que
             loop.deliver(step)
             rows.append(loop.action(step))
             loop.executor_s += time.perf_counter() - start - (loop.planning_s - planning)
+        reach = torch.linalg.norm(task.agent.tcp_pose.p - grasped.pose.p, dim=-1).cpu().numpy()
+        for loop, row, distance in zip(loops, rows, reach):
+            if not loop.done:
+                loop.reach(float(distance), bool(row[-1] == CLOSED))
         obs, _, _, truncated, info = env.step(np.stack(rows) if n > 1 else rows[0])
         step += 1
         proprio.append(_proprio(task))

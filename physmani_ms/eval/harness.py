@@ -148,7 +148,7 @@ def run_episodes(settings: EvalSettings, env_id: str, seeds: list[int], video_di
                             decision_steps=[], charged_latency_steps=[], measured_latency_ms=[],
                             planning_s=None, planning_failures=0, planned_segments=0, late_arrivals=0,
                             late_steps=0, ik_steps=0, ik_error_mm=[], ik_error_deg=[],
-                            executor_ms_per_step=None)]
+                            closest_mm=None, grasp_miss_mm=None, executor_ms_per_step=None)]
         else:
             records = run_closed_loop(env, policy, env_id, seeds, settings.query_every,
                                       Latency.parse(settings.latency), observer)

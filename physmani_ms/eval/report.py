@@ -9,7 +9,8 @@ over all, the difference of their success rates with Newcombe's 95% interval for
 Summary JSON: ``{"settings": {...}, "episodes": [{"env_id", "seed", "success", "steps",
 "failure", "decision_steps", "charged_latency_steps", "measured_latency_ms", "planning_s",
 "planning_failures", "planned_segments", "late_arrivals", "late_steps", "ik_steps",
-"ik_error_mm", "ik_error_deg", "executor_ms_per_step", "wall_s"} (``closed_loop.py``), plus
+"ik_error_mm", "ik_error_deg", "closest_mm", "grasp_miss_mm", "executor_ms_per_step", "wall_s"}
+(``closed_loop.py``), plus
 ``expert_success`` and ``expert_steps`` for the expert ceilings], "success_rate": {env_id:
 rate}, "mean_success_rate": rate}``; episodes sorted by env id, then seed. Rates are fractions in
 [0, 1].
@@ -80,6 +81,10 @@ def success_table(summary: dict) -> str:
             failures[e["failure"]] = failures.get(e["failure"], 0) + 1
     if failures:
         lines += ["", "Failures: " + ", ".join(f"{why} {n}" for why, n in sorted(failures.items()))]
+    for env_id in summary["success_rate"]:
+        line = reach_line([e for e in episodes if e["env_id"] == env_id])
+        if line:
+            lines += ["", f"{env_id}: {line}"]
     tracked = [e for e in episodes if e.get("ik_error_mm")]
     if tracked:
         lines += ["", f"IK steps {sum(e['ik_steps'] for e in tracked)}; commanded TCP against its waypoint: median "
@@ -92,6 +97,18 @@ def success_table(summary: dict) -> str:
         lines += ["", f"Executor (IK and bookkeeping, planning apart) per env step: median {np.median(timed):.2f} ms, "
                       f"worst episode {max(timed):.2f} ms"]
     return "\n".join(lines)
+
+
+def reach_line(episodes: list[dict]) -> str:
+    """The episodes' reach to the body to grasp (``closed_loop.py``): medians in cm of the
+    distance at the first close command and of the closest approach; empty without records."""
+    closest = [e["closest_mm"] for e in episodes if e.get("closest_mm") is not None]
+    if not closest:
+        return ""
+    missed = [e["grasp_miss_mm"] for e in episodes if e.get("grasp_miss_mm") is not None]
+    at_close = f"median {np.median(missed) / 10:.1f} cm" if missed else "none"
+    return (f"TCP to the body to grasp at the first close command: {at_close} ({len(missed)} of {len(episodes)} "
+            f"episodes closed); closest approach up to it: median {np.median(closest) / 10:.1f} cm")
 
 
 def write_summary(summary: dict, json_path: Path) -> None:

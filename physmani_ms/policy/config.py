@@ -21,6 +21,7 @@ HEADS = ("flow", "ddpm")
 OFFSET_SCALE = 50.0
 """Steps: the keypose protocol's step offset is predicted divided by this."""
 DYNAMICS = ("none", "oracle", "world_model")
+TOKEN_STRIDES = (4, 8)
 
 
 @dataclass(frozen=True)
@@ -30,7 +31,10 @@ class PolicyConfig:
     """D, channels of every token (3DFA: 120)."""
     heads: int = 4
     encoder_widths: tuple[int, ...] = (16, 32, 64)
-    """Channels of the 2D encoder's three stages (strides 2, 4, 8); an FPN maps them to D at stride 8."""
+    """Channels of the 2D encoder's three stages (strides 2, 4, 8); an FPN maps them to D at ``token_stride``."""
+    token_stride: int = 8
+    """Pixels per scene token along each image axis: 8 (3DFA) or 4 (4x the tokens; the trained
+    ResNet only, CLIP's FPN is at 8). At 128 px and 8, a token spans 6-8 cm of the scene."""
     sample_fraction: float = 0.25
     """Share of the valid scene tokens kept by density sampling (3DFA: 1/4)."""
     density_neighbours: int = 8
@@ -132,6 +136,9 @@ class PolicyConfig:
         for name in ("horizon", "query_every", "val_samples"):
             if getattr(self, name) < 1:
                 raise ValueError(f"invalid {name} {getattr(self, name)}; allowed: an int >= 1")
+        if self.token_stride not in TOKEN_STRIDES or (self.clip_weights is not None and self.token_stride != 8):
+            allowed = "8 (with clip_weights)" if self.clip_weights is not None else ", ".join(map(str, TOKEN_STRIDES))
+            raise ValueError(f"invalid token_stride {self.token_stride}; allowed: {allowed}")
         self.world_model.check()
         if self.clip_vocab is not None and self.clip_weights is None:
             raise ValueError(f"clip_vocab {self.clip_vocab!r} needs clip_weights, the checkpoint with the text weights")

@@ -8,8 +8,9 @@ step ``offsets`` [B, J] from the query: for ``chunk`` the J commanded targets of
 t + J (offsets 1 ... J), for ``keypose`` the next keypose (J = 1) and its predicted offset.
 
 1. A 2D encoder per camera: a small ResNet trained from scratch (strides 2..16), or CLIP RN50's
-   frozen trunk from a local checkpoint (``clip.py``); an FPN to D channels at stride 8. Each
-   stride-8 token is lifted to 3D at the mean of its valid pixels' points (with
+   frozen trunk from a local checkpoint (``clip.py``); an FPN to D channels at stride 8 (the
+   ResNet: at ``token_stride`` 4 or 8). Each token is lifted to 3D at the mean of its valid
+   pixels' points (with
    ``position_features``, that point through an MLP is added to its features).
 2. Language tokens: a learned word embedding, or CLIP's frozen text transformer (``clip.py``)
    through a linear map. Scene tokens attend to them; with ``dynamics`` other than ``none``, the
@@ -48,7 +49,6 @@ from physmani_ms.rotations import quat_conjugate, quat_multiply, quat_to_6d, six
 
 ACTION_DIM = 9  # normalised xyz + 6D rotation
 FINGER_OPENING = 0.08  # m, the Panda's fingers fully open (the proprioception's last value)
-STRIDE = 8
 
 VOCABULARY = ("<pad>", "<unk>", *sorted({w for options in PARAPHRASES.values() for p in options for w in p.split()}))
 
@@ -76,24 +76,29 @@ class _Block(nn.Module):
 
 class ImageEncoder(nn.Module):
     """A small ResNet trained from scratch: stages at strides 2, 4, 8, 16; an FPN returns D
-    channels at stride 8 (lateral stride 8 + upsampled lateral stride 16, then a 3x3 conv)."""
+    channels at ``stride`` 8 (lateral stride 8 + upsampled lateral stride 16, then a 3x3 conv)
+    or 4 (that sum upsampled and added to a lateral stride 4 before the conv)."""
 
-    def __init__(self, widths: tuple[int, ...], dim: int):
+    def __init__(self, widths: tuple[int, ...], dim: int, stride: int = 8):
         super().__init__()
         chans = (3, *widths, 2 * widths[-1])
         self.stages = nn.ModuleList(_Block(chans[i], chans[i + 1], 2) for i in range(4))
         self.lateral8, self.lateral16 = nn.Conv2d(chans[3], dim, 1), nn.Conv2d(chans[4], dim, 1)
+        self.lateral4 = nn.Conv2d(chans[2], dim, 1) if stride == 4 else None
         self.smooth = nn.Conv2d(dim, dim, 3, 1, 1)
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
-        """[N, 3, H, W] in [0, 1] -> [N, D, H/8, W/8]."""
+        """[N, 3, H, W] in [0, 1] -> [N, D, H/s, W/s] at the stride s."""
         x = (rgb - 0.5) / 0.5
         outs = []
         for stage in self.stages:
             x = stage(x)
             outs.append(x)
-        top = nn.functional.interpolate(self.lateral16(outs[3]), size=outs[2].shape[-2:], mode="nearest")
-        return self.smooth(self.lateral8(outs[2]) + top)
+        up = lambda t, like: nn.functional.interpolate(t, size=like.shape[-2:], mode="nearest")  # noqa: E731
+        features = self.lateral8(outs[2]) + up(self.lateral16(outs[3]), outs[2])
+        if self.lateral4 is not None:
+            features = self.lateral4(outs[1]) + up(features, outs[1])
+        return self.smooth(features)
 
 
 def _mlp(cin: int, dim: int, cout: int) -> nn.Sequential:
@@ -107,7 +112,7 @@ class ActionPolicy(nn.Module):
         self.config = config
         d, h = config.dim, config.heads
         clip_state = clip.load_state_dict(config.clip_weights) if config.clip_weights else None
-        self.encoder = (ImageEncoder(config.encoder_widths, d) if clip_state is None
+        self.encoder = (ImageEncoder(config.encoder_widths, d, config.token_stride) if clip_state is None
                         else clip.ClipImageEncoder(clip_state, config.clip_weights, d))
         self.clip_text = None
         if config.clip_vocab:
@@ -182,8 +187,9 @@ class ActionPolicy(nn.Module):
         tokens = feats.reshape(b, c, d, h * w).permute(0, 1, 3, 2).reshape(b, c * h * w, d)
         valid = obs.valid.reshape(b * c, 1, hh, ww).float()
         xyz = obs.xyz.reshape(b * c, hh, ww, 3).permute(0, 3, 1, 2) * valid
-        count = nn.functional.avg_pool2d(valid, STRIDE)  # share of valid pixels per token
-        pos = nn.functional.avg_pool2d(xyz, STRIDE) / count.clamp_min(1e-6)
+        stride = self.config.token_stride
+        count = nn.functional.avg_pool2d(valid, stride)  # share of valid pixels per token
+        pos = nn.functional.avg_pool2d(xyz, stride) / count.clamp_min(1e-6)
         pos = pos.reshape(b, c, 3, h * w).permute(0, 1, 3, 2).reshape(b, c * h * w, 3)
         mask = (count.reshape(b, c * h * w) > 0)
         if self.position_in is not None:

@@ -37,6 +37,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from physmani_ms.data.observations import batched_state
+from physmani_ms.experts import task_name
 from physmani_ms.policy.dynamics import oracle_components
 from physmani_ms.tasks.envs import make_task_env
 
@@ -54,10 +55,6 @@ BODIES = {
 }
 """Per task (env id without ``PhysMani``, ``High`` and ``-v1``): the task attributes of the body a
 phase acts on, (before the grasp, after it)."""
-
-
-def task_name(env_id: str) -> str:
-    return env_id.removeprefix("PhysMani").removesuffix("-v1").removesuffix("High")
 
 
 @dataclass
