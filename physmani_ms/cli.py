@@ -211,6 +211,9 @@ class Collect:
     observations: str = "every:10"
     """Frames to render: every:K (steps 0, K, 2K, ...; every:10 is the loop's query spacing), all
     (every step), keyposes (step 0 + each keypose) or none."""
+    start_noise: float | None = None
+    """rad: the standard deviation of the arm's start joints about the rest pose (the tasks'
+    robot_init_qpos_noise; default theirs, 0.02), for demos that start from spread arm poses."""
 
 
 @dataclass
@@ -372,9 +375,9 @@ def _collect(args: Collect) -> None:
 
     observations = None if args.observations == "none" else args.observations
     if args.all_tasks:
-        dirs = collect_all(args.num_success, args.out, observations)
+        dirs = collect_all(args.num_success, args.out, observations, start_noise=args.start_noise)
     else:
-        dirs = [collect(args.env_id, args.num_success, args.out, observations)]
+        dirs = [collect(args.env_id, args.num_success, args.out, observations, start_noise=args.start_noise)]
     print(summary_table([validate_task(d) for d in dirs]))
 
 

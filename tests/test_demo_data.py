@@ -272,6 +272,38 @@ def test_interrupted_collection_resumes_to_the_same_files(dataset, tmp_path, mon
     assert sorted(map(int, attempts)) == list(range(len(attempts)))  # consecutive, no duplicates
 
 
+def test_start_noise_spreads_the_arm_start_and_keeps_the_scene(tmp_path, capsys):
+    """--start-noise 0.3: the recorded episode starts at the arm pose of a fresh env made with
+    robot_init_qpos_noise=0.3 and reset with the seed (a replay), far from a default reset's,
+    with the same cube; the demo replays to success from there; and the folder is not resumed
+    with another noise."""
+    task_dir = collect(ENV_ID, 1, tmp_path, observations=None, progress=False, start_noise=0.3)
+    meta = json.loads((task_dir / "trajectory.json").read_text())
+    assert meta["env_info"]["env_kwargs"]["robot_init_qpos_noise"] == 0.3
+    seed = meta["episodes"][0]["episode_seed"]
+    with h5py.File(task_dir / "trajectory.h5", "r") as f:
+        start = index_dict(f["traj_0/env_states"], 0)
+        actions = f["traj_0/actions"][:]
+    starts = {}
+    for noise in (0.3, None):
+        env = make_task_env(ENV_ID, **({} if noise is None else dict(robot_init_qpos_noise=noise)))
+        env.reset(seed=seed)
+        state = env.unwrapped.get_state_dict()
+        starts[noise] = (state["articulations"]["panda"][0].numpy(), state["actors"]["cube"][0].numpy())
+        if noise is not None:
+            for action in actions:
+                *_, info = env.step(action)
+            assert bool(info["success"][0])
+        env.close()
+    np.testing.assert_allclose(starts[0.3][0], start["articulations"]["panda"], atol=1e-6)
+    np.testing.assert_allclose(starts[0.3][1], starts[None][1], atol=1e-6)  # the scene is drawn as without it
+    arm = slice(13, 20)  # an articulation's state: root pose (7), root velocity (6), qpos (9), qvel (9)
+    assert np.abs(starts[0.3][0][arm] - starts[None][0][arm]).max() > 0.1
+    assert main(["collect", "--out", str(tmp_path), "--num-success", "2", "--observations", "none"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "was collected with start noise 0.3 rad, not 0.02" in err
+
+
 def test_replayed_observations_equal_live_ones(dataset):
     """Step the recorded actions in a rendering env and compare its live observation at the
     first keypose with the frame rendered by replaying the env state."""

@@ -18,10 +18,16 @@ Layout of ``OUT/<env_id>/``
   --use-env-states`` replays it and ``-o pointcloud`` / ``-c pd_ee_delta_pose`` convert it.
 - ``split.json``: train/val/test seeds, 100/20/40 of 160 (the same proportions for other N), a
   deterministic function of the successful seeds (:func:`split_seeds`).
+
+``start_noise`` (rad) sets the tasks' ``robot_init_qpos_noise``, the standard deviation of the
+arm's start joints about the rest pose (the tasks' default: 0.02, ManiSkill's), so that the
+demos start from arm poses spread over the workspace; the rest of a seed's scene is drawn as
+without it. It is in the files' ``env_kwargs``, and a folder is resumed only with its own.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 import tempfile
@@ -42,7 +48,7 @@ from physmani_ms.data.timed_labels import write_timed_labels
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.planning import ArmPlanner
 from physmani_ms.tasks.envs import make_task_env
-from physmani_ms.tasks.base import ALL_ENV_IDS, check_env_ids
+from physmani_ms.tasks.base import ALL_ENV_IDS, PhysManiEnv, check_env_ids
 
 GIT_WARNING = "mani_skill is not installed with git."
 """What ManiSkill's ``RecordEpisode`` logs at every recording of a pip-installed ManiSkill."""
@@ -93,7 +99,25 @@ def _load_attempts(task_dir: Path) -> dict[int, dict]:
     return {int(seed): record for seed, record in json.loads(path.read_text()).items()}
 
 
-def record_episode(env_id: str, seed: int, task_dir: Path) -> dict:
+def env_kwargs(start_noise: float | None) -> dict:
+    """The collection env's kwargs for ``start_noise`` (None: the task's default)."""
+    return {} if start_noise is None else dict(robot_init_qpos_noise=float(start_noise))
+
+
+def _check_start_noise(task_dir: Path, start_noise: float | None) -> None:
+    """Refuse, in one line, to add to a folder collected with another start noise."""
+    committed = committed_seeds(task_dir)
+    if not committed:
+        return
+    saved = json.loads(shard_path(task_dir, committed[0]).with_suffix(".json").read_text())["env_info"]["env_kwargs"]
+    default = inspect.signature(PhysManiEnv.__init__).parameters["robot_init_qpos_noise"].default
+    before, asked = saved.get("robot_init_qpos_noise", default), default if start_noise is None else start_noise
+    if before != asked:
+        raise ValueError(f"{str(task_dir)!r} was collected with start noise {before} rad, not {asked}; "
+                         "collect with the same --start-noise or into another --out")
+
+
+def record_episode(env_id: str, seed: int, task_dir: Path, start_noise: float | None = None) -> dict:
     """Run the expert on ``seed`` in a fresh env under a ``RecordEpisode`` (a fresh env, so that
     an episode does not depend on the ones before it: a resumed collection reproduces it); commit
     a shard if it succeeds. Returns the attempt record ``{success, steps, wall_s, failure}``."""
@@ -101,7 +125,7 @@ def record_episode(env_id: str, seed: int, task_dir: Path) -> dict:
     shards.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=shards, prefix=".tmp-") as tmp:
-        recorder = RecordEpisode(make_task_env(env_id), tmp, trajectory_name="episode", save_video=False,
+        recorder = RecordEpisode(make_task_env(env_id, **env_kwargs(start_noise)), tmp, trajectory_name="episode", save_video=False,
                                  save_on_reset=False, record_env_state=True, source_type="motionplanning",
                                  source_desc="physmani-ms privileged scripted expert")
         recorder.reset(seed=seed)
@@ -165,19 +189,23 @@ def merge_shards(task_dir: Path, seeds: list[int]) -> None:
 
 
 def collect(env_id: str, num_success: int, out: Path, observations: str | None = DEFAULT_FRAMES,
-            progress: bool = True, first_seed: int = 0, max_attempts: int | None = None) -> Path:
+            progress: bool = True, first_seed: int = 0, max_attempts: int | None = None,
+            start_noise: float | None = None) -> Path:
     """Collect ``num_success`` successful demos of ``env_id`` into ``out/<env_id>/`` from
     seed ``first_seed`` on, resuming whatever an earlier run of the same folder left, then
     render their ``observations`` frames (``observations.py``: "every:K", "all", "keyposes" or
-    None); returns the task folder.
+    None); returns the task folder. ``start_noise``: see the module docstring.
     Gives up (ValueError) after ``max_attempts`` seeds (default 3 N)."""
     expert_for(env_id)
     if num_success < 1:
         raise ValueError(f"invalid num_success {num_success}; allowed: an int >= 1")
+    if start_noise is not None and not start_noise >= 0:
+        raise ValueError(f"invalid start noise {start_noise}; allowed: a float >= 0 (rad)")
     if observations is not None:
         observations = parse_frames(observations)
     max_attempts = 3 * num_success if max_attempts is None else max_attempts
     task_dir = Path(out) / env_id
+    _check_start_noise(task_dir, start_noise)
     attempts = _load_attempts(task_dir)
     for seed in committed_seeds(task_dir):  # committed, but the process died before attempts.json
         attempts.setdefault(seed, dict(success=True, steps=None, wall_s=None, failure=""))
@@ -189,7 +217,7 @@ def collect(env_id: str, num_success: int, out: Path, observations: str | None =
             if len(attempts) >= max_attempts:
                 raise ValueError(f"expert of {env_id} reached only {len(successes)}/{num_success} successes "
                                  f"in {len(attempts)} seeds; raise max_attempts or fix the expert")
-            attempts[seed] = record_episode(env_id, seed, task_dir)
+            attempts[seed] = record_episode(env_id, seed, task_dir, start_noise)
             write_text_atomic(task_dir / "attempts.json",
                               json.dumps({str(s): a for s, a in sorted(attempts.items())}, indent=2))
             if attempts[seed]["success"]:
@@ -207,8 +235,9 @@ def collect(env_id: str, num_success: int, out: Path, observations: str | None =
 
 
 def collect_all(num_success: int, out: Path, observations: str | None = DEFAULT_FRAMES,
-                env_ids: list[str] | None = None) -> list[Path]:
+                env_ids: list[str] | None = None, start_noise: float | None = None) -> list[Path]:
     """:func:`collect` for every task (or ``env_ids``), with overall progress."""
     env_ids = ALL_ENV_IDS if not env_ids else env_ids
     check_env_ids(env_ids)
-    return [collect(env_id, num_success, out, observations) for env_id in tqdm(env_ids, desc="tasks")]
+    return [collect(env_id, num_success, out, observations, start_noise=start_noise)
+            for env_id in tqdm(env_ids, desc="tasks")]
