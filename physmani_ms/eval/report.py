@@ -63,28 +63,27 @@ def success_table(summary: dict) -> str:
     lines = [f"# Closed-loop success: policy `{s['policy']}`, action `{s.get('action', 'keypose')}`, latency "
              f"{s['latency']} ms, query every {s['query_every']} steps", "",
              "| env id | episodes | success [95%] |" + (" expert on the seeds [95%] |" if paired else "")
-             + " mean steps | planned segments | late arrivals | planning failures | failed seeds |",
-             "|---|---|---|" + ("---|" if paired else "") + "---|---|---|---|---|"]
+             + " mean steps | planned segments | late arrivals | planning failures | reach (cm) | failed seeds |",
+             "|---|---|---|" + ("---|" if paired else "") + "---|---|---|---|---|---|"]
     for env_id in summary["success_rate"]:
         eps = [e for e in episodes if e["env_id"] == env_id]
         failed = ", ".join(str(e["seed"]) for e in eps if not e["success"]) or "-"
         count = lambda key: sum(e.get(key, 0) for e in eps)  # noqa: E731
         lines.append(f"| {env_id} | {len(eps)} | {_rate(eps)} |" + (f" {_rate(eps, 'expert_success')} |" if paired else "")
                      + f" {np.mean([e['steps'] for e in eps]):.1f} | {count('planned_segments')} "
-                     f"| {count('late_arrivals')} | {count('planning_failures')} | {failed} |")
+                     f"| {count('late_arrivals')} | {count('planning_failures')} | {reach_cell(eps)} | {failed} |")
     lines.append(f"| **mean** | {len(episodes)} | **{100 * summary['mean_success_rate']:.1f}%** |"
                  + (f" {100 * np.mean([e['expert_success'] for e in episodes]):.1f}% |" if paired else "")
-                 + " | | | | |")
+                 + " | | | | | |")
     failures = {}
     for e in episodes:
         if not e["success"]:
             failures[e["failure"]] = failures.get(e["failure"], 0) + 1
     if failures:
         lines += ["", "Failures: " + ", ".join(f"{why} {n}" for why, n in sorted(failures.items()))]
-    for env_id in summary["success_rate"]:
-        line = reach_line([e for e in episodes if e["env_id"] == env_id])
-        if line:
-            lines += ["", f"{env_id}: {line}"]
+    if any(e.get("closest_mm") is not None for e in episodes):
+        lines += ["", "Reach: the TCP's distance to the body to grasp (`closed_loop.py`), medians: at the first close "
+                      "command (episodes that closed), then at the closest approach up to it (all episodes)."]
     tracked = [e for e in episodes if e.get("ik_error_mm")]
     if tracked:
         lines += ["", f"IK steps {sum(e['ik_steps'] for e in tracked)}; commanded TCP against its waypoint: median "
@@ -99,16 +98,16 @@ def success_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def reach_line(episodes: list[dict]) -> str:
-    """The episodes' reach to the body to grasp (``closed_loop.py``): medians in cm of the
-    distance at the first close command and of the closest approach; empty without records."""
+def reach_cell(episodes: list[dict]) -> str:
+    """The episodes' reach to the body to grasp (``closed_loop.py``), medians in cm:
+    ``"8.0 (36 closed) / 7.7"`` at the first close command, then at the closest approach; ``-``
+    without reach records, and ``none closed`` where no episode closed."""
     closest = [e["closest_mm"] for e in episodes if e.get("closest_mm") is not None]
     if not closest:
-        return ""
+        return "-"
     missed = [e["grasp_miss_mm"] for e in episodes if e.get("grasp_miss_mm") is not None]
-    at_close = f"median {np.median(missed) / 10:.1f} cm" if missed else "none"
-    return (f"TCP to the body to grasp at the first close command: {at_close} ({len(missed)} of {len(episodes)} "
-            f"episodes closed); closest approach up to it: median {np.median(closest) / 10:.1f} cm")
+    at_close = f"{np.median(missed) / 10:.1f} ({len(missed)} closed)" if missed else "none closed"
+    return f"{at_close} / {np.median(closest) / 10:.1f}"
 
 
 def write_summary(summary: dict, json_path: Path) -> None:
