@@ -196,31 +196,41 @@ def test_scene_tokens_sit_at_the_mean_of_their_pixels_points(dataset, stride):
     np.testing.assert_allclose(pos.numpy()[expected_mask], expected_pos[expected_mask], atol=1e-5)
 
 
-@pytest.mark.parametrize("head, action, stride", [("flow", "chunk", 8), ("ddpm", "keypose", 8), ("flow", "chunk", 4)])
-def test_training_fits_a_batch(dataset, head, action, stride):
+@pytest.mark.parametrize("head, action, stride, target_weight", [
+    ("flow", "chunk", 8, 0.0), ("ddpm", "keypose", 8, 0.0), ("flow", "chunk", 4, 0.0), ("flow", "chunk", 8, 30.0)])
+def test_training_fits_a_batch(dataset, head, action, stride, target_weight):
     """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
     either head over the same trunk, for a chunk of waypoints and for a keypose with its offset,
-    and with 4 px tokens."""
+    with 4 px tokens, and with the target probe, whose located target then comes within half its
+    first distance of the cube's recorded position."""
     torch.manual_seed(0)
-    config = policy_config("small", head=head, action=action, token_stride=stride, **TINY)
+    config = policy_config("small", head=head, action=action, token_stride=stride, target_weight=target_weight, **TINY)
     model = ActionPolicy(config)
-    batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1, 2, 3], torch.device("cpu"))
+    batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1, 2, 3], torch.device("cpu"), config)
     assert batch.waypoints.shape == (4, 4 if action == "chunk" else 1, 8)
+    assert (batch.targets is None) == (target_weight == 0)
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    cube = None if batch.targets is None else batch.targets[:, :3]
 
     def loss():
         noise = model.draw_noise(4, torch.Generator().manual_seed(0))
-        return model(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets)
+        return model(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets, cube)
+
+    def target_error():
+        return float((model.locate_target(model.context(batch.obs, batch.instructions)) - cube).norm(dim=-1).mean())
 
     with torch.no_grad():
         before, parts = loss()
-    assert ("offset" in parts) == (action == "keypose")
+        located_before = target_error() if target_weight else None
+    assert ("offset" in parts) == (action == "keypose") and ("target" in parts) == (target_weight > 0)
     for _ in range(60):
         optimizer.zero_grad()
         loss()[0].backward()
         optimizer.step()
     with torch.no_grad():
         assert float(loss()[0]) < 0.5 * float(before)
+        if target_weight:
+            assert target_error() < 0.5 * located_before
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -108,6 +108,11 @@ class PolicyConfig:
     """Table 4 ablation: False keeps the offsets only."""
     future_query: bool = True
     """Table 4 ablation: False replaces the learnable query by self-attention in the neighbourhood."""
+    target_weight: float = 0.0
+    """Weight of an auxiliary L1 loss (m) on the moving target's position at the observed step,
+    located as the attention-weighted mean of the scene tokens' positions under one learned
+    query (``ActionPolicy.locate_target``), so that the scene features learn to find it. Its
+    labels are the simulator's (the samples' ``target_pose``), read in training only; 0: off."""
     velocity_dropout: float = 0.15
     """Share of training samples whose velocities are zeroed (PhysMani's whole-sample dropout)."""
     inherited_lr_scale: float = 0.1

@@ -142,6 +142,8 @@ class ActionPolicy(nn.Module):
         self.rotation_branch = layers(config.branch_layers, adaln=True)
         self.position_out, self.rotation_out, self.open_out = _mlp(d, d, 3), _mlp(d, d, 6), _mlp(d, d, 1)
         self.offset_out = _mlp(d, d, 1) if config.action == "keypose" else None
+        self.target_query = nn.Parameter(torch.randn(d) * 0.02) if config.target_weight > 0 else None
+        self.target_key = nn.Linear(d, d) if config.target_weight > 0 else None
         self.head = make_head(config)
         lo, hi = torch.tensor(config.workspace, dtype=torch.float32).unbind(-1)
         self.register_buffer("workspace_lo", lo, persistent=False)
@@ -273,18 +275,29 @@ class ActionPolicy(nn.Module):
         return dict(keep=torch.rand(b, generator=generator) >= self.config.velocity_dropout,
                     **self.head.draw((b, self.waypoints, ACTION_DIM), generator))
 
+    def locate_target(self, ctx: dict) -> torch.Tensor:
+        """The moving target's position [B, 3] (world m) as the scene tokens' positions weighted
+        by the softmax, over valid tokens, of their keys against one learned query, given
+        :meth:`context` (``config.target_weight > 0``)."""
+        scores = self.target_key(ctx["tokens"]) @ self.target_query / self.config.dim ** 0.5
+        weights = scores.masked_fill(~ctx["mask"], float("-inf")).softmax(dim=1)
+        return (weights[..., None] * ctx["pos"]).sum(dim=1)
+
     def forward(self, obs: PolicyObservation, instructions: list[str], waypoints: torch.Tensor,
-                noise: dict[str, torch.Tensor], offsets: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+                noise: dict[str, torch.Tensor], offsets: torch.Tensor | None = None,
+                target_position: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """The head's loss for target ``waypoints`` [B, J, 8] (``keypose``: J = 1, with its step
         ``offsets`` [B]) under :meth:`draw_noise`'s ``noise`` (B rows, its ``keep`` applied to the
-        velocity components); returns (loss, its parts). The forward pass, so that DDP syncs its
-        gradients."""
+        velocity components); with ``config.target_weight`` and ``target_position`` [B, 3] (world
+        m), the auxiliary target loss too (``target``, m); returns (loss, its parts). The forward
+        pass, so that DDP syncs its gradients."""
         x0 = self.encode_action(waypoints, obs.proprio[:, -1, :7])
         if obs.components is not None:
             keep = noise["keep"].float().to(x0.device)
             obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})
         x_t, t, target = self.head.noisy(x0, noise)
-        prediction, open_logit, offset = self.predict(self.context(obs, instructions), x_t, t)
+        ctx = self.context(obs, instructions)
+        prediction, open_logit, offset = self.predict(ctx, x_t, t)
         parts = dict(position=(prediction[..., :3] - target[..., :3]).abs().mean(),
                      rotation=(prediction[..., 3:] - target[..., 3:]).abs().mean(),
                      openness=nn.functional.binary_cross_entropy_with_logits(open_logit, waypoints[..., 7]))
@@ -293,6 +306,9 @@ class ActionPolicy(nn.Module):
         if offset is not None:
             parts["offset"] = (offset - offsets.float() / OFFSET_SCALE).abs().mean()
             total = total + self.config.offset_weight * parts["offset"]
+        if self.target_query is not None and target_position is not None:
+            parts["target"] = (self.locate_target(ctx) - target_position).abs().mean()
+            total = total + self.config.target_weight * parts["target"]
         return total, {k: float(v.detach()) for k, v in parts.items()}
 
     @torch.no_grad()

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
@@ -64,6 +65,7 @@ class Batch:
     instructions: list[str]
     waypoints: torch.Tensor  # [B, J, 8]
     offsets: torch.Tensor | None  # [B] keypose step offsets; None for chunks
+    targets: torch.Tensor | None = None  # [B, 7] the moving target's pose (p, wxyz), with config.target_weight
 
 
 def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
@@ -83,8 +85,11 @@ def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
     else:
         waypoints = np.stack([s["next_keyposes"][:1] for s in samples])
         offsets = torch.as_tensor(np.stack([s["keypose_offsets"][0] for s in samples]), device=device)
+    targets = None
+    if config is not None and config.target_weight > 0:
+        targets = torch.as_tensor(np.stack([s["target_pose"] for s in samples]), dtype=torch.float32, device=device)
     return Batch(obs, [s["instruction"] for s in samples], torch.as_tensor(waypoints, dtype=torch.float32, device=device),
-                 offsets)
+                 offsets, targets)
 
 
 def demo_split(config: PolicyConfig, data: Path, split: str, env_ids: list[str], episodes: int | None) -> DemoDataset:
@@ -229,12 +234,17 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
             if config.augment_yaw or config.augment_shift:
                 motions = draw_motions(config.batch_size, config.augment_yaw, config.augment_shift, generator)
                 centre = tuple(sum(bounds) / 2 for bounds in config.workspace[:2])
-                batch.obs, batch.waypoints = apply_motions(batch.obs, batch.waypoints,
-                                                           {k: v[rows] for k, v in motions.items()}, centre)
+                poses = batch.waypoints if batch.targets is None else torch.cat(  # the target moves with the scene
+                    [batch.waypoints, nn.functional.pad(batch.targets, (0, 1))[:, None]], dim=1)
+                batch.obs, poses = apply_motions(batch.obs, poses, {k: v[rows] for k, v in motions.items()}, centre)
+                batch.waypoints = poses[:, :batch.waypoints.shape[1]]
+                if batch.targets is not None:
+                    batch.targets = poses[:, -1, :7]
             model.train()
             set_learning_rate(optimizer, step, config.warmup_steps)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
-                loss, parts = net(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets)
+                loss, parts = net(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets,
+                                  None if batch.targets is None else batch.targets[:, :3])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
