@@ -49,7 +49,8 @@ def partners(episodes: list[str], steps: np.ndarray) -> list[int]:
 
 
 def replaced(obs: PolicyObservation, case: str, other: PolicyObservation) -> PolicyObservation:
-    """``obs`` with ``case``'s input replaced (``other``: the partners' observations, same rows)."""
+    """``obs`` (a copy, which this changes) with ``case``'s input replaced (``other``: the
+    partners' observations, same rows)."""
     if case == "scene of another episode":
         for name in SCENE_FIELDS:
             if getattr(other, name) is not None:
@@ -67,19 +68,18 @@ def errors(model: ActionPolicy, data: Path, env_id: str, batch_size: int = 8) ->
     episodes = [dataset.samples[i][1] for i in indices]
     steps = np.array([dataset.samples[i][2] for i in indices])
     partner = partners(episodes, steps)
-    out = {}
-    for case in CASES:
-        generator = torch.Generator().manual_seed(VAL_SEED)
-        predicted, truth = [], []
-        for first in tqdm(range(0, len(indices), batch_size), desc=case, leave=False):
-            rows = list(range(first, min(first + batch_size, len(indices))))
-            batch = make_batch(dataset, [indices[r] for r in rows], torch.device("cpu"), config)
-            other = make_batch(dataset, [indices[partner[r]] for r in rows], torch.device("cpu"), config).obs
-            waypoints, _ = model.select_action(replaced(batch.obs, case, other), batch.instructions, generator)
-            predicted.append(waypoints.numpy())
-            truth.append(batch.waypoints.numpy())
-        out[case] = waypoint_errors(np.concatenate(predicted), np.concatenate(truth))
-    return out
+    generators = {case: torch.Generator().manual_seed(VAL_SEED) for case in CASES}  # each case's noise as validation's
+    predicted, truth = {case: [] for case in CASES}, []
+    for first in tqdm(range(0, len(indices), batch_size), desc="val batches", leave=False):
+        rows = list(range(first, min(first + batch_size, len(indices))))
+        batch = make_batch(dataset, [indices[r] for r in rows], torch.device("cpu"), config)
+        other = make_batch(dataset, [indices[partner[r]] for r in rows], torch.device("cpu"), config).obs
+        truth.append(batch.waypoints.numpy())
+        for case in CASES:
+            obs = replaced(batch.obs.select(list(range(len(rows)))), case, other)
+            waypoints, _ = model.select_action(obs, batch.instructions, generators[case])
+            predicted[case].append(waypoints.numpy())
+    return {case: waypoint_errors(np.concatenate(predicted[case]), np.concatenate(truth)) for case in CASES}
 
 
 def main() -> None:

@@ -32,7 +32,9 @@ def test_the_scene_and_its_label_move_as_one_rigid_motion():
         gaussians=torch.rand((b, n, 3), generator=g) - 0.5, components=torch.randn((b, n, 6), generator=g))
     waypoints = torch.cat([torch.rand((b, 1, 3), generator=g), quats[:, 3:], torch.ones((b, 1, 1))], -1)
     motions = draw_motions(b, 1.0, 0.05, g)
-    moved, moved_waypoints = apply_motions(obs, waypoints, motions, CENTRE)
+    moved, moved_waypoints, _ = apply_motions(obs, waypoints, motions, CENTRE)
+    _, _, moved_targets = apply_motions(obs, waypoints, motions, CENTRE, targets=waypoints[:, 0, :7])
+    torch.testing.assert_close(moved_targets, moved_waypoints[:, 0, :7])  # a target pose moves as a waypoint's
     c = np.array([*CENTRE, 0.0])
     for i in range(b):
         turn = Rotation.from_euler("z", float(motions["yaw"][i]))

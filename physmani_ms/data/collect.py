@@ -27,7 +27,6 @@ without it. It is in the files' ``env_kwargs``, and a folder is resumed only wit
 
 from __future__ import annotations
 
-import inspect
 import json
 import logging
 import tempfile
@@ -48,7 +47,7 @@ from physmani_ms.data.timed_labels import write_timed_labels
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.planning import ArmPlanner
 from physmani_ms.tasks.envs import make_task_env
-from physmani_ms.tasks.base import ALL_ENV_IDS, PhysManiEnv, check_env_ids
+from physmani_ms.tasks.base import ALL_ENV_IDS, ROBOT_INIT_QPOS_NOISE, check_env_ids
 
 GIT_WARNING = "mani_skill is not installed with git."
 """What ManiSkill's ``RecordEpisode`` logs at every recording of a pip-installed ManiSkill."""
@@ -110,8 +109,8 @@ def _check_start_noise(task_dir: Path, start_noise: float | None) -> None:
     if not committed:
         return
     saved = json.loads(shard_path(task_dir, committed[0]).with_suffix(".json").read_text())["env_info"]["env_kwargs"]
-    default = inspect.signature(PhysManiEnv.__init__).parameters["robot_init_qpos_noise"].default
-    before, asked = saved.get("robot_init_qpos_noise", default), default if start_noise is None else start_noise
+    before = saved.get("robot_init_qpos_noise", ROBOT_INIT_QPOS_NOISE)
+    asked = ROBOT_INIT_QPOS_NOISE if start_noise is None else start_noise
     if before != asked:
         raise ValueError(f"{str(task_dir)!r} was collected with start noise {before} rad, not {asked}; "
                          "collect with the same --start-noise or into another --out")

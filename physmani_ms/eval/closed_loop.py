@@ -27,11 +27,10 @@ segment or keypose that arrives after its step) and their steps late, and the IK
 commanded pose against its waypoint; ``failure`` classifies an unsolved episode as ``planning
 failure``, else ``late arrival``, else ``task not solved in time``. It measures the reach too:
 the distance (mm) from the TCP to the origin of the body to grasp (the first of the task's
-:data:`~physmani_ms.policy.references.BODIES`; Push Button's button, which is pushed), both at
-the step an action is sent, as
-``grasp_miss_mm`` at the first action that commands the gripper closed (None if none does), and
-as ``closest_mm``, its least value over the actions before that one and up to it (over the
-whole episode if none closes).
+:data:`~physmani_ms.policy.references.BODIES`; Push Button's button, which is pushed) at the
+step an action is sent: ``grasp_miss_mm`` at the first action that commands the gripper closed
+(None if none does), and ``closest_mm``, its least value up to and including that action (over
+the whole episode if none closes).
 """
 
 from __future__ import annotations

@@ -3,8 +3,8 @@ about the table's normal, the world z axis).
 
 Each sample b is turned by ``yaw[b]`` (rad) about the vertical axis through the workspace's xy
 centre and then shifted by ``shift[b]`` (m, world xy). Everything in the world frame moves with it:
-the observation's points (``xyz``), the proprioception's TCP poses, the waypoints' poses, and a
-dynamics source's Gaussians and velocity components (v and w turn with the scene; the components'
+the observation's points (``xyz``), the proprioception's TCP poses, the waypoints' poses, the
+moving target's pose where given (``target_weight``'s labels), and a dynamics source's Gaussians and velocity components (v and w turn with the scene; the components'
 translation part t = v - w x p becomes R t - w' x d for the motion's offset d = c + s - R c).
 Images, segmentation and openness are unchanged: the cameras see the same pixels, now lifted to
 other world points.
@@ -33,9 +33,11 @@ def _poses(poses: torch.Tensor, rotation: torch.Tensor, offset: torch.Tensor, tu
 
 
 def apply_motions(obs: PolicyObservation, waypoints: torch.Tensor, motions: dict[str, torch.Tensor],
-                  centre: tuple[float, float]) -> tuple[PolicyObservation, torch.Tensor]:
-    """``obs`` and ``waypoints`` [B, J, 8] moved by ``motions`` (:func:`draw_motions`, B rows)
-    about the vertical axis through ``centre`` (world xy, m); see the module docstring."""
+                  centre: tuple[float, float], targets: torch.Tensor | None = None
+                  ) -> tuple[PolicyObservation, torch.Tensor, torch.Tensor | None]:
+    """``obs``, ``waypoints`` [B, J, 8] and ``targets`` [B, 7] (poses, or None) moved by
+    ``motions`` (:func:`draw_motions`, B rows) about the vertical axis through ``centre`` (world
+    xy, m); see the module docstring."""
     device = obs.xyz.device
     yaw, shift = motions["yaw"].to(device).float(), motions["shift"].to(device).float()
     cos, sin, zero, one = yaw.cos(), yaw.sin(), torch.zeros_like(yaw), torch.ones_like(yaw)
@@ -53,4 +55,5 @@ def apply_motions(obs: PolicyObservation, waypoints: torch.Tensor, motions: dict
         w = torch.einsum("bij,bnj->bni", rotation, comps[..., [5, 4, 3]])
         t = torch.einsum("bij,bnj->bni", rotation, comps[..., :3]) - torch.cross(w, offset[:, None].expand_as(w), dim=-1)
         moved.components = torch.cat([t, w[..., [2, 1, 0]]], dim=-1)
-    return moved, _poses(waypoints, rotation, offset, turn)
+    moved_targets = None if targets is None else _poses(targets[:, None], rotation, offset, turn)[:, 0]
+    return moved, _poses(waypoints, rotation, offset, turn), moved_targets

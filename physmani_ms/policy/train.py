@@ -37,7 +37,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
@@ -234,12 +233,8 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
             if config.augment_yaw or config.augment_shift:
                 motions = draw_motions(config.batch_size, config.augment_yaw, config.augment_shift, generator)
                 centre = tuple(sum(bounds) / 2 for bounds in config.workspace[:2])
-                poses = batch.waypoints if batch.targets is None else torch.cat(  # the target moves with the scene
-                    [batch.waypoints, nn.functional.pad(batch.targets, (0, 1))[:, None]], dim=1)
-                batch.obs, poses = apply_motions(batch.obs, poses, {k: v[rows] for k, v in motions.items()}, centre)
-                batch.waypoints = poses[:, :batch.waypoints.shape[1]]
-                if batch.targets is not None:
-                    batch.targets = poses[:, -1, :7]
+                batch.obs, batch.waypoints, batch.targets = apply_motions(
+                    batch.obs, batch.waypoints, {k: v[rows] for k, v in motions.items()}, centre, batch.targets)
             model.train()
             set_learning_rate(optimizer, step, config.warmup_steps)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):

@@ -69,6 +69,8 @@ def check_env_ids(env_ids) -> None:
 PANDA_REST_QPOS = (0.0, -0.45, 0.0, -2.4, 0.0, 1.95, np.pi / 4, 0.04, 0.04)
 """Retracted start pose (TCP near (-0.2, 0, 0.38) m, gripper open, pointing down), so that the
 moving fixtures never sweep through the arm while it waits."""
+ROBOT_INIT_QPOS_NOISE = 0.02
+"""rad, the default standard deviation of the start joints about :data:`PANDA_REST_QPOS` (ManiSkill's)."""
 
 CAMERA_NAMES = ("front", "left", "right", "high")
 # (eye, target) of the four fixed RGB-D cameras, in the world frame.
@@ -131,7 +133,7 @@ class PhysManiEnv(BaseEnv):
         *args,
         robot_uids: str = "panda",
         speed_scale: float | None = None,
-        robot_init_qpos_noise: float = 0.02,
+        robot_init_qpos_noise: float = ROBOT_INIT_QPOS_NOISE,
         **kwargs,
     ):
         if robot_uids not in self.SUPPORTED_ROBOTS:
