@@ -201,10 +201,11 @@ def test_scene_tokens_sit_at_the_mean_of_their_pixels_points(dataset, stride):
 def test_training_fits_a_batch(dataset, head, action, stride, target_weight):
     """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
     either head over the same trunk, for a chunk of waypoints and for a keypose with its offset,
-    with 4 px tokens, and with the target probe, whose located target then comes within half its
-    first distance of the cube's recorded position."""
+    with 4 px tokens (self-attention over as many sampled tokens as at 8 px), and with the target probe read by the head's condition, whose located target
+    then comes within half its first distance of the cube's recorded position."""
     torch.manual_seed(0)
-    config = policy_config("small", head=head, action=action, token_stride=stride, target_weight=target_weight, **TINY)
+    config = policy_config("small", head=head, action=action, token_stride=stride, target_weight=target_weight,
+                           target_condition=target_weight > 0, sample_fraction=0.25 * (stride / 8) ** 2, **TINY)
     model = ActionPolicy(config)
     batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1, 2, 3], torch.device("cpu"), config)
     assert batch.waypoints.shape == (4, 4 if action == "chunk" else 1, 8)
@@ -233,6 +234,33 @@ def test_training_fits_a_batch(dataset, head, action, stride, target_weight):
             assert target_error() < 0.5 * located_before
 
 
+def test_the_condition_holds_the_located_target_offset_from_the_tcp(dataset):
+    """With ``target_condition``, the head's condition is the one without it plus the condition
+    MLP of the located target's offset from the TCP / relative_scale, the located target being
+    the softmax over valid tokens of key . query / sqrt(D) weighting their positions: against a
+    float64 loop over the tokens."""
+    torch.manual_seed(0)
+    config = policy_config("small", target_weight=30.0, target_condition=True, **TINY)
+    model = ActionPolicy(config).eval()
+    batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 5], torch.device("cpu"), config)
+    with torch.no_grad():
+        ctx = model.context(batch.obs, batch.instructions)
+        target_in, model.target_in = model.target_in, None
+        plain = model.context(batch.obs, batch.instructions)["proprio"]
+        model.target_in = target_in
+        weight, bias = model.target_key.weight.double().numpy(), model.target_key.bias.double().numpy()
+        query = model.target_query.double().numpy()
+        tokens, pos, mask = ctx["tokens"].double().numpy(), ctx["pos"].double().numpy(), ctx["mask"].numpy()
+        for row in range(tokens.shape[0]):
+            scores = np.array([(weight @ tokens[row, i] + bias) @ query / np.sqrt(config.dim)
+                               for i in range(tokens.shape[1]) if mask[row, i]])
+            shares = np.exp(scores - scores.max()) / np.exp(scores - scores.max()).sum()
+            located = (shares[:, None] * pos[row][mask[row]]).sum(0)
+            np.testing.assert_allclose(ctx["target"][row].numpy(), located, atol=1e-5)
+            offset = torch.tensor((located - ctx["tcp"][row, :3].double().numpy()) / config.relative_scale)
+            torch.testing.assert_close(ctx["proprio"][row], plain[row] + target_in(offset.float()), atol=1e-5, rtol=1e-5)
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["--preset", "huge"], "invalid preset 'huge'; allowed: small, paper"),
     (["--dynamics", "psychic"], "invalid dynamics 'psychic'; allowed: none, oracle, world_model"),
@@ -245,6 +273,7 @@ def test_training_fits_a_batch(dataset, head, action, stride, target_weight):
     (["--set", "lr=fast"], "invalid value 'fast' for 'lr'; allowed: float"),
     (["--action", "dance"], "invalid action 'dance'; allowed: chunk, keypose"),
     (["--set", "token_stride=2"], "invalid token_stride 2; allowed: 4, 8"),
+    (["--set", "target_condition=true"], "target_condition needs the target probe; invalid target_weight 0.0"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):
     assert main(["train", *argv, "--out", str(tmp_path / "run")]) == 2

@@ -113,6 +113,10 @@ class PolicyConfig:
     located as the attention-weighted mean of the scene tokens' positions under one learned
     query (``ActionPolicy.locate_target``), so that the scene features learn to find it. Its
     labels are the simulator's (the samples' ``target_pose``), read in training only; 0: off."""
+    target_condition: bool = False
+    """With ``target_weight``: the located target's offset from the current TCP (world frame, /
+    ``relative_scale``) through an MLP, added to the head's AdaLN condition, so that the actions
+    can read where the target is (3DFA: the head finds it only through attention)."""
     velocity_dropout: float = 0.15
     """Share of training samples whose velocities are zeroed (PhysMani's whole-sample dropout)."""
     inherited_lr_scale: float = 0.1
@@ -145,6 +149,9 @@ class PolicyConfig:
             allowed = "8 (with clip_weights)" if self.clip_weights is not None else ", ".join(map(str, TOKEN_STRIDES))
             raise ValueError(f"invalid token_stride {self.token_stride}; allowed: {allowed}")
         self.world_model.check()
+        if self.target_condition and self.target_weight <= 0:
+            raise ValueError(f"target_condition needs the target probe; invalid target_weight {self.target_weight}; "
+                             "allowed: > 0 with target_condition")
         if self.clip_vocab is not None and self.clip_weights is None:
             raise ValueError(f"clip_vocab {self.clip_vocab!r} needs clip_weights, the checkpoint with the text weights")
         if self.dim % self.heads or self.dim % 6 or (self.dim // 6) % 2:

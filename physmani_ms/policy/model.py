@@ -19,7 +19,8 @@ t + J (offsets 1 ... J), for ``keypose`` the next keypose (J = 1) and its predic
    for the self-attention; cross-attention sees all valid tokens.
 4. The proprioception history (TCP xyz) attends to the scene (RoPE); flattened through an MLP
    and added to the flow-time embedding, it is the AdaLN condition (with ``proprio_features``,
-   the three rows' poses and finger openings, normalised, through an MLP are added too).
+   the three rows' poses and finger openings, normalised, through an MLP are added too; with
+   ``target_condition``, the offset from the TCP of the target that ``locate_target`` finds).
 5. Each noisy waypoint (normalised xyz, 6D rotation; with ``relative_actions``, its offset and
    turn from the current TCP pose) is one trajectory token at its (noisy) world position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
    to language, then to the scene (RoPE + AdaLN), then self-attention over [trajectory; sampled
@@ -144,6 +145,7 @@ class ActionPolicy(nn.Module):
         self.offset_out = _mlp(d, d, 1) if config.action == "keypose" else None
         self.target_query = nn.Parameter(torch.randn(d) * 0.02) if config.target_weight > 0 else None
         self.target_key = nn.Linear(d, d) if config.target_weight > 0 else None
+        self.target_in = _mlp(3, d, d) if config.target_condition else None
         self.head = make_head(config)
         lo, hi = torch.tensor(config.workspace, dtype=torch.float32).unbind(-1)
         self.register_buffer("workspace_lo", lo, persistent=False)
@@ -236,9 +238,14 @@ class ActionPolicy(nn.Module):
         count = max(1, round(self.config.sample_fraction * tokens.shape[1]))
         keep = density_sample(tokens, mask, count, self.config.density_neighbours)
         gather = lambda t_: torch.gather(t_, 1, keep[..., None].expand(-1, -1, t_.shape[-1]))  # noqa: E731
-        return dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
-                    proprio=embedding, tcp=proprio[:, -1, :7], sampled=gather(tokens), sampled_pos=gather(pos),
-                    sampled_mask=torch.gather(mask, 1, keep))
+        ctx = dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
+                   proprio=embedding, tcp=proprio[:, -1, :7], sampled=gather(tokens), sampled_pos=gather(pos),
+                   sampled_mask=torch.gather(mask, 1, keep))
+        if self.target_in is not None:
+            ctx["target"] = self.locate_target(ctx)
+            offset = (ctx["target"] - ctx["tcp"][:, :3]) / self.config.relative_scale
+            ctx["proprio"] = ctx["proprio"] + self.target_in(offset)
+        return ctx
 
     def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
         """The head's prediction [B, J, 9] (flow: velocity; ddpm: noise), the openness logits
@@ -307,7 +314,8 @@ class ActionPolicy(nn.Module):
             parts["offset"] = (offset - offsets.float() / OFFSET_SCALE).abs().mean()
             total = total + self.config.offset_weight * parts["offset"]
         if self.target_query is not None and target_position is not None:
-            parts["target"] = (self.locate_target(ctx) - target_position).abs().mean()
+            located = ctx["target"] if "target" in ctx else self.locate_target(ctx)
+            parts["target"] = (located - target_position).abs().mean()
             total = total + self.config.target_weight * parts["target"]
         return total, {k: float(v.detach()) for k, v in parts.items()}
 
