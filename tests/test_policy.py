@@ -201,8 +201,9 @@ def test_scene_tokens_sit_at_the_mean_of_their_pixels_points(dataset, stride):
 def test_training_fits_a_batch(dataset, head, action, stride, target_weight):
     """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
     either head over the same trunk, for a chunk of waypoints and for a keypose with its offset,
-    with 4 px tokens (self-attention over as many sampled tokens as at 8 px), and with the target probe read by the head's condition, whose located target
-    then comes within half its first distance of the cube's recorded position."""
+    with 4 px tokens (self-attention over as many sampled tokens as at 8 px), and with the target
+    probe read by the head's condition, whose located target then comes within half its first
+    distance of the cube's recorded position."""
     torch.manual_seed(0)
     config = policy_config("small", head=head, action=action, token_stride=stride, target_weight=target_weight,
                            target_condition=target_weight > 0, sample_fraction=0.25 * (stride / 8) ** 2, **TINY)
@@ -246,7 +247,7 @@ def test_the_condition_holds_the_located_target_offset_from_the_tcp(dataset):
     with torch.no_grad():
         ctx = model.context(batch.obs, batch.instructions)
         target_in, model.target_in = model.target_in, None
-        plain = model.context(batch.obs, batch.instructions)["proprio"]
+        plain = model.context(batch.obs, batch.instructions)["condition"]
         model.target_in = target_in
         weight, bias = model.target_key.weight.double().numpy(), model.target_key.bias.double().numpy()
         query = model.target_query.double().numpy()
@@ -258,7 +259,7 @@ def test_the_condition_holds_the_located_target_offset_from_the_tcp(dataset):
             located = (shares[:, None] * pos[row][mask[row]]).sum(0)
             np.testing.assert_allclose(ctx["target"][row].numpy(), located, atol=1e-5)
             offset = torch.tensor((located - ctx["tcp"][row, :3].double().numpy()) / config.relative_scale)
-            torch.testing.assert_close(ctx["proprio"][row], plain[row] + target_in(offset.float()), atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(ctx["condition"][row], plain[row] + target_in(offset.float()), atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -221,7 +221,9 @@ class ActionPolicy(nn.Module):
 
     def context(self, obs: PolicyObservation, instructions: list[str]) -> dict:
         """Everything the head's prediction needs that does not depend on its time: the scene
-        and language tokens, the density-sampled scene tokens and the proprioception embedding."""
+        and language tokens, the density-sampled scene tokens, and ``condition``, the AdaLN
+        condition's time-free part: the proprioception embedding (with ``target_condition``, plus
+        that of the located ``target``'s offset from the TCP)."""
         tokens, pos, mask, language, lang_mask = self.encode_scene(obs, instructions)
         b = tokens.shape[0]
         proprio = obs.proprio
@@ -239,12 +241,12 @@ class ActionPolicy(nn.Module):
         keep = density_sample(tokens, mask, count, self.config.density_neighbours)
         gather = lambda t_: torch.gather(t_, 1, keep[..., None].expand(-1, -1, t_.shape[-1]))  # noqa: E731
         ctx = dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
-                   proprio=embedding, tcp=proprio[:, -1, :7], sampled=gather(tokens), sampled_pos=gather(pos),
+                   condition=embedding, tcp=proprio[:, -1, :7], sampled=gather(tokens), sampled_pos=gather(pos),
                    sampled_mask=torch.gather(mask, 1, keep))
         if self.target_in is not None:
             ctx["target"] = self.locate_target(ctx)
             offset = (ctx["target"] - ctx["tcp"][:, :3]) / self.config.relative_scale
-            ctx["proprio"] = ctx["proprio"] + self.target_in(offset)
+            ctx["condition"] = ctx["condition"] + self.target_in(offset)
         return ctx
 
     def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
@@ -253,7 +255,7 @@ class ActionPolicy(nn.Module):
         actions ``x_t`` [B, J, 9] at head times ``t`` [B], given :meth:`context`."""
         tokens, pos, mask, language, lang_mask = (ctx[k] for k in ("tokens", "pos", "mask", "language", "lang_mask"))
         sampled, sampled_pos, sampled_mask = ctx["sampled"], ctx["sampled_pos"], ctx["sampled_mask"]
-        cond = self.time_mlp(sinusoids(t, self.config.dim)) + ctx["proprio"]
+        cond = self.time_mlp(sinusoids(t, self.config.dim)) + ctx["condition"]
         j = x_t.shape[1]
         traj = self.trajectory_in(x_t) + self.waypoint_index
         traj_pos = self.action_positions(x_t.clamp(-1.5, 1.5), ctx["tcp"])
