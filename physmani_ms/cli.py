@@ -179,6 +179,9 @@ class Train:
     lr=3e-4 warmup_steps=100 position_features=true)."""
     out: Path = Path("outputs/train/run")
     resume: bool = False
+    extra_data: tuple[Path, ...] = ()
+    """More dataset roots whose train splits join --data's, e.g. collect-dagger's --out
+    (validation stays on --data's val split)."""
 
 
 @dataclass
@@ -214,6 +217,26 @@ class Collect:
     start_noise: float | None = None
     """rad: the standard deviation of the arm's start joints about the rest pose (the tasks'
     robot_init_qpos_noise; default theirs, 0.02), for demos that start from spread arm poses."""
+
+
+@dataclass
+class CollectDagger:
+    """DAgger data: on each train seed of --data, the policy acts for the first steps, then the
+    expert takes over from where it left the arm, and the expert's part is kept as labels
+    (data/dagger.py). Resumable; train on it with train --extra-data OUT."""
+
+    policy: Path
+    """The policy's checkpoint (physmani-ms train's best.pt)."""
+    data: Path = Path("outputs/demos")
+    """The base dataset root: its train seeds and start noise."""
+    env_id: str = "PhysManiPickCube-v1"
+    out: Path = Path("outputs/dagger")
+    handover: str = "10-40"
+    """Steps 'A-B': the expert takes over at a step drawn uniformly from A ... B per seed."""
+    episodes: int | None = None
+    """The first N train seeds (default: all)."""
+    observations: str = "every:10"
+    """Frames to render, as collect's."""
 
 
 @dataclass
@@ -341,7 +364,7 @@ def _train(args: Train) -> None:
     config = apply_overrides(policy_config(args.preset, **overrides), parse_overrides(args.set, "lr=3e-4"))
     config.check()
     log = train(config, args.data, list(args.env_ids), args.out, resume=args.resume,
-                init=args.init, episodes=(args.train_episodes, args.val_episodes))
+                init=args.init, episodes=(args.train_episodes, args.val_episodes), extra_data=list(args.extra_data))
     val = log["val"][-1]["loss"] if log["val"] else float("nan")
     print(f"trained {log['train'][-1]['step'] if log['train'] else 0} steps; last val loss {val:.4f}; run: {args.out}")
     if "validation" in log:
@@ -381,6 +404,15 @@ def _collect(args: Collect) -> None:
     print(summary_table([validate_task(d) for d in dirs]))
 
 
+def _collect_dagger(args: CollectDagger) -> None:
+    from physmani_ms.data.dagger import collect_dagger
+    from physmani_ms.data.dataset import summary_table, validate_task
+
+    task_dir = collect_dagger(args.env_id, args.policy, args.data, args.out, args.handover, args.episodes,
+                              None if args.observations == "none" else args.observations)
+    print(summary_table([validate_task(task_dir)]))
+
+
 def _dataset_info(args: DatasetInfo) -> None:
     from physmani_ms.data.dataset import fix_task, summary_table, task_dirs, validate_task
 
@@ -402,6 +434,7 @@ COMMANDS = {"tasks": (Tasks, _tasks), "demo": (Demo, _demo), "wm-eval": (WmEval,
             "eval-checkpoints": (EvalCheckpoints, _eval_checkpoints), "eval-compare": (EvalCompare, _eval_compare),
             "video-strip": (VideoStrip, _video_strip),
             "train": (Train, _train), "wm-features": (WmFeatures, _wm_features), "collect": (Collect, _collect),
+            "collect-dagger": (CollectDagger, _collect_dagger),
             "dataset-info": (DatasetInfo, _dataset_info), "build-native": (BuildNative, _build_native)}
 
 

@@ -27,11 +27,13 @@ without it. It is in the files' ``env_kwargs``, and a folder is resumed only wit
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import h5py
 import numpy as np
@@ -43,7 +45,7 @@ from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.data.dataset import convertible_meta
 from physmani_ms.data.instructions import instruction_for
 from physmani_ms.data.observations import DEFAULT_FRAMES, observations_done, parse_frames, replay_observations
-from physmani_ms.data.timed_labels import write_timed_labels
+from physmani_ms.data.timed_labels import HANDOVER, write_timed_labels
 from physmani_ms.experts import Keypose, expert_for
 from physmani_ms.experts.planning import ArmPlanner
 from physmani_ms.tasks.envs import make_task_env
@@ -91,11 +93,15 @@ def committed_seeds(task_dir: Path) -> list[int]:
     return sorted(int(p.stem.removeprefix("seed_")) for p in (task_dir / "shards").glob("seed_*.json"))
 
 
-def _load_attempts(task_dir: Path) -> dict[int, dict]:
+def load_attempts(task_dir: Path) -> dict[int, dict]:
     path = task_dir / "attempts.json"
     if not path.exists():
         return {}
     return {int(seed): record for seed, record in json.loads(path.read_text()).items()}
+
+
+def save_attempts(task_dir: Path, attempts: dict[int, dict]) -> None:
+    write_text_atomic(task_dir / "attempts.json", json.dumps({str(s): a for s, a in sorted(attempts.items())}, indent=2))
 
 
 def env_kwargs(start_noise: float | None) -> dict:
@@ -116,10 +122,17 @@ def _check_start_noise(task_dir: Path, start_noise: float | None) -> None:
                          "collect with the same --start-noise or into another --out")
 
 
-def record_episode(env_id: str, seed: int, task_dir: Path, start_noise: float | None = None) -> dict:
+def record_episode(env_id: str, seed: int, task_dir: Path, start_noise: float | None = None,
+                   prefix: Callable[[RecordEpisode, int], int | None] | None = None) -> dict:
     """Run the expert on ``seed`` in a fresh env under a ``RecordEpisode`` (a fresh env, so that
     an episode does not depend on the ones before it: a resumed collection reproduces it); commit
-    a shard if it succeeds. Returns the attempt record ``{success, steps, wall_s, failure}``."""
+    a shard if it succeeds. Returns the attempt record ``{success, steps, wall_s, failure}``.
+
+    ``prefix(recorder, seed)`` (DAgger, ``dagger.py``) resets the recorder with the seed, acts for
+    the first steps itself and returns how many it took, h: the expert takes over from the state
+    it leaves, its keyposes' steps count from the reset, and the shard's ``traj_0`` gets the
+    attribute ``handover_step`` h (the JSON episode too); where it returns None (it solved the
+    task itself) nothing is committed. Without it the expert acts from the reset."""
     shards = task_dir / "shards"
     shards.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -127,7 +140,15 @@ def record_episode(env_id: str, seed: int, task_dir: Path, start_noise: float | 
         recorder = RecordEpisode(make_task_env(env_id, **env_kwargs(start_noise)), tmp, trajectory_name="episode", save_video=False,
                                  save_on_reset=False, record_env_state=True, source_type="motionplanning",
                                  source_desc="physmani-ms privileged scripted expert")
-        recorder.reset(seed=seed)
+        if prefix is None:
+            recorder.reset(seed=seed)
+            handover = 0
+        else:
+            handover = prefix(recorder, seed)
+            if handover is None:
+                recorder.close()
+                return dict(success=False, steps=None, wall_s=round(time.perf_counter() - start, 3),
+                            failure="the policy solved the task before the handover")
         expert = expert_for(env_id)(recorder)
         outcome = expert.run()
         if outcome.success:
@@ -135,25 +156,31 @@ def record_episode(env_id: str, seed: int, task_dir: Path, start_noise: float | 
         recorder.close()  # closes the env too
         if outcome.success:
             h5, js = Path(tmp) / "episode.h5", Path(tmp) / "episode.json"
-            _add_labels(h5, js, outcome.keyposes, instruction_for(env_id, seed), expert.arm)
+            keyposes = [dataclasses.replace(k, step=k.step + handover) for k in outcome.keyposes]
+            _add_labels(h5, js, keyposes, instruction_for(env_id, seed), expert.arm,
+                        handover if prefix is not None else None)
             target = shard_path(task_dir, seed)
             h5.replace(target)
             js.replace(target.with_suffix(".json"))  # the commit
-    return dict(success=outcome.success, steps=outcome.steps,
+    return dict(success=outcome.success, steps=handover + outcome.steps,
                 wall_s=round(time.perf_counter() - start, 3), failure=outcome.failure)
 
 
 def _add_labels(h5_path: Path, json_path: Path, keyposes: list[Keypose], instruction: str,
-                planner: ArmPlanner) -> None:
-    """The keyposes, the timed labels (``timed_labels.py``) and the instruction of a shard."""
+                planner: ArmPlanner, handover: int | None = None) -> None:
+    """The keyposes, the timed labels (``timed_labels.py``), the instruction and, for a DAgger
+    episode, the handover step of a shard."""
     with h5py.File(h5_path, "a") as f:
         write_timed_labels(f["traj_0"], planner)
         group = f["traj_0"].create_group("keyposes")
         group.create_dataset("step", data=np.array([k.step for k in keyposes], dtype=np.int32))
         group.create_dataset("tcp_pose", data=np.array([k.tcp_pose for k in keyposes], dtype=np.float32).reshape(-1, 7))
         group.create_dataset("gripper_open", data=np.array([k.gripper_open for k in keyposes], dtype=bool))
+        if handover is not None:
+            f["traj_0"].attrs[HANDOVER] = handover
     meta = json.loads(json_path.read_text())
-    meta["episodes"][0].update(instruction=instruction, num_keyposes=len(keyposes))
+    meta["episodes"][0].update(instruction=instruction, num_keyposes=len(keyposes),
+                               **({HANDOVER: handover} if handover is not None else {}))
     json_path.write_text(json.dumps(meta, indent=2))
 
 
@@ -165,9 +192,10 @@ def merged_seeds(task_dir: Path) -> list[int] | None:
     return [ep["episode_seed"] for ep in json.loads(path.read_text())["episodes"]]
 
 
-def merge_shards(task_dir: Path, seeds: list[int]) -> None:
+def merge_shards(task_dir: Path, seeds: list[int],
+                 splits: Callable[[list[int]], dict[str, list[int]]] = split_seeds) -> None:
     """Write ``trajectory.{h5,json}`` from the shards of ``seeds`` (in that order), atomically,
-    the ``.json`` last; and ``split.json``."""
+    the ``.json`` last; and ``split.json``, the seeds cut by ``splits``."""
     episodes, meta = [], None
     with atomic_path(task_dir / f"{TRAJECTORY}.h5") as tmp:
         with h5py.File(tmp, "w") as out:
@@ -181,7 +209,7 @@ def merge_shards(task_dir: Path, seeds: list[int]) -> None:
     meta = dict(convertible_meta(meta), episodes=episodes)
     meta.pop("commit_info", None)  # a property of the checkout, not of the data
     write_text_atomic(task_dir / f"{TRAJECTORY}.json", json.dumps(meta, indent=2))
-    split = split_seeds(seeds)
+    split = splits(seeds)
     episode_of = {seed: i for i, seed in enumerate(seeds)}
     manifest = {name: dict(seeds=part, episode_ids=[episode_of[s] for s in part]) for name, part in split.items()}
     write_text_atomic(task_dir / "split.json", json.dumps(manifest, indent=2))
@@ -205,7 +233,7 @@ def collect(env_id: str, num_success: int, out: Path, observations: str | None =
     max_attempts = 3 * num_success if max_attempts is None else max_attempts
     task_dir = Path(out) / env_id
     _check_start_noise(task_dir, start_noise)
-    attempts = _load_attempts(task_dir)
+    attempts = load_attempts(task_dir)
     for seed in committed_seeds(task_dir):  # committed, but the process died before attempts.json
         attempts.setdefault(seed, dict(success=True, steps=None, wall_s=None, failure=""))
     seed = max(attempts, default=first_seed - 1) + 1
@@ -217,8 +245,7 @@ def collect(env_id: str, num_success: int, out: Path, observations: str | None =
                 raise ValueError(f"expert of {env_id} reached only {len(successes)}/{num_success} successes "
                                  f"in {len(attempts)} seeds; raise max_attempts or fix the expert")
             attempts[seed] = record_episode(env_id, seed, task_dir, start_noise)
-            write_text_atomic(task_dir / "attempts.json",
-                              json.dumps({str(s): a for s, a in sorted(attempts.items())}, indent=2))
+            save_attempts(task_dir, attempts)
             if attempts[seed]["success"]:
                 successes.append(seed)
                 bar.update(1)

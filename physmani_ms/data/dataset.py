@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,7 +36,7 @@ from physmani_ms.actions import ACTIONS, HISTORY, proprio_rows
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
 from physmani_ms.data.observations import DEFAULT_FRAMES
 from physmani_ms.data.timed_labels import GROUP as TIMED
-from physmani_ms.data.timed_labels import has_timed_labels, write_timed_labels
+from physmani_ms.data.timed_labels import HANDOVER, has_timed_labels, write_timed_labels
 
 SPLITS = ("train", "val", "test")
 OBS_KEYS = ("rgb", "depth", "segmentation", "intrinsic_cv", "extrinsic_cv")
@@ -243,13 +244,15 @@ def summary_table(rows: list[TaskSummary]) -> str:
 
 class DemoDataset:
     """Policy training samples (see the module docstring) of one split, over the task folders
-    of ``root`` (or those of ``env_ids``), and of the split's first ``episodes`` episodes per
-    task if given: one sample per rendered frame of ``observations.h5`` at a step t before the
-    episode's end (``keypose``: before its last keypose). ``action`` (``chunk`` or ``keypose``)
+    of ``root`` (one dataset root or several, e.g. the demos and a DAgger collection's), or those
+    of ``env_ids``, and of the split's first ``episodes`` episodes per task folder if given: one
+    sample per rendered frame of ``observations.h5`` at a step t before the episode's end
+    (``keypose``: before its last keypose), and in a DAgger episode not before its handover step
+    (``timed_labels.py``). ``action`` (``chunk`` or ``keypose``)
     chooses the label, ``horizon`` its length (J waypoints, or keyposes), and ``query_every`` q
     the spacing of the proprioception history (t - (history - 1) q ... t)."""
 
-    def __init__(self, root: Path, split: str = "train", env_ids: list[str] | None = None,
+    def __init__(self, root: Path | Sequence[Path], split: str = "train", env_ids: list[str] | None = None,
                  action: str = "keypose", horizon: int = 1, query_every: int = 10, history: int = HISTORY,
                  episodes: int | None = None):
         if split not in SPLITS:
@@ -258,12 +261,14 @@ class DemoDataset:
             raise ValueError(f"invalid action {action!r}; allowed: {', '.join(ACTIONS)}")
         self.action, self.horizon, self.query_every, self.history = action, horizon, query_every, history
         self.samples: list[tuple[Path, str, int]] = []  # (task folder, episode group, step t)
-        dirs = task_dirs(root)
+        roots = [root] if isinstance(root, (str, Path)) else list(root)
+        dirs = [d for r in roots for d in task_dirs(r)]
         if env_ids:
             known = {d.name for d in dirs}
             missing = [e for e in env_ids if e not in known]
             if missing:
-                raise ValueError(f"no data for {missing[0]!r} under {str(root)!r}; present: {', '.join(sorted(known))}")
+                where = " or ".join(repr(str(r)) for r in roots)
+                raise ValueError(f"no data for {missing[0]!r} under {where}; present: {', '.join(sorted(known))}")
             dirs = [d for d in dirs if d.name in env_ids]
         for task_dir in dirs:
             split_ids = _read_json(task_dir / "split.json")[split]["episode_ids"][:episodes]
@@ -276,8 +281,9 @@ class DemoDataset:
                     if not has_timed_labels(traj):
                         raise ValueError(f"{str(task_dir / 'trajectory.h5')!r} has no timed labels; "
                                          f"`physmani-ms dataset-info --fix {task_dir.parent}` adds them")
+                    first = int(traj.attrs.get(HANDOVER, 0))
                     end = traj["keyposes/step"][-1] if action == "keypose" else len(traj["actions"])
-                    self.samples += [(task_dir, f"traj_{i}", int(t)) for t in obs[f"traj_{i}/step"][:] if t < end]
+                    self.samples += [(task_dir, f"traj_{i}", int(t)) for t in obs[f"traj_{i}/step"][:] if first <= t < end]
 
     def __len__(self) -> int:
         return len(self.samples)

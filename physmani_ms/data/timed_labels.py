@@ -10,6 +10,9 @@ Group ``traj_i/timed`` of ``trajectory.h5`` (T actions per episode):
 - ``proprio`` [T + 1, 8] float32: after s steps (row s), the achieved TCP pose, the forward
   kinematics of the recorded joint positions, and the finger opening (m, the sum of the two
   finger joints): what the policy's proprioception history reads.
+A DAgger episode (``dagger.py``) has the attribute ``handover_step`` h on ``traj_i``: its actions
+before step h + 1 are the policy's, so only its steps t >= h are labels (a sample at t reads
+rows t ... t + J - 1, the commands of steps t + 1 ... t + J).
 All come from the recorded actions and env states alone, so ``dataset-info --fix`` adds them to a
 dataset collected before they existed.
 """
@@ -22,6 +25,9 @@ import numpy as np
 from physmani_ms.experts.planning import ArmPlanner
 
 GROUP = "timed"
+HANDOVER = "handover_step"
+"""The attribute of a DAgger episode's ``traj_i`` group (and key of its JSON episode): the step
+at which the expert took over from the policy."""
 PANDA_QPOS = slice(13, 22)
 """The 9 joint positions in a Panda's recorded articulation state: root pose (7), root velocity
 (6), qpos (9), qvel (9)."""

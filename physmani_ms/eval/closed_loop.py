@@ -270,9 +270,11 @@ def _gripper(gripper_open) -> float:
 
 
 def run_closed_loop(env, policy: TimedPolicy, env_id: str, seeds: list[int], query_every: int,
-                 latency: Latency, observer=None) -> list[dict]:
+                 latency: Latency, observer=None, stop_at: int | None = None) -> list[dict]:
     """Reset the N envs of ``env`` with ``seeds`` (one each) and run ``policy`` in the closed
-    loop until every env has succeeded or truncated; one record per env (see ``_EnvLoop.record``).
+    loop until every env has succeeded or truncated, or ``stop_at`` steps are taken (the
+    policy's part of a DAgger episode, ``data/dagger.py``); one record per env (see
+    ``_EnvLoop.record``).
 
     ``observer``: an env of the same id and kwargs in the policy's (rendered) obs mode. ``env``
     then steps in ``state`` mode and is rendered only when the policy is queried: the observer is
@@ -299,7 +301,7 @@ def run_closed_loop(env, policy: TimedPolicy, env_id: str, seeds: list[int], que
         observer.unwrapped.set_state_dict(task.get_state_dict())
         return observer.unwrapped.get_obs()
 
-    while not all(loop.done for loop in loops):
+    while not all(loop.done for loop in loops) and (stop_at is None or step < stop_at):
         asking = [i for i, loop in enumerate(loops) if loop.wants_query(step, query_every)]
         if policy.observes_every_step:  # rendered every step; the world model's time is not charged
             obs = observation(obs)

@@ -106,7 +106,9 @@ class Expert:
 
     # ------------------------------------------------------------------ episode
     def run(self) -> ExpertOutcome:
-        """Act from the env's current (freshly reset) state until the script ends, then settle."""
+        """Act from the env's current state (freshly reset, or where a DAgger policy prefix left
+        it: ``data/dagger.py``) until the script ends, then settle. Steps (the outcome's and its
+        keyposes') count from this call."""
         self.steps, self.keyposes, self.success, self.actions = 0, [], False, []
         self.gripper = OPEN
         self.target = self.qpos()

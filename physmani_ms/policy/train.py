@@ -2,11 +2,11 @@
 
 ``RUN/`` holds
 - ``last.pt``: a ``torch.save`` dict ``{config, env_ids (as asked), episodes (train, val per
-  task; None: all), tasks (trained on), step, model, optimizer, rng, order, log, best_val}``,
-  written atomically every ``checkpoint_every`` steps and at the end; ``--resume``
-  continues from it, and a resumed run ends with the same weights as an uninterrupted one (the
-  batch order and the flow noise come from one torch generator whose state is saved, with the
-  rest of the epoch's order);
+  task; None: all), train_samples (their count, ``extra_data``'s included), tasks (trained on),
+  step, model, optimizer, rng, order, log, best_val}``, written atomically every
+  ``checkpoint_every`` steps and at the end; ``--resume`` continues from it, and a resumed run
+  ends with the same weights as an uninterrupted one (the batch order and the flow noise come
+  from one torch generator whose state is saved, with the rest of the epoch's order);
 - ``checkpoints/step_XXXXXXX.pt``: the same, the last 5 checkpoints (for the paper's best 3
   of the last 5, ``physmani-ms eval-checkpoints``);
 - ``best.pt``: the same, at the lowest validation position error so far (validation every
@@ -91,7 +91,7 @@ def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
                  offsets, targets)
 
 
-def demo_split(config: PolicyConfig, data: Path, split: str, env_ids: list[str], episodes: int | None) -> DemoDataset:
+def demo_split(config: PolicyConfig, data: Path | list[Path], split: str, env_ids: list[str], episodes: int | None) -> DemoDataset:
     """The samples of ``split`` that ``config`` trains on: its action, horizon and query spacing."""
     return DemoDataset(data, split, env_ids or None, config.action,
                        horizon=config.horizon if config.action == "chunk" else 1, query_every=config.query_every,
@@ -159,8 +159,10 @@ def policy_errors(model: ActionPolicy, dataset: DemoDataset, indices: list[int],
 
 def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resume: bool = False,
           progress: bool = True, stop_after: int | None = None, init: Path | None = None,
-          episodes: tuple[int | None, int | None] = (None, None)) -> dict:
-    """Train (or resume) into ``run``; returns the log. ``init``: stage 2, start from a stage-1
+          episodes: tuple[int | None, int | None] = (None, None), extra_data: list[Path] = ()) -> dict:
+    """Train (or resume) into ``run``; returns the log. ``extra_data``: more dataset roots whose
+    train splits join ``data``'s (a DAgger collection, ``data/dagger.py``); validation stays on
+    ``data``'s val split. ``init``: stage 2, start from a stage-1
     (``dynamics="none"``) checkpoint's weights, with the inherited parameters at
     ``inherited_lr_scale`` x lr and the future-aware module's at lr (with ``dynamics="none"``:
     the backbone fine-tuned alone, a control). ``episodes``: the first
@@ -170,7 +172,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     run = Path(run)
     ranks = distributed.start(config.batch_size)
     device = ranks.device
-    train_set = demo_split(config, data, "train", env_ids, episodes[0])
+    train_set = demo_split(config, [data, *extra_data], "train", env_ids, episodes[0])
     val_set = demo_split(config, data, "val", env_ids, episodes[1])
     val_indices = draw_samples(len(val_set), config.val_samples)
     episodes = list(episodes)
@@ -202,8 +204,9 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
         state = load_checkpoint(last)
         same = lambda c: {k: v for k, v in c.items() if k != "steps"}  # noqa: E731  (a run may be extended)
         # Through from_dict: settings added since the run was saved take their defaults there.
-        saved = {**same(PolicyConfig.from_dict(state["config"]).to_dict()), "env_ids": state["env_ids"], "episodes": state.get("episodes", [None, None])}
-        asked = {**same(config.to_dict()), "env_ids": list(env_ids), "episodes": episodes}
+        saved = {**same(PolicyConfig.from_dict(state["config"]).to_dict()), "env_ids": state["env_ids"], "episodes": state.get("episodes", [None, None]),
+                 "train samples": state.get("train_samples", len(train_set))}
+        asked = {**same(config.to_dict()), "env_ids": list(env_ids), "episodes": episodes, "train samples": len(train_set)}
         if saved != asked:
             changed = next(k for k in asked if saved.get(k) != asked[k])
             raise ValueError(f"{str(last)!r} was trained with another {changed}; resume with the same settings "
@@ -216,7 +219,8 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
         raise ValueError(f"{str(run)!r} already holds a run; pass --resume to continue it or use another --out")
 
     def checkpoint() -> dict:
-        return dict(config=config.to_dict(), env_ids=list(env_ids), episodes=episodes, tasks=tasks, step=step, model=model.state_dict(),
+        return dict(config=config.to_dict(), env_ids=list(env_ids), episodes=episodes, train_samples=len(train_set),
+                    tasks=tasks, step=step, model=model.state_dict(),
                     optimizer=optimizer.state_dict(), rng=generator.get_state(), order=order, log=log,
                     best_val=best_val)
 
