@@ -169,6 +169,8 @@ def test_a_resumed_run_ends_with_the_weights_of_an_uninterrupted_one(dataset, tm
     with pytest.raises(ValueError, match="trained with another dim"):
         train(policy_config("small", steps=4, **dict(TINY, dim=24)), dataset, [ENV_ID], tmp_path / "killed", resume=True,
               progress=False)
+    with pytest.raises(ValueError, match="trained with another train samples"):  # --extra-data adds samples
+        train(config, dataset, [ENV_ID], tmp_path / "killed", resume=True, progress=False, extra_data=[dataset])
 
 
 @pytest.mark.parametrize("stride", [8, 4])
