@@ -32,7 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from physmani_ms.atomic_io import write_text_atomic
-from physmani_ms.data.collect import (TRAJECTORY, committed_seeds, load_attempts, env_kwargs, merge_shards,
+from physmani_ms.data.collect import (TRAJECTORY, committed_seeds, env_kwargs, load_attempts, merge_shards,
                                       merged_seeds, record_episode, save_attempts)
 from physmani_ms.data.observations import DEFAULT_FRAMES, observations_done, parse_frames, replay_observations
 from physmani_ms.eval.closed_loop import run_closed_loop
@@ -105,6 +105,7 @@ def collect_dagger(env_id: str, policy_path: Path, data: Path, out: Path, handov
     ``out/<env_id>/``, resuming what an earlier run of the same folder left; then render their
     ``observations`` frames. Returns the task folder."""
     low, high = parse_handover(handover)
+    observations = None if observations is None else parse_frames(observations)
     seeds, start_noise = _base(data, env_id)
     seeds = seeds[:episodes]
     trained = load_checkpoint(policy_path)["config"]  # the checkpoint's own protocol
@@ -128,8 +129,6 @@ def collect_dagger(env_id: str, policy_path: Path, data: Path, out: Path, handov
         raise ValueError(f"the expert took over no episode of {env_id} successfully; see {str(task_dir / 'attempts.json')!r}")
     if merged_seeds(task_dir) != kept:
         merge_shards(task_dir, kept, all_train)
-    if observations is not None:
-        observations = parse_frames(observations)
-        if not observations_done(task_dir, observations, len(kept)):
-            replay_observations(task_dir, observations, progress=progress)
+    if observations is not None and not observations_done(task_dir, observations, len(kept)):
+        replay_observations(task_dir, observations, progress=progress)
     return task_dir
