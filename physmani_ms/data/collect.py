@@ -139,7 +139,8 @@ def record_episode(env_id: str, seed: int, task_dir: Path, start_noise: float | 
     with tempfile.TemporaryDirectory(dir=shards, prefix=".tmp-") as tmp:
         recorder = RecordEpisode(make_task_env(env_id, **env_kwargs(start_noise)), tmp, trajectory_name="episode", save_video=False,
                                  save_on_reset=False, record_env_state=True, source_type="motionplanning",
-                                 source_desc="physmani-ms privileged scripted expert")
+                                 source_desc=("physmani-ms privileged scripted expert" if prefix is None else
+                                              "a policy's first steps, then physmani-ms's privileged scripted expert"))
         if prefix is None:
             recorder.reset(seed=seed)
             handover = 0
