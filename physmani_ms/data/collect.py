@@ -143,7 +143,7 @@ def record_episode(env_id: str, seed: int, task_dir: Path, start_noise: float | 
                                               "a policy's first steps, then physmani-ms's privileged scripted expert"))
         if prefix is None:
             recorder.reset(seed=seed)
-            handover = 0
+            handover = None
         else:
             handover = prefix(recorder, seed)
             if handover is None:
@@ -157,13 +157,12 @@ def record_episode(env_id: str, seed: int, task_dir: Path, start_noise: float | 
         recorder.close()  # closes the env too
         if outcome.success:
             h5, js = Path(tmp) / "episode.h5", Path(tmp) / "episode.json"
-            keyposes = [dataclasses.replace(k, step=k.step + handover) for k in outcome.keyposes]
-            _add_labels(h5, js, keyposes, instruction_for(env_id, seed), expert.arm,
-                        handover if prefix is not None else None)
+            keyposes = [dataclasses.replace(k, step=k.step + (handover or 0)) for k in outcome.keyposes]
+            _add_labels(h5, js, keyposes, instruction_for(env_id, seed), expert.arm, handover)
             target = shard_path(task_dir, seed)
             h5.replace(target)
             js.replace(target.with_suffix(".json"))  # the commit
-    return dict(success=outcome.success, steps=handover + outcome.steps,
+    return dict(success=outcome.success, steps=(handover or 0) + outcome.steps,
                 wall_s=round(time.perf_counter() - start, 3), failure=outcome.failure)
 
 
