@@ -118,26 +118,29 @@ def test_a_state_observation_is_refused_in_one_line():
         from_pointcloud_obs({"agent": {}, "extra": {}})
 
 
-@pytest.mark.parametrize("action, relative", [("chunk", False), ("keypose", False), ("chunk", True)])
-def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch, action, relative):
+@pytest.mark.parametrize("action, relative, target", [
+    ("chunk", False, False), ("keypose", False, False), ("chunk", True, False), ("chunk", True, True)])
+def test_flow_integration_lands_on_the_target_of_an_exact_velocity(monkeypatch, action, relative, target):
     """With the velocity of the straight path from a known x_0 (v = (x_t - x_0) / t, which is
     eps - x_0 along x_t = (1 - t) x_0 + t eps), ten Euler steps from noise end at x_0: every
     waypoint comes back at its world position and rotation (also from actions relative to a
-    turned TCP), a chunk at offsets 1 ... J and a keypose at the offset its readout gives (11.4
-    steps -> 11)."""
-    model = ActionPolicy(policy_config("small", action=action, relative_actions=relative, **TINY))
+    turned TCP, or to a located target away from it), a chunk at offsets 1 ... J and a keypose
+    at the offset its readout gives (11.4 steps -> 11)."""
+    model = ActionPolicy(policy_config("small", action=action, relative_actions=relative, target_actions=target,
+                                       target_weight=30.0 if target else 0.0, **TINY))
     tcp = torch.tensor([[0.05, 0.1, 0.3, *_wxyz(Rotation.from_euler("xyz", [3.0, 0.2, -1.0]))]], dtype=torch.float32)
+    origin = torch.tensor([[0.12, -0.15, 0.03]]) if target else tcp[:, :3]
     j = 4 if action == "chunk" else 1
     rotations = Rotation.from_euler("xyz", [[0.3, -0.5, 2.0 + 0.2 * i] for i in range(j)])
     waypoints = torch.tensor([[[0.1 + 0.01 * i, -0.2, 0.15, *_wxyz(rotations[i]), float(i % 2)] for i in range(j)]],
                              dtype=torch.float32)
-    x0 = model.encode_action(waypoints, tcp)
+    x0 = model.encode_action(waypoints, tcp, origin)
 
     def exact(ctx, x_t, t):
         offset = None if action == "chunk" else torch.full((x_t.shape[0],), 11.4 / OFFSET_SCALE)
         return (x_t - x0) / t[:, None, None], 10 * (waypoints[..., 7] - 0.5).expand(x_t.shape[0], -1), offset
 
-    monkeypatch.setattr(model, "context", lambda obs, instructions: {"tcp": tcp})
+    monkeypatch.setattr(model, "context", lambda obs, instructions: {"tcp": tcp, "origin": origin})
     monkeypatch.setattr(model, "predict", exact)
     obs = type("Obs", (), dict(rgb=torch.zeros(1), xyz=torch.zeros(1)))()
     out, offsets = model.select_action(obs, ["pick up the cube"], torch.Generator().manual_seed(0))
@@ -264,6 +267,36 @@ def test_the_condition_holds_the_located_target_offset_from_the_tcp(dataset):
             torch.testing.assert_close(ctx["condition"][row], plain[row] + target_in(offset.float()), atol=1e-5, rtol=1e-5)
 
 
+def test_target_actions_start_at_the_located_target_and_do_not_train_it(dataset):
+    """With ``target_actions``, the head's target positions are the waypoints' offsets from the
+    located target / relative_scale (checked in float64 against the labels), the rotations stay
+    turns from the TCP's, a sampled chunk moves rigidly with the located target, and the action
+    loss alone sends no gradient into the probe (the origin is detached)."""
+    torch.manual_seed(0)
+    config = policy_config("small", target_weight=30.0, target_actions=True, **TINY)
+    model = ActionPolicy(config).eval()
+    batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 5], torch.device("cpu"), config)
+    ctx = model.context(batch.obs, batch.instructions)
+    located = model.locate_target(ctx)
+    torch.testing.assert_close(ctx["origin"], located.detach())
+    x0 = model.encode_action(batch.waypoints, ctx["tcp"], ctx["origin"])
+    expected = (batch.waypoints[..., :3].double() - located.detach().double()[:, None]) / config.relative_scale
+    np.testing.assert_allclose(x0[..., :3].detach().numpy(), expected.numpy(), atol=1e-5)
+    tcp_frame = model.encode_action(batch.waypoints, ctx["tcp"])
+    torch.testing.assert_close(x0[..., 3:], tcp_frame[..., 3:])
+    shift = torch.tensor([[0.03, -0.02, 0.01], [-0.01, 0.04, 0.0]])
+    x = torch.randn(2, x0.shape[1], x0.shape[2], generator=torch.Generator().manual_seed(1))
+    moved = model.decode_action(x, ctx["tcp"], ctx["origin"] + shift) - model.decode_action(x, ctx["tcp"], ctx["origin"])
+    torch.testing.assert_close(moved[..., :3], shift[:, None].expand(-1, x.shape[1], -1))
+    assert moved[..., 3:].abs().max() == 0
+    model.train()
+    loss, parts = model(batch.obs, batch.instructions, batch.waypoints, model.draw_noise(2, torch.Generator().manual_seed(0)))
+    assert "target" not in parts
+    loss.backward()
+    assert model.target_query.grad is None or float(model.target_query.grad.abs().max()) == 0.0
+    assert float(model.position_out[-1].weight.grad.abs().max()) > 0
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["--preset", "huge"], "invalid preset 'huge'; allowed: small, paper"),
     (["--dynamics", "psychic"], "invalid dynamics 'psychic'; allowed: none, oracle, world_model"),
@@ -277,6 +310,7 @@ def test_the_condition_holds_the_located_target_offset_from_the_tcp(dataset):
     (["--action", "dance"], "invalid action 'dance'; allowed: chunk, keypose"),
     (["--set", "token_stride=2"], "invalid token_stride 2; allowed: 4, 8"),
     (["--set", "target_condition=true"], "target_condition needs the target probe; invalid target_weight 0.0"),
+    (["--set", "target_actions=true"], "target_actions needs the target probe and relative actions; invalid target_weight 0.0"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):
     assert main(["train", *argv, "--out", str(tmp_path / "run")]) == 2

@@ -117,6 +117,11 @@ class PolicyConfig:
     """With ``target_weight``: the located target's offset from the current TCP (world frame, /
     ``relative_scale``) through an MLP, added to the head's AdaLN condition, so that the actions
     can read where the target is (3DFA: the head finds it only through attention)."""
+    target_actions: bool = False
+    """With ``target_weight`` and ``relative_actions``: the waypoints' positions as offsets from the
+    located target (``ActionPolicy.locate_target``, gradient-free; world frame, /
+    ``relative_scale``) instead of from the current TCP, so that a chunk is anchored where the
+    scene puts the target, not where the arm is; rotations stay turns from the TCP's."""
     velocity_dropout: float = 0.15
     """Share of training samples whose velocities are zeroed (PhysMani's whole-sample dropout)."""
     inherited_lr_scale: float = 0.1
@@ -152,6 +157,10 @@ class PolicyConfig:
         if self.target_condition and self.target_weight <= 0:
             raise ValueError(f"target_condition needs the target probe; invalid target_weight {self.target_weight}; "
                              "allowed: > 0 with target_condition")
+        if self.target_actions and (self.target_weight <= 0 or not self.relative_actions):
+            raise ValueError(f"target_actions needs the target probe and relative actions; invalid target_weight "
+                             f"{self.target_weight} / relative_actions {self.relative_actions}; allowed: "
+                             "target_weight > 0 and relative_actions=true")
         if self.clip_vocab is not None and self.clip_weights is None:
             raise ValueError(f"clip_vocab {self.clip_vocab!r} needs clip_weights, the checkpoint with the text weights")
         if self.dim % self.heads or self.dim % 6 or (self.dim // 6) % 2:

@@ -22,7 +22,8 @@ t + J (offsets 1 ... J), for ``keypose`` the next keypose (J = 1) and its predic
    the three rows' poses and finger openings, normalised, through an MLP are added too; with
    ``target_condition``, the offset from the TCP of the target that ``locate_target`` finds).
 5. Each noisy waypoint (normalised xyz, 6D rotation; with ``relative_actions``, its offset and
-   turn from the current TCP pose) is one trajectory token at its (noisy) world position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
+   turn from the current TCP pose, or with ``target_actions`` its offset from the located
+   target and turn from the TCP's rotation) is one trajectory token at its (noisy) world position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
    to language, then to the scene (RoPE + AdaLN), then self-attention over [trajectory; sampled
    scene] (RoPE + AdaLN); position and rotation branches read each out, and the openness logit
    (and, for ``keypose``, the step offset) is read from the position branch.
@@ -158,27 +159,30 @@ class ActionPolicy(nn.Module):
     def denormalize_position(self, p: torch.Tensor) -> torch.Tensor:
         return (p + 1) / 2 * (self.workspace_hi - self.workspace_lo) + self.workspace_lo
 
-    def encode_action(self, waypoints: torch.Tensor, tcp: torch.Tensor) -> torch.Tensor:
+    def encode_action(self, waypoints: torch.Tensor, tcp: torch.Tensor, origin: torch.Tensor | None = None) -> torch.Tensor:
         """[B, J, 8] waypoints (xyz, wxyz, open) -> [B, J, 9] head target: normalised xyz and 6D
-        rotation, or with ``relative_actions`` the offset from the current TCP pose ``tcp`` [B, 7]
-        (world frame, / ``relative_scale``) and the turn from its rotation (``q_tcp^-1 q``)."""
+        rotation, or with ``relative_actions`` the offset from ``origin`` [B, 3] (world m; the
+        current TCP pose ``tcp`` [B, 7]'s position by default, :meth:`context`'s ``origin``) / ``relative_scale``
+        and the turn from the TCP's rotation (``q_tcp^-1 q``)."""
         if not self.config.relative_actions:
             return torch.cat([self.normalize_position(waypoints[..., :3]), quat_to_6d(waypoints[..., 3:7])], dim=-1)
+        origin = tcp[:, :3] if origin is None else origin
         turn = quat_multiply(quat_conjugate(tcp[:, None, 3:7]).expand_as(waypoints[..., 3:7]), waypoints[..., 3:7])
-        return torch.cat([(waypoints[..., :3] - tcp[:, None, :3]) / self.config.relative_scale, quat_to_6d(turn)], dim=-1)
+        return torch.cat([(waypoints[..., :3] - origin[:, None]) / self.config.relative_scale, quat_to_6d(turn)], dim=-1)
 
-    def action_positions(self, x: torch.Tensor, tcp: torch.Tensor) -> torch.Tensor:
-        """World positions [B, J, 3] of actions ``x`` [B, J, >= 3] (:meth:`encode_action`'s form)."""
+    def action_positions(self, x: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
+        """World positions [B, J, 3] of actions ``x`` [B, J, >= 3] (:meth:`encode_action`'s form)
+        relative to ``origin`` [B, 3] (unused without ``relative_actions``)."""
         if not self.config.relative_actions:
             return self.denormalize_position(x[..., :3])
-        return tcp[:, None, :3] + x[..., :3] * self.config.relative_scale
+        return origin[:, None] + x[..., :3] * self.config.relative_scale
 
-    def decode_action(self, x: torch.Tensor, tcp: torch.Tensor) -> torch.Tensor:
-        """Actions ``x`` [B, J, 9] -> world poses [B, J, 7] (xyz, wxyz)."""
+    def decode_action(self, x: torch.Tensor, tcp: torch.Tensor, origin: torch.Tensor | None = None) -> torch.Tensor:
+        """Actions ``x`` [B, J, 9] -> world poses [B, J, 7] (xyz, wxyz); ``origin`` as :meth:`encode_action`'s."""
         q = sixd_to_quat(x[..., 3:])
         if self.config.relative_actions:
             q = quat_multiply(tcp[:, None, 3:7].expand_as(q), q)
-        return torch.cat([self.action_positions(x, tcp), q], dim=-1)
+        return torch.cat([self.action_positions(x, tcp[:, :3] if origin is None else origin), q], dim=-1)
 
     # ---------------------------------------------------------------- trunk
     def encode_scene(self, obs: PolicyObservation, instructions: list[str]):
@@ -223,7 +227,8 @@ class ActionPolicy(nn.Module):
         """Everything the head's prediction needs that does not depend on its time: the scene
         and language tokens, the density-sampled scene tokens, and ``condition``, the AdaLN
         condition's time-free part: the proprioception embedding (with ``target_condition``, plus
-        that of the located ``target``'s offset from the TCP)."""
+        that of the located ``target``'s offset from the TCP), and ``origin`` [B, 3], where relative
+        actions start: the TCP, or with ``target_actions`` the located target, detached."""
         tokens, pos, mask, language, lang_mask = self.encode_scene(obs, instructions)
         b = tokens.shape[0]
         proprio = obs.proprio
@@ -243,10 +248,12 @@ class ActionPolicy(nn.Module):
         ctx = dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
                    condition=embedding, tcp=proprio[:, -1, :7], sampled=gather(tokens), sampled_pos=gather(pos),
                    sampled_mask=torch.gather(mask, 1, keep))
-        if self.target_in is not None:
+        if self.target_in is not None or self.config.target_actions:
             ctx["target"] = self.locate_target(ctx)
+        if self.target_in is not None:
             offset = (ctx["target"] - ctx["tcp"][:, :3]) / self.config.relative_scale
             ctx["condition"] = ctx["condition"] + self.target_in(offset)
+        ctx["origin"] = ctx["target"].detach() if self.config.target_actions else ctx["tcp"][:, :3]
         return ctx
 
     def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
@@ -258,7 +265,7 @@ class ActionPolicy(nn.Module):
         cond = self.time_mlp(sinusoids(t, self.config.dim)) + ctx["condition"]
         j = x_t.shape[1]
         traj = self.trajectory_in(x_t) + self.waypoint_index
-        traj_pos = self.action_positions(x_t.clamp(-1.5, 1.5), ctx["tcp"])
+        traj_pos = self.action_positions(x_t.clamp(-1.5, 1.5), ctx["origin"])
         for layer in self.trajectory_language:
             traj = layer(traj, language, context_mask=lang_mask)
         for layer in self.trajectory_scene:
@@ -300,12 +307,12 @@ class ActionPolicy(nn.Module):
         velocity components); with ``config.target_weight`` and ``target_position`` [B, 3] (world
         m), the auxiliary target loss too (``target``, m); returns (loss, its parts). The forward
         pass, so that DDP syncs its gradients."""
-        x0 = self.encode_action(waypoints, obs.proprio[:, -1, :7])
         if obs.components is not None:
-            keep = noise["keep"].float().to(x0.device)
+            keep = noise["keep"].float().to(obs.components.device)
             obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})
-        x_t, t, target = self.head.noisy(x0, noise)
         ctx = self.context(obs, instructions)
+        x0 = self.encode_action(waypoints, ctx["tcp"], ctx["origin"])
+        x_t, t, target = self.head.noisy(x0, noise)
         prediction, open_logit, offset = self.predict(ctx, x_t, t)
         parts = dict(position=(prediction[..., :3] - target[..., :3]).abs().mean(),
                      rotation=(prediction[..., 3:] - target[..., 3:]).abs().mean(),
@@ -342,7 +349,7 @@ class ActionPolicy(nn.Module):
 
         b = obs.rgb.shape[0]
         x = self.head.sample(predict, (b, self.waypoints, ACTION_DIM), obs.xyz.device, generator)
-        waypoints = torch.cat([self.decode_action(x, ctx["tcp"]), (last["open"] > 0).float()[..., None]], dim=-1)
+        waypoints = torch.cat([self.decode_action(x, ctx["tcp"], ctx["origin"]), (last["open"] > 0).float()[..., None]], dim=-1)
         if last["offset"] is None:
             offsets = torch.arange(1, self.waypoints + 1, device=x.device).expand(b, -1)
         else:
