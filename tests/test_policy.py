@@ -271,9 +271,10 @@ def test_target_actions_start_at_the_located_target_and_do_not_train_it(dataset)
     """With ``target_actions``, the head's target positions are the waypoints' offsets from the
     located target / relative_scale (checked in float64 against the labels), the rotations stay
     turns from the TCP's, a sampled chunk moves rigidly with the located target, and the action
-    loss alone sends no gradient into the probe (the origin is detached)."""
+    loss alone sends no gradient into the probe (the head reads it detached, as origin and in
+    the condition)."""
     torch.manual_seed(0)
-    config = policy_config("small", target_weight=30.0, target_actions=True, **TINY)
+    config = policy_config("small", target_weight=30.0, target_actions=True, target_condition=True, **TINY)
     model = ActionPolicy(config).eval()
     batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 5], torch.device("cpu"), config)
     ctx = model.context(batch.obs, batch.instructions)

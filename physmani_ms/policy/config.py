@@ -119,9 +119,10 @@ class PolicyConfig:
     can read where the target is (3DFA: the head finds it only through attention)."""
     target_actions: bool = False
     """With ``target_weight`` and ``relative_actions``: the waypoints' positions as offsets from the
-    located target (``ActionPolicy.locate_target``, gradient-free; world frame, /
-    ``relative_scale``) instead of from the current TCP, so that a chunk is anchored where the
-    scene puts the target, not where the arm is; rotations stay turns from the TCP's."""
+    located target (``ActionPolicy.locate_target``; world frame, / ``relative_scale``) instead of
+    from the current TCP, so that a chunk is anchored where the scene puts the target, not where
+    the arm is; rotations stay turns from the TCP's. The head reads the located target without
+    gradient (as origin, and in ``target_condition``'s condition): only the probe's loss trains it."""
     velocity_dropout: float = 0.15
     """Share of training samples whose velocities are zeroed (PhysMani's whole-sample dropout)."""
     inherited_lr_scale: float = 0.1

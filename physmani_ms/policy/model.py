@@ -228,7 +228,8 @@ class ActionPolicy(nn.Module):
         and language tokens, the density-sampled scene tokens, and ``condition``, the AdaLN
         condition's time-free part: the proprioception embedding (with ``target_condition``, plus
         that of the located ``target``'s offset from the TCP), and ``origin`` [B, 3], where relative
-        actions start: the TCP, or with ``target_actions`` the located target, detached."""
+        actions start: the TCP, or with ``target_actions`` the located target. With
+        ``target_actions`` the head reads the located target detached, in the condition too."""
         tokens, pos, mask, language, lang_mask = self.encode_scene(obs, instructions)
         b = tokens.shape[0]
         proprio = obs.proprio
@@ -250,10 +251,12 @@ class ActionPolicy(nn.Module):
                    sampled_mask=torch.gather(mask, 1, keep))
         if self.target_in is not None or self.config.target_actions:
             ctx["target"] = self.locate_target(ctx)
+        # with target_actions the head reads the located target but does not train it: only the
+        # probe's loss does (the action loss, through the condition, pulled it off the cube)
+        read = ctx["target"].detach() if self.config.target_actions else ctx.get("target")
         if self.target_in is not None:
-            offset = (ctx["target"] - ctx["tcp"][:, :3]) / self.config.relative_scale
-            ctx["condition"] = ctx["condition"] + self.target_in(offset)
-        ctx["origin"] = ctx["target"].detach() if self.config.target_actions else ctx["tcp"][:, :3]
+            ctx["condition"] = ctx["condition"] + self.target_in((read - ctx["tcp"][:, :3]) / self.config.relative_scale)
+        ctx["origin"] = read if self.config.target_actions else ctx["tcp"][:, :3]
         return ctx
 
     def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
