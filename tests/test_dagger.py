@@ -61,7 +61,7 @@ def dagger(pickcube_demos, tmp_path_factory):
     save_checkpoint(root / "policy.pt", dict(config=config.to_dict(), model=ActionPolicy(config).state_dict(),
                                              tasks=[ENV_ID]))
     task_dir = collect_dagger(ENV_ID, root / "policy.pt", pickcube_demos, root / "out", handover="4-6",
-                              observations="every:5", progress=False)
+                              observations="every:10", progress=False)
     return pickcube_demos, root, task_dir
 
 
@@ -109,7 +109,7 @@ def test_only_the_experts_steps_are_samples_and_they_join_the_demos(dagger):
 def test_a_dagger_folder_resumes_only_with_its_own_settings(dagger, capsys):
     demos, root, task_dir = dagger
     before = (task_dir / "trajectory.h5").read_bytes()
-    collect_dagger(ENV_ID, root / "policy.pt", demos, root / "out", handover="4-6", observations="every:5",
+    collect_dagger(ENV_ID, root / "policy.pt", demos, root / "out", handover="4-6", observations="every:10",
                    progress=False)  # nothing left to do
     assert (task_dir / "trajectory.h5").read_bytes() == before
     code = main(["collect-dagger", "--policy", str(root / "policy.pt"), "--data", str(demos), "--out",

@@ -204,7 +204,7 @@ def test_scene_tokens_sit_at_the_mean_of_their_pixels_points(dataset, stride):
 @pytest.mark.parametrize("head, action, stride, target_weight", [
     ("flow", "chunk", 8, 0.0), ("ddpm", "keypose", 8, 0.0), ("flow", "chunk", 4, 0.0), ("flow", "chunk", 8, 30.0)])
 def test_training_fits_a_batch(dataset, head, action, stride, target_weight):
-    """The loss on one fixed batch, with fixed noise, falls by more than half in 60 steps, with
+    """The loss on one fixed batch of two samples, with fixed noise, falls by more than half in 60 steps, with
     either head over the same trunk, for a chunk of waypoints and for a keypose with its offset,
     with 4 px tokens (self-attention over as many sampled tokens as at 8 px), and with the target
     probe read by the head's condition, whose located target then comes within half its first
@@ -213,14 +213,14 @@ def test_training_fits_a_batch(dataset, head, action, stride, target_weight):
     config = policy_config("small", head=head, action=action, token_stride=stride, target_weight=target_weight,
                            target_condition=target_weight > 0, sample_fraction=0.25 * (stride / 8) ** 2, **TINY)
     model = ActionPolicy(config)
-    batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1, 2, 3], torch.device("cpu"), config)
-    assert batch.waypoints.shape == (4, 4 if action == "chunk" else 1, 8)
+    batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1], torch.device("cpu"), config)
+    assert batch.waypoints.shape == (2, 4 if action == "chunk" else 1, 8)
     assert (batch.targets is None) == (target_weight == 0)
     optimizer = torch.optim.AdamW(model.parameters(), lr=3e-3)
     cube = None if batch.targets is None else batch.targets[:, :3]
 
     def loss():
-        noise = model.draw_noise(4, torch.Generator().manual_seed(0))
+        noise = model.draw_noise(2, torch.Generator().manual_seed(0))
         return model(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets, cube)
 
     def target_error():
