@@ -15,7 +15,9 @@ seed), for each checkpoint given:
         [--data outputs/demos] [--env-id PhysManiPickCube-v1]
 
 Writes policy_inputs.{json,md} under --out (default outputs/bench): position (cm, mean over
-samples and waypoints, and at waypoints 1 / 8 / last) and rotation (deg) per checkpoint and case.
+samples and waypoints, and at waypoints 1 / 8 / last) and rotation (deg) per checkpoint and case;
+for a checkpoint with the target probe (``target_weight``), also how far its located target is
+from the target's recorded position on the samples as recorded (median and 90th percentile, cm).
 """
 
 from __future__ import annotations
@@ -60,8 +62,9 @@ def replaced(obs: PolicyObservation, case: str, other: PolicyObservation) -> Pol
     return obs
 
 
-def errors(model: ActionPolicy, data: Path, env_id: str, batch_size: int = 8) -> dict:
-    """Each case's :func:`~physmani_ms.policy.validation.waypoint_errors` on ``model``'s val samples."""
+def errors(model: ActionPolicy, data: Path, env_id: str, batch_size: int = 8) -> tuple[dict, dict | None]:
+    """Each case's :func:`~physmani_ms.policy.validation.waypoint_errors` on ``model``'s val
+    samples, and with a target probe its located target's distance to the recorded one (cm)."""
     config = model.config
     dataset = demo_split(config, data, "val", [env_id], None)
     indices = draw_samples(len(dataset), config.val_samples)
@@ -69,17 +72,25 @@ def errors(model: ActionPolicy, data: Path, env_id: str, batch_size: int = 8) ->
     steps = np.array([dataset.samples[i][2] for i in indices])
     partner = partners(episodes, steps)
     generators = {case: torch.Generator().manual_seed(VAL_SEED) for case in CASES}  # each case's noise as validation's
-    predicted, truth = {case: [] for case in CASES}, []
+    predicted, truth, probe = {case: [] for case in CASES}, [], []
     for first in tqdm(range(0, len(indices), batch_size), desc="val batches", leave=False):
         rows = list(range(first, min(first + batch_size, len(indices))))
         batch = make_batch(dataset, [indices[r] for r in rows], torch.device("cpu"), config)
         other = make_batch(dataset, [indices[partner[r]] for r in rows], torch.device("cpu"), config).obs
         truth.append(batch.waypoints.numpy())
+        if model.target_query is not None:
+            with torch.no_grad():
+                located = model.locate_target(model.context(batch.obs, batch.instructions))
+            probe.append(100 * (located - batch.targets[:, :3]).norm(dim=-1).numpy())
         for case in CASES:
             obs = replaced(batch.obs.select(list(range(len(rows)))), case, other)
             waypoints, _ = model.select_action(obs, batch.instructions, generators[case])
             predicted[case].append(waypoints.numpy())
-    return {case: waypoint_errors(np.concatenate(predicted[case]), np.concatenate(truth)) for case in CASES}
+    located = None
+    if probe:
+        distances = np.concatenate(probe)
+        located = dict(median_cm=float(np.median(distances)), p90_cm=float(np.percentile(distances, 90)))
+    return {case: waypoint_errors(np.concatenate(predicted[case]), np.concatenate(truth)) for case in CASES}, located
 
 
 def main() -> None:
@@ -90,7 +101,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("outputs/bench"))
     args = parser.parse_args()
 
-    rows = {str(path): errors(load_policy(path), args.data, args.env_id) for path in args.policy}
+    results = {str(path): errors(load_policy(path), args.data, args.env_id) for path in args.policy}
+    rows = {name: cases for name, (cases, _) in results.items()}
+    probes = {name: located for name, (_, located) in results.items() if located is not None}
     lines = [f"# What the policy reads: {args.env_id} val samples with one input replaced ({machine()})", "",
              "| checkpoint | case | position | at waypoint 1 / 8 / last | rotation |", "|---|---|---|---|---|"]
     for name, cases in rows.items():
@@ -98,8 +111,12 @@ def main() -> None:
             per = e["per_waypoint"]["position_cm"]
             lines.append(f"| {name} | {case} | {e['position_cm']:.2f} cm | {per[0]:.1f} / {per[min(7, len(per) - 1)]:.1f}"
                          f" / {per[-1]:.1f} cm | {e['rotation_deg']:.1f} deg |")
+    if probes:
+        lines += ["", "| checkpoint | located target to the recorded one: median | 90th percentile |", "|---|---|---|"]
+        lines += [f"| {name} | {p['median_cm']:.2f} cm | {p['p90_cm']:.2f} cm |" for name, p in probes.items()]
     write_report(args.out, "policy_inputs", dict(policy=[str(p) for p in args.policy], data=str(args.data),
-                                                 env_id=args.env_id, machine=machine(), rows=rows), "\n".join(lines))
+                                                 env_id=args.env_id, machine=machine(), rows=rows, probes=probes),
+                 "\n".join(lines))
 
 
 if __name__ == "__main__":
