@@ -249,14 +249,16 @@ class ActionPolicy(nn.Module):
         ctx = dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
                    condition=embedding, tcp=proprio[:, -1, :7], sampled=gather(tokens), sampled_pos=gather(pos),
                    sampled_mask=torch.gather(mask, 1, keep))
+        ctx["origin"] = ctx["tcp"][:, :3]
         if self.target_in is not None or self.config.target_actions:
             ctx["target"] = self.locate_target(ctx)
-        # with target_actions the head reads the located target but does not train it: only the
-        # probe's loss does (the action loss, through the condition, pulled it off the cube)
-        read = ctx["target"].detach() if self.config.target_actions else ctx.get("target")
-        if self.target_in is not None:
-            ctx["condition"] = ctx["condition"] + self.target_in((read - ctx["tcp"][:, :3]) / self.config.relative_scale)
-        ctx["origin"] = read if self.config.target_actions else ctx["tcp"][:, :3]
+            # with target_actions the head reads the located target but does not train it: only
+            # the probe's loss does (the action loss, through the condition, pulled it off the cube)
+            read = ctx["target"].detach() if self.config.target_actions else ctx["target"]
+            if self.target_in is not None:
+                ctx["condition"] = ctx["condition"] + self.target_in((read - ctx["tcp"][:, :3]) / self.config.relative_scale)
+            if self.config.target_actions:
+                ctx["origin"] = read
         return ctx
 
     def predict(self, ctx: dict, x_t: torch.Tensor, t: torch.Tensor):
