@@ -5,7 +5,7 @@ each episode's handover step, against the base demos at the same steps.
         [--data outputs/demos] [--env-id PhysManiPickCube-v1]
 
 Reads only the recorded files: the TCP from ``timed/proprio`` (world frame, m) and the body's
-position from ``env_states/actors/<body>`` (the first body of ``references.BODIES``). Prints
+position from ``env_states/actors/<body>`` (the first body of ``data.bodies.BODIES``). Prints
 the handover steps (min / median / max), the DAgger distances (median, 90th percentile), the
 median over the demos of their distance at each handover step (median over episodes), the
 episode lengths (median, steps) and the sample counts of the two train splits.
@@ -19,10 +19,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from physmani_ms.data.bodies import BODIES, task_name
 from physmani_ms.data.dataset import DemoDataset
 from physmani_ms.data.timed_labels import HANDOVER
-from physmani_ms.experts import task_name
-from physmani_ms.policy.references import BODIES
 
 
 def episodes(path: Path, body: str) -> list[tuple[int, np.ndarray, np.ndarray]]:

@@ -35,6 +35,8 @@ def test_the_scene_and_its_label_move_as_one_rigid_motion():
     moved, moved_waypoints, _ = apply_motions(obs, waypoints, motions, CENTRE)
     _, _, moved_targets = apply_motions(obs, waypoints, motions, CENTRE, targets=waypoints[:, 0, :7])
     torch.testing.assert_close(moved_targets, moved_waypoints[:, 0, :7])  # a target pose moves as a waypoint's
+    _, _, moved_bodies = apply_motions(obs, waypoints, motions, CENTRE, targets=waypoints[:, [0, 0], :7])
+    torch.testing.assert_close(moved_bodies, moved_waypoints[:, [0, 0], :7])  # [B, K, 7]: each as one
     c = np.array([*CENTRE, 0.0])
     for i in range(b):
         turn = Rotation.from_euler("z", float(motions["yaw"][i]))

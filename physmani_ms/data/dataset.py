@@ -16,7 +16,10 @@ A sample (:class:`DemoDataset`) is one rendered frame at step t of one episode (
     the episode's end;
   - ``keypose``: ``next_keyposes`` [horizon, 8], the keyposes after step t (TCP pose, gripper
     command) and ``keypose_offsets`` [horizon], their steps minus t, the last one repeating;
-- ``instruction``, ``env_id``, ``seed``, ``step`` (t), ``target_pose`` [7], ``target_id``;
+- ``instruction``, ``env_id``, ``seed``, ``step`` (t), ``target_pose`` [7] (the moving
+  target's pose at step t, world frame, p xyz then q wxyz), ``target_id``;
+- ``grasp_pose`` [7]: the pose at step t of the body to grasp (the first of the task's
+  :data:`~physmani_ms.data.bodies.BODIES`; the moving target's pose where the two are one body);
 - what the reference predictors read (:meth:`DemoDataset.labels`, which gives a sample without
   its observation): ``tcp_previous``, ``last_gripper_open``, ``phase`` and ``grasp_sent``.
 """
@@ -34,6 +37,7 @@ import numpy as np
 
 from physmani_ms.actions import ACTIONS, HISTORY, proprio_rows
 from physmani_ms.atomic_io import atomic_path, write_text_atomic
+from physmani_ms.data.bodies import BODIES, task_name
 from physmani_ms.data.observations import DEFAULT_FRAMES
 from physmani_ms.data.timed_labels import GROUP as TIMED
 from physmani_ms.data.timed_labels import HANDOVER, has_timed_labels, write_timed_labels
@@ -317,6 +321,21 @@ class DemoDataset:
                     last_gripper_open=bool(gripper_open[t - 1]) if t > 0 else True,
                     phase=int(np.searchsorted(steps, t, side="right")), grasp_sent=bool(np.any(~gripper_open[:t])))
 
+    def grasp_pose(self, index: int, target_pose: np.ndarray) -> np.ndarray:
+        """The pose [7] at sample ``index``'s step of its task's body to grasp, from the recorded
+        ``env_states/actors/<body>``; ``target_pose`` where the task grasps its moving target."""
+        task_dir, name, t = self.samples[index]
+        before, after = BODIES[task_name(task_dir.name)]
+        if before == after:
+            return target_pose
+        path = task_dir / "trajectory.h5"
+        with h5py.File(path, "r") as f:
+            actors = f[name]["env_states/actors"]
+            if before not in actors:
+                raise ValueError(f"{str(path)!r} {name} records no actor {before!r}, the body to grasp; "
+                                 f"recorded: {sorted(actors)}")
+            return actors[before][t, :7].astype(np.float32)
+
     def __getitem__(self, index: int) -> dict:
         task_dir, name, t = self.samples[index]
         sample = self.labels(index)
@@ -327,4 +346,5 @@ class DemoDataset:
             sample["target_pose"] = obs["target_pose"][frame]
             sample.update(instruction=str(obs.attrs["instruction"]), seed=int(obs.attrs["seed"]),
                           target_id=int(obs.attrs["target_id"]))
+        sample["grasp_pose"] = self.grasp_pose(index, sample["target_pose"])
         return sample

@@ -27,7 +27,7 @@ segment or keypose that arrives after its step) and their steps late, and the IK
 commanded pose against its waypoint; ``failure`` classifies an unsolved episode as ``planning
 failure``, else ``late arrival``, else ``task not solved in time``. It measures the reach too:
 the distance (mm) from the TCP to the origin of the body to grasp (the first of the task's
-:data:`~physmani_ms.policy.references.BODIES`; Push Button's button, which is pushed) at the
+:data:`~physmani_ms.data.bodies.BODIES`; Push Button's button, which is pushed) at the
 step an action is sent: ``grasp_miss_mm`` at the first action that commands the gripper closed
 (None if none does), and ``closest_mm``, its least value up to and including that action (over
 the whole episode if none closes).
@@ -43,13 +43,12 @@ import sapien
 import torch
 
 from physmani_ms.actions import TimedAction, proprio_rows
+from physmani_ms.data.bodies import BODIES, task_name
 from physmani_ms.eval.latency import Latency
 from physmani_ms.eval.policies import TimedPolicy
 from physmani_ms.experts.base import CLOSED, OPEN
-from physmani_ms.experts import task_name
 from physmani_ms.experts.planning import (JOINT_VELOCITY_LIMITS, PANDA_MAX_JOINT_VELOCITY, ArmPlanner, JointPath,
                                          angle_between)
-from physmani_ms.policy.references import BODIES
 
 ONE_STEP_REACH = 3.0 * PANDA_MAX_JOINT_VELOCITY
 """rad/s: an IK solution that moves any joint faster than this in one control step is planned to.

@@ -3,6 +3,7 @@ env id. See ``base.py`` for the conventions and ``planning.py`` for motion gener
 
 from __future__ import annotations
 
+from physmani_ms.data.bodies import task_name  # noqa: F401  (re-exported: the experts' task names)
 from physmani_ms.experts.base import Expert, ExpertOutcome, Keypose
 from physmani_ms.experts.beat_buzz import BeatBuzzExpert
 from physmani_ms.experts.drop_into import DepositRubbishExpert, DropHoopExpert
@@ -19,11 +20,6 @@ EXPERTS: dict[str, type[Expert]] = {
                 InsertPegExpert, PlaceCupExpert, RemoveCupExpert)
     for name in cls.env_names
 }
-
-
-def task_name(env_id: str) -> str:
-    """``PhysMani{name}[High]-v1`` -> ``name``."""
-    return env_id.removeprefix("PhysMani").removesuffix("-v1").removesuffix("High")
 
 
 def expert_for(env_id: str) -> type[Expert]:

@@ -35,7 +35,7 @@ def _poses(poses: torch.Tensor, rotation: torch.Tensor, offset: torch.Tensor, tu
 def apply_motions(obs: PolicyObservation, waypoints: torch.Tensor, motions: dict[str, torch.Tensor],
                   centre: tuple[float, float], targets: torch.Tensor | None = None
                   ) -> tuple[PolicyObservation, torch.Tensor, torch.Tensor | None]:
-    """``obs``, ``waypoints`` [B, J, 8] and ``targets`` [B, 7] (poses, or None) moved by
+    """``obs``, ``waypoints`` [B, J, 8] and ``targets`` [B, 7] or [B, K, 7] (poses, or None) moved by
     ``motions`` (:func:`draw_motions`, B rows) about the vertical axis through ``centre`` (world
     xy, m); see the module docstring."""
     device = obs.xyz.device
@@ -55,5 +55,5 @@ def apply_motions(obs: PolicyObservation, waypoints: torch.Tensor, motions: dict
         w = torch.einsum("bij,bnj->bni", rotation, comps[..., [5, 4, 3]])
         t = torch.einsum("bij,bnj->bni", rotation, comps[..., :3]) - torch.cross(w, offset[:, None].expand_as(w), dim=-1)
         moved.components = torch.cat([t, w[..., [2, 1, 0]]], dim=-1)
-    moved_targets = None if targets is None else _poses(targets[:, None], rotation, offset, turn)[:, 0]
+    moved_targets = None if targets is None else _poses(targets.reshape(b, -1, 7), rotation, offset, turn).reshape(targets.shape)
     return moved, _poses(waypoints, rotation, offset, turn), moved_targets

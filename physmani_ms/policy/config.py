@@ -123,6 +123,13 @@ class PolicyConfig:
     from the current TCP, so that a chunk is anchored where the scene puts the target, not where
     the arm is; rotations stay turns from the TCP's. The head reads the located target without
     gradient (as origin, and in ``target_condition``'s condition): only the probe's loss trains it."""
+    phase_origin: bool = False
+    """With ``target_actions``: the origin is the located body the phase acts on
+    (:data:`~physmani_ms.data.bodies.BODIES`): the body to grasp until a close command has been
+    sent, then the moving target. A second probe (its own query and keys, the same
+    ``target_weight`` on the samples' ``grasp_pose``) locates the body to grasp, and a phase logit
+    (BCE on the samples' ``grasp_sent``) from the proprioception condition and the finger
+    opening picks one: the true phase in training, the logit's (> 0: after the grasp) at inference."""
     velocity_dropout: float = 0.15
     """Share of training samples whose velocities are zeroed (PhysMani's whole-sample dropout)."""
     inherited_lr_scale: float = 0.1
@@ -162,6 +169,9 @@ class PolicyConfig:
             raise ValueError(f"target_actions needs the target probe and relative actions; invalid target_weight "
                              f"{self.target_weight} / relative_actions {self.relative_actions}; allowed: "
                              "target_weight > 0 and relative_actions=true")
+        if self.phase_origin and not self.target_actions:
+            raise ValueError(f"phase_origin needs target_actions; invalid target_actions {self.target_actions}; "
+                             "allowed: target_actions=true with phase_origin")
         if self.clip_vocab is not None and self.clip_weights is None:
             raise ValueError(f"clip_vocab {self.clip_vocab!r} needs clip_weights, the checkpoint with the text weights")
         if self.dim % self.heads or self.dim % 6 or (self.dim // 6) % 2:

@@ -23,7 +23,8 @@ t + J (offsets 1 ... J), for ``keypose`` the next keypose (J = 1) and its predic
    ``target_condition``, the offset from the TCP of the target that ``locate_target`` finds).
 5. Each noisy waypoint (normalised xyz, 6D rotation; with ``relative_actions``, its offset and
    turn from the current TCP pose, or with ``target_actions`` its offset from the located
-   target and turn from the TCP's rotation) is one trajectory token at its (noisy) world position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
+   target (with ``phase_origin``, the located body the phase acts on) and turn from the TCP's
+   rotation) is one trajectory token at its (noisy) world position, plus a learned embedding of its index (3DFA's trajectory mode); the J tokens attend
    to language, then to the scene (RoPE + AdaLN), then self-attention over [trajectory; sampled
    scene] (RoPE + AdaLN); position and rotation branches read each out, and the openness logit
    (and, for ``keypose``, the step offset) is read from the position branch.
@@ -147,6 +148,9 @@ class ActionPolicy(nn.Module):
         self.target_query = nn.Parameter(torch.randn(d) * 0.02) if config.target_weight > 0 else None
         self.target_key = nn.Linear(d, d) if config.target_weight > 0 else None
         self.target_in = _mlp(3, d, d) if config.target_condition else None
+        self.grasp_query = nn.Parameter(torch.randn(d) * 0.02) if config.phase_origin else None
+        self.grasp_key = nn.Linear(d, d) if config.phase_origin else None
+        self.phase_out = _mlp(d + 1, d, 1) if config.phase_origin else None
         self.head = make_head(config)
         lo, hi = torch.tensor(config.workspace, dtype=torch.float32).unbind(-1)
         self.register_buffer("workspace_lo", lo, persistent=False)
@@ -223,13 +227,16 @@ class ActionPolicy(nn.Module):
         mask[:, 0] = True  # an empty instruction still attends to its <pad> slot
         return self.words(ids) + self.word_positions, mask
 
-    def context(self, obs: PolicyObservation, instructions: list[str]) -> dict:
+    def context(self, obs: PolicyObservation, instructions: list[str], after_grasp: torch.Tensor | None = None) -> dict:
         """Everything the head's prediction needs that does not depend on its time: the scene
         and language tokens, the density-sampled scene tokens, and ``condition``, the AdaLN
         condition's time-free part: the proprioception embedding (with ``target_condition``, plus
         that of the located ``target``'s offset from the TCP), and ``origin`` [B, 3], where relative
         actions start: the TCP, or with ``target_actions`` the located target. With
-        ``target_actions`` the head reads the located target detached, in the condition too."""
+        ``target_actions`` the head reads the located target detached, in the condition too.
+        With ``phase_origin`` it also holds ``grasp`` [B, 3], the located body to grasp, and
+        ``phase_logit`` [B] (> 0: after the grasp), and the origin is ``grasp`` or ``target`` by
+        ``after_grasp`` [B] bool where given (training: the true phase), else by the logit."""
         tokens, pos, mask, language, lang_mask = self.encode_scene(obs, instructions)
         b = tokens.shape[0]
         proprio = obs.proprio
@@ -252,9 +259,16 @@ class ActionPolicy(nn.Module):
         ctx["origin"] = ctx["tcp"][:, :3]
         if self.target_in is not None or self.config.target_actions:
             ctx["target"] = self.locate_target(ctx)
+            located = ctx["target"]
+            if self.config.phase_origin:
+                ctx["grasp"] = self._locate(ctx, self.grasp_key, self.grasp_query)
+                opening = proprio[:, -1, 7:8] / FINGER_OPENING
+                ctx["phase_logit"] = self.phase_out(torch.cat([ctx["condition"], opening], dim=-1))[:, 0]
+                after = ctx["phase_logit"] > 0 if after_grasp is None else after_grasp.to(torch.bool)
+                located = torch.where(after[:, None], ctx["target"], ctx["grasp"])
             # with target_actions the head reads the located target but does not train it: only
             # the probe's loss does (the action loss, through the condition, pulled it off the cube)
-            read = ctx["target"].detach() if self.config.target_actions else ctx["target"]
+            read = located.detach() if self.config.target_actions else located
             if self.target_in is not None:
                 ctx["condition"] = ctx["condition"] + self.target_in((read - ctx["tcp"][:, :3]) / self.config.relative_scale)
             if self.config.target_actions:
@@ -300,22 +314,30 @@ class ActionPolicy(nn.Module):
         """The moving target's position [B, 3] (world m) as the scene tokens' positions weighted
         by the softmax, over valid tokens, of their keys against one learned query, given
         :meth:`context` (``config.target_weight > 0``)."""
-        scores = self.target_key(ctx["tokens"]) @ self.target_query / self.config.dim ** 0.5
+        return self._locate(ctx, self.target_key, self.target_query)
+
+    def _locate(self, ctx: dict, key: nn.Linear, query: torch.Tensor) -> torch.Tensor:
+        """Position [B, 3] (world m): the valid scene tokens' positions weighted by the softmax of
+        their ``key``s against ``query``."""
+        scores = key(ctx["tokens"]) @ query / self.config.dim ** 0.5
         weights = scores.masked_fill(~ctx["mask"], float("-inf")).softmax(dim=1)
         return (weights[..., None] * ctx["pos"]).sum(dim=1)
 
     def forward(self, obs: PolicyObservation, instructions: list[str], waypoints: torch.Tensor,
                 noise: dict[str, torch.Tensor], offsets: torch.Tensor | None = None,
-                target_position: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+                target_position: torch.Tensor | None = None, grasp_position: torch.Tensor | None = None,
+                grasp_sent: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
         """The head's loss for target ``waypoints`` [B, J, 8] (``keypose``: J = 1, with its step
         ``offsets`` [B]) under :meth:`draw_noise`'s ``noise`` (B rows, its ``keep`` applied to the
         velocity components); with ``config.target_weight`` and ``target_position`` [B, 3] (world
-        m), the auxiliary target loss too (``target``, m); returns (loss, its parts). The forward
-        pass, so that DDP syncs its gradients."""
+        m), the auxiliary target loss too (``target``, m); with ``phase_origin``, the body to
+        grasp's ``grasp_position`` [B, 3] (world m; its probe's loss, ``grasp``, m, weighted as
+        ``target``) and ``grasp_sent`` [B] bool (the phase: the origin's choice and the ``phase``
+        BCE). Returns (loss, its parts). The forward pass, so that DDP syncs its gradients."""
         if obs.components is not None:
             keep = noise["keep"].float().to(obs.components.device)
             obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})
-        ctx = self.context(obs, instructions)
+        ctx = self.context(obs, instructions, grasp_sent)
         x0 = self.encode_action(waypoints, ctx["tcp"], ctx["origin"])
         x_t, t, target = self.head.noisy(x0, noise)
         prediction, open_logit, offset = self.predict(ctx, x_t, t)
@@ -331,6 +353,12 @@ class ActionPolicy(nn.Module):
             located = ctx["target"] if "target" in ctx else self.locate_target(ctx)
             parts["target"] = (located - target_position).abs().mean()
             total = total + self.config.target_weight * parts["target"]
+        if self.config.phase_origin and grasp_position is not None:
+            parts["grasp"] = (ctx["grasp"] - grasp_position).abs().mean()
+            total = total + self.config.target_weight * parts["grasp"]
+        if self.config.phase_origin and grasp_sent is not None:
+            parts["phase"] = nn.functional.binary_cross_entropy_with_logits(ctx["phase_logit"], grasp_sent.float())
+            total = total + parts["phase"]
         return total, {k: float(v.detach()) for k, v in parts.items()}
 
     @torch.no_grad()

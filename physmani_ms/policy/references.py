@@ -10,7 +10,7 @@ the last two, the simulator's state at step t (privileged: analysis references o
   rotation by its last step's turn, both k times), the gripper as last commanded;
 - ``mean``: the train mean waypoint per task, phase (keyposes reached by step t) and waypoint
   index (position mean; rotation the sign-aligned normalised mean; openness the majority);
-- ``target_offset``: the pose of the body the phase acts on (:data:`BODIES`: the object to grasp
+- ``target_offset``: the pose of the body the phase acts on (:data:`~physmani_ms.data.bodies.BODIES`: the object to grasp
   before a close command has been sent, the moving target after) plus the train mean offset per
   task, phase and index: the position in the world frame; the rotation in the body's frame
   where that fits the train samples better than ``mean``'s world-frame rotation, else that one
@@ -36,25 +36,13 @@ from mani_skill.trajectory.utils import index_dict
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
+from physmani_ms.data.bodies import BODIES, task_name
 from physmani_ms.data.observations import batched_state
-from physmani_ms.experts import task_name
 from physmani_ms.policy.dynamics import oracle_components
 from physmani_ms.tasks.envs import make_task_env
 
 REFERENCES = ("hold", "tcp_velocity", "mean", "target_offset", "target_velocity")
 STEP_SECONDS = 0.05
-BODIES = {
-    "PickCube": ("cube", "cube"),
-    "PushButton": ("button", "button"),
-    "DropHoop": ("ball", "hoop"),
-    "DepositRubbish": ("rubbish", "bin"),
-    "BeatBuzz": ("wand", "wire"),
-    "InsertPeg": ("ring", "peg"),
-    "PlaceCup": ("cup", "target_branch"),
-    "RemoveCup": ("cup", "source_branch"),
-}
-"""Per task (env id without ``PhysMani``, ``High`` and ``-v1``): the task attributes of the body a
-phase acts on, (before the grasp, after it)."""
 
 
 @dataclass

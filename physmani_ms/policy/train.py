@@ -65,6 +65,8 @@ class Batch:
     waypoints: torch.Tensor  # [B, J, 8]
     offsets: torch.Tensor | None  # [B] keypose step offsets; None for chunks
     targets: torch.Tensor | None = None  # [B, 7] the moving target's pose (p, wxyz), with config.target_weight
+    grasp_targets: torch.Tensor | None = None  # [B, 7] the body to grasp's pose, with config.phase_origin
+    grasp_sent: torch.Tensor | None = None  # [B] bool, a close command sent by step t, with config.phase_origin
 
 
 def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
@@ -84,11 +86,15 @@ def make_batch(dataset: DemoDataset, indices: list[int], device: torch.device,
     else:
         waypoints = np.stack([s["next_keyposes"][:1] for s in samples])
         offsets = torch.as_tensor(np.stack([s["keypose_offsets"][0] for s in samples]), device=device)
-    targets = None
+    targets = grasp_targets = grasp_sent = None
+    pose = lambda key: torch.as_tensor(np.stack([s[key] for s in samples]), dtype=torch.float32, device=device)  # noqa: E731
     if config is not None and config.target_weight > 0:
-        targets = torch.as_tensor(np.stack([s["target_pose"] for s in samples]), dtype=torch.float32, device=device)
+        targets = pose("target_pose")
+    if config is not None and config.phase_origin:
+        grasp_targets = pose("grasp_pose")
+        grasp_sent = torch.as_tensor([s["grasp_sent"] for s in samples], device=device)
     return Batch(obs, [s["instruction"] for s in samples], torch.as_tensor(waypoints, dtype=torch.float32, device=device),
-                 offsets, targets)
+                 offsets, targets, grasp_targets, grasp_sent)
 
 
 def demo_split(config: PolicyConfig, data: Path | list[Path], split: str, env_ids: list[str], episodes: int | None) -> DemoDataset:
@@ -237,13 +243,19 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
             if config.augment_yaw or config.augment_shift:
                 motions = draw_motions(config.batch_size, config.augment_yaw, config.augment_shift, generator)
                 centre = tuple(sum(bounds) / 2 for bounds in config.workspace[:2])
-                batch.obs, batch.waypoints, batch.targets = apply_motions(
-                    batch.obs, batch.waypoints, {k: v[rows] for k, v in motions.items()}, centre, batch.targets)
+                bodies = None if batch.targets is None else torch.stack(
+                    [batch.targets, batch.targets if batch.grasp_targets is None else batch.grasp_targets], dim=1)
+                batch.obs, batch.waypoints, bodies = apply_motions(
+                    batch.obs, batch.waypoints, {k: v[rows] for k, v in motions.items()}, centre, bodies)
+                if bodies is not None:
+                    batch.targets = bodies[:, 0]
+                    batch.grasp_targets = None if batch.grasp_targets is None else bodies[:, 1]
             model.train()
             set_learning_rate(optimizer, step, config.warmup_steps)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
                 loss, parts = net(batch.obs, batch.instructions, batch.waypoints, noise, batch.offsets,
-                                  None if batch.targets is None else batch.targets[:, :3])
+                                  None if batch.targets is None else batch.targets[:, :3],
+                                  None if batch.grasp_targets is None else batch.grasp_targets[:, :3], batch.grasp_sent)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
