@@ -92,7 +92,8 @@ class Eval(EvalSettings):
 
 @dataclass
 class EvalMerge:
-    """Join the summary JSONs of eval shards into one summary JSON and Markdown table."""
+    """Join the summary JSONs of eval shards, or of one policy's runs on other env ids and seeds,
+    into one summary JSON and Markdown table."""
 
     inputs: tyro.conf.Positional[tuple[Path, ...]]
     json: Path = Path("outputs/eval/merged.json")

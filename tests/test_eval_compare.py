@@ -10,7 +10,7 @@ import pytest
 from scipy.stats import multinomial
 
 from physmani_ms.cli import main
-from physmani_ms.eval.report import paired_difference_interval
+from physmani_ms.eval.report import merge_summaries, paired_comparison, paired_difference_interval
 
 
 def exact_coverage(n: int, probs: np.ndarray) -> float:
@@ -83,3 +83,27 @@ def test_compare_without_shared_seeds_is_one_line(tmp_path, capsys):
     assert main(["eval-compare", str(tmp_path / "a.json"), str(tmp_path / "bad.json"), "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "is not an eval summary JSON" in err
+
+
+def test_one_policys_runs_per_task_merge_into_the_comparison_of_one_run(tmp_path):
+    """Per-task summaries of each policy (other env ids and seeds, the same policy), joined by
+    ``merge_summaries`` (``eval-merge``), compare as the two summaries holding every episode;
+    another policy's summary is refused in one line."""
+    rng = np.random.default_rng(2)
+    seeds = {"A-v1": range(0, 10), "B-v1": range(5, 15)}
+    whole, merged = {}, {}
+    for name, p in (("a", 0.5), ("b", 0.3)):
+        results = {(env_id, seed): bool(rng.random() < p) for env_id, run in seeds.items() for seed in run}
+        whole[name] = summary(f"{name}.pt", results)
+        paths = []
+        for env_id, run in seeds.items():
+            part = summary(f"{name}.pt", {k: v for k, v in results.items() if k[0] == env_id})
+            part["settings"].update(env_ids=[env_id], seeds=f"{run.start}-{run.stop - 1}")
+            paths.append(tmp_path / f"{name}_{env_id}.json")
+            paths[-1].write_text(json.dumps(part))
+        merged[name] = merge_summaries(paths)
+    assert merged["a"]["settings"] == dict(policy="a.pt", env_ids=["A-v1", "B-v1"], seeds="0-9,5-14")
+    assert paired_comparison(merged["a"], merged["b"]) == paired_comparison(whole["a"], whole["b"])
+    with pytest.raises(ValueError, match="was evaluated with other settings than") as err:
+        merge_summaries([tmp_path / "a_A-v1.json", tmp_path / "b_B-v1.json"])
+    assert "\n" not in str(err.value)

@@ -297,7 +297,9 @@ class DemoDataset:
         ``step``, and what the reference predictors read (``policy/references.py``):
         ``tcp_previous`` [8] (the proprioception after step t - 1; at t = 0 that of step 0),
         ``last_gripper_open`` (the gripper command of step t; True at t = 0, the open start),
-        ``phase`` (keyposes reached by step t) and ``grasp_sent`` (a close command sent by step t)."""
+        ``phase`` (keyposes reached by step t) and ``grasp_sent`` (a close command sent by step t);
+        ``grasp_pose`` where the task's body to grasp is not its moving target (else
+        :meth:`__getitem__` gives it the ``target_pose``)."""
         task_dir, name, t = self.samples[index]
         with h5py.File(task_dir / "trajectory.h5", "r") as f:
             traj = f[name]
@@ -306,6 +308,7 @@ class DemoDataset:
             gripper_open = timed["gripper_open"][:]
             proprio = proprio_all[proprio_rows(t, self.query_every, self.history)]
             steps = traj["keyposes"]["step"][:]
+            grasp = _grasp_pose(traj, task_dir, name, t)
             if self.action == "chunk":
                 rows = np.minimum(np.arange(t, t + self.horizon), len(gripper_open) - 1)
                 label = dict(waypoints=np.concatenate(
@@ -316,25 +319,11 @@ class DemoDataset:
                 label = dict(next_keyposes=np.concatenate(
                     [kp["tcp_pose"][:][ahead], kp["gripper_open"][:][ahead, None].astype(np.float32)], axis=1),
                     keypose_offsets=(steps[ahead] - t).astype(np.int64))
+        label.update({} if grasp is None else dict(grasp_pose=grasp))
         return dict(label, proprio_history=proprio.astype(np.float32), env_id=task_dir.name, step=t,
                     tcp_previous=proprio_all[max(t - 1, 0)].astype(np.float32),
                     last_gripper_open=bool(gripper_open[t - 1]) if t > 0 else True,
                     phase=int(np.searchsorted(steps, t, side="right")), grasp_sent=bool(np.any(~gripper_open[:t])))
-
-    def grasp_pose(self, index: int, target_pose: np.ndarray) -> np.ndarray:
-        """The pose [7] at sample ``index``'s step of its task's body to grasp, from the recorded
-        ``env_states/actors/<body>``; ``target_pose`` where the task grasps its moving target."""
-        task_dir, name, t = self.samples[index]
-        before, after = BODIES[task_name(task_dir.name)]
-        if before == after:
-            return target_pose
-        path = task_dir / "trajectory.h5"
-        with h5py.File(path, "r") as f:
-            actors = f[name]["env_states/actors"]
-            if before not in actors:
-                raise ValueError(f"{str(path)!r} {name} records no actor {before!r}, the body to grasp; "
-                                 f"recorded: {sorted(actors)}")
-            return actors[before][t, :7].astype(np.float32)
 
     def __getitem__(self, index: int) -> dict:
         task_dir, name, t = self.samples[index]
@@ -346,5 +335,18 @@ class DemoDataset:
             sample["target_pose"] = obs["target_pose"][frame]
             sample.update(instruction=str(obs.attrs["instruction"]), seed=int(obs.attrs["seed"]),
                           target_id=int(obs.attrs["target_id"]))
-        sample["grasp_pose"] = self.grasp_pose(index, sample["target_pose"])
+        sample.setdefault("grasp_pose", sample["target_pose"])  # the task grasps its moving target
         return sample
+
+
+def _grasp_pose(traj: h5py.Group, task_dir: Path, name: str, t: int) -> np.ndarray | None:
+    """The pose [7] at step ``t`` of the task's body to grasp, from episode ``traj``'s recorded
+    ``env_states/actors/<body>``; None where the task grasps its moving target (``target_pose``)."""
+    before, after = BODIES[task_name(task_dir.name)]
+    if before == after:
+        return None
+    actors = traj["env_states/actors"]
+    if before not in actors:
+        raise ValueError(f"{str(task_dir / 'trajectory.h5')!r} {name} records no actor {before!r}, the body to "
+                         f"grasp; recorded: {sorted(actors)}")
+    return actors[before][t, :7].astype(np.float32)

@@ -126,27 +126,40 @@ def load_summary(path: Path) -> dict:
         raise ValueError(f"{str(path)!r} is not an eval summary JSON ({type(err).__name__})") from None
 
 
+MERGED_SETTINGS = ("shard", "env_ids", "seeds")
+"""Settings in which the summaries :func:`merge_summaries` joins may differ: the shards of one
+run, or one policy's runs over other env ids and seeds."""
+
+
 def merge_summaries(paths: list[Path]) -> dict:
-    """One summary from the shards' summary JSONs: the same settings (their shard aside), each
-    (env id, seed) once; a one-line ValueError naming the file that does not fit."""
+    """One summary from summary JSONs of one policy under the same settings, apart from
+    :data:`MERGED_SETTINGS`: the shards of a run, or runs on other env ids or seeds. Each (env id,
+    seed) appears once; ``env_ids`` and ``seeds`` are the inputs' joined, each once, in order. A
+    one-line ValueError names the file that does not fit."""
     if not paths:
         raise ValueError("no summary files to merge; give the shards' --json files")
-    settings, episodes = None, {}
+    settings, episodes, env_ids, seeds = None, {}, {}, {}
     for path in paths:
         summary = load_summary(path)
         try:
-            shard_settings = {k: v for k, v in summary["settings"].items() if k != "shard"}
+            shard_settings = {k: v for k, v in summary["settings"].items() if k not in MERGED_SETTINGS}
             shard_episodes = summary["episodes"]
         except (KeyError, TypeError) as err:
             raise ValueError(f"{str(path)!r} is not an eval summary JSON ({type(err).__name__})") from None
         if settings is not None and shard_settings != settings:
             raise ValueError(f"{str(path)!r} was evaluated with other settings than {str(paths[0])!r}")
         settings = shard_settings
+        env_ids.update(dict.fromkeys(summary["settings"].get("env_ids") or []))
+        seeds.update(dict.fromkeys([str(summary["settings"]["seeds"])] if "seeds" in summary["settings"] else []))
         for episode in shard_episodes:
             key = (episode["env_id"], episode["seed"])
             if key in episodes and episodes[key] != episode:
                 raise ValueError(f"{str(path)!r} has another result for {key[0]} seed {key[1]}")
             episodes[key] = episode
+    if env_ids:
+        settings["env_ids"] = list(env_ids)
+    if seeds:
+        settings["seeds"] = ",".join(seeds)
     return summarize(settings, list(episodes.values()))
 
 

@@ -243,13 +243,12 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
             if config.augment_yaw or config.augment_shift:
                 motions = draw_motions(config.batch_size, config.augment_yaw, config.augment_shift, generator)
                 centre = tuple(sum(bounds) / 2 for bounds in config.workspace[:2])
-                bodies = None if batch.targets is None else torch.stack(
-                    [batch.targets, batch.targets if batch.grasp_targets is None else batch.grasp_targets], dim=1)
+                labelled = [k for k in ("targets", "grasp_targets") if getattr(batch, k) is not None]
                 batch.obs, batch.waypoints, bodies = apply_motions(
-                    batch.obs, batch.waypoints, {k: v[rows] for k, v in motions.items()}, centre, bodies)
-                if bodies is not None:
-                    batch.targets = bodies[:, 0]
-                    batch.grasp_targets = None if batch.grasp_targets is None else bodies[:, 1]
+                    batch.obs, batch.waypoints, {k: v[rows] for k, v in motions.items()}, centre,
+                    torch.stack([getattr(batch, k) for k in labelled], dim=1) if labelled else None)
+                for i, k in enumerate(labelled):
+                    setattr(batch, k, bodies[:, i])
             model.train()
             set_learning_rate(optimizer, step, config.warmup_steps)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
