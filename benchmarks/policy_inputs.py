@@ -19,8 +19,9 @@ samples and waypoints, and at waypoints 1 / 8 / last) and rotation (deg) per che
 for a checkpoint with the target probe (``target_weight``), also how far its located target is
 from the target's recorded position on the samples as recorded (median and 90th percentile, cm);
 with ``phase_origin``, also how far its origin (the located body its predicted phase picks) is
-from the recorded pose of the body the true phase acts on, and the share of samples whose phase
-it predicts right.
+from the recorded pose of the body the true phase acts on, the share of samples whose phase
+it predicts right, and on the samples before the grasp how far its located body to grasp is from
+that body's recorded pose.
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ def errors(model: ActionPolicy, data: Path, env_id: str, batch_size: int = 8) ->
     steps = np.array([dataset.samples[i][2] for i in indices])
     partner = partners(episodes, steps)
     generators = {case: torch.Generator().manual_seed(VAL_SEED) for case in CASES}  # each case's noise as validation's
-    predicted, truth, probe, origin, phase = {case: [] for case in CASES}, [], [], [], []
+    predicted, truth, probe, origin, phase, grasp = {case: [] for case in CASES}, [], [], [], [], []
     for first in tqdm(range(0, len(indices), batch_size), desc="val batches", leave=False):
         rows = list(range(first, min(first + batch_size, len(indices))))
         batch = make_batch(dataset, [indices[r] for r in rows], torch.device("cpu"), config)
@@ -89,6 +90,8 @@ def errors(model: ActionPolicy, data: Path, env_id: str, batch_size: int = 8) ->
                     body = torch.where(batch.grasp_sent[:, None], batch.targets[:, :3], batch.grasp_targets[:, :3])
                     origin.append(100 * (ctx["origin"] - body).norm(dim=-1).numpy())
                     phase.append(((ctx["phase_logit"] > 0) == batch.grasp_sent).numpy())
+                    before = ~batch.grasp_sent
+                    grasp.append(100 * (ctx["grasp"][before] - batch.grasp_targets[before, :3]).norm(dim=-1).numpy())
         for case in CASES:
             obs = replaced(batch.obs.select(list(range(len(rows)))), case, other)
             waypoints, _ = model.select_action(obs, batch.instructions, generators[case])
@@ -101,6 +104,9 @@ def errors(model: ActionPolicy, data: Path, env_id: str, batch_size: int = 8) ->
         distances = np.concatenate(origin)
         located.update(origin_median_cm=float(np.median(distances)), origin_p90_cm=float(np.percentile(distances, 90)),
                        phase_accuracy=float(np.concatenate(phase).mean()))
+        distances = np.concatenate(grasp)
+        located.update(grasp_samples=len(distances), grasp_median_cm=float(np.median(distances)),
+                       grasp_p90_cm=float(np.percentile(distances, 90)))
     return {case: waypoint_errors(np.concatenate(predicted[case]), np.concatenate(truth)) for case in CASES}, located
 
 
@@ -127,8 +133,10 @@ def main() -> None:
         lines += [f"| {name} | {p['median_cm']:.2f} cm | {p['p90_cm']:.2f} cm |" for name, p in probes.items()]
     phased = {name: p for name, p in probes.items() if "origin_median_cm" in p}
     if phased:
-        lines += ["", "| checkpoint | origin to the phase's body: median | 90th percentile | phase right |", "|---|---|---|---|"]
-        lines += [f"| {name} | {p['origin_median_cm']:.2f} cm | {p['origin_p90_cm']:.2f} cm | {100 * p['phase_accuracy']:.0f}% |"
+        lines += ["", "| checkpoint | origin to the phase's body: median | 90th percentile | phase right "
+                  "| before the grasp: located body to grasp, median | 90th percentile | samples |", "|---|---|---|---|---|---|---|"]
+        lines += [f"| {name} | {p['origin_median_cm']:.2f} cm | {p['origin_p90_cm']:.2f} cm | {100 * p['phase_accuracy']:.0f}% "
+                  f"| {p['grasp_median_cm']:.2f} cm | {p['grasp_p90_cm']:.2f} cm | {p['grasp_samples']} |"
                   for name, p in phased.items()]
     write_report(args.out, "policy_inputs", dict(policy=[str(p) for p in args.policy], data=str(args.data),
                                                  env_id=args.env_id, machine=machine(), rows=rows, probes=probes),

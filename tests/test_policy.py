@@ -183,7 +183,7 @@ def test_scene_tokens_sit_at_the_mean_of_their_pixels_points(dataset, stride):
     config = policy_config("small", token_stride=stride, **TINY)
     batch = make_batch(demo_split(config, dataset, "train", [ENV_ID], None), [0, 1], torch.device("cpu"))
     with torch.no_grad():
-        _, pos, mask, _, _ = ActionPolicy(config).encode_scene(batch.obs, batch.instructions)
+        _, pos, mask, _, _, _ = ActionPolicy(config).encode_scene(batch.obs, batch.instructions)
     xyz, valid = batch.obs.xyz.double().numpy(), batch.obs.valid.numpy()
     b, cameras, height, width, _ = xyz.shape
     expected_pos, expected_mask = [], []

@@ -1,8 +1,10 @@
 """The per-phase origin (``phase_origin``) on an Insert Peg demo, whose body to grasp (the ring)
 is not its moving target (the peg): the samples' ``grasp_pose`` against the ring's pose in a fresh
 env set to the recorded state; the origin against a float64 loop over the tokens for the grasp
-probe, switched by the phase given or by the phase logit's sign; and training: the probes and the
-phase logit learn from their own losses only, and fit a batch."""
+probe, switched by the phase given or by the phase logit's sign, and on ``probe_stride``'s finer
+cells against a float64 loop over the pixels; and training: the probes and the phase logit learn
+from their own losses only (with ``grasp_probe_before``, the grasp probe from the samples before
+the grasp only), and fit a batch."""
 
 import h5py
 import numpy as np
@@ -84,10 +86,61 @@ def test_the_origin_is_the_phase_body_located_by_its_own_probe(batch):
             torch.testing.assert_close(ctx["origin"], ctx[body])
 
 
-def test_probes_and_phase_learn_from_their_own_losses_and_fit_a_batch(batch):
+def _cells(xyz, valid, stride):
+    """The float64 loop: per camera and ``stride`` x ``stride`` pixel cell (row-major), the mean of
+    its valid pixels' points and whether it has any."""
+    cameras, height, width = valid.shape
+    positions, masks = [], []
+    for camera in range(cameras):
+        for y in range(0, height, stride):
+            for x in range(0, width, stride):
+                inside = valid[camera, y:y + stride, x:x + stride]
+                points = xyz[camera, y:y + stride, x:x + stride][inside]
+                positions.append(points.mean(0) if len(points) else np.zeros(3))
+                masks.append(len(points) > 0)
+    return np.array(positions), np.array(masks)
+
+
+def test_a_finer_probe_grid_locates_on_pixel_cells(batch):
+    """``probe_stride=4``: each 4 px cell's features are its 8 px token's plus the 1x1 lateral of
+    the encoder's stride-4 stage (here set off zero), its position its valid pixels' mean point."""
     _, b = batch
     torch.manual_seed(0)
-    model = ActionPolicy(policy_config("small", **FLAGS, **TINY)).train()
+    config = policy_config("small", **FLAGS, **TINY, probe_stride=4)
+    model = ActionPolicy(config).eval()
+    assert float(model.probe_lateral.weight.abs().max()) == 0.0  # starts on the tokens' features
+    model.requires_grad_(False)
+    with torch.no_grad():
+        model.probe_lateral.weight.normal_(0, 0.5)
+        model.probe_lateral.bias.normal_(0, 0.5)
+        ctx = model.context(b.obs, b.instructions, b.grasp_sent)
+        cams, height, width = b.obs.rgb.shape[1:4]
+        rgb = b.obs.rgb.reshape(-1, height, width, 3).permute(0, 3, 1, 2).contiguous().float() / 255
+        stage = model.encoder.features_and_stages(rgb)[1][1].double().numpy()  # [B*C, w1, H/4, W/4]
+    lateral_w = model.probe_lateral.weight[:, :, 0, 0].double().numpy()
+    lateral_b = model.probe_lateral.bias.double().numpy()
+    tokens = ctx["tokens"].double().numpy()
+    h8, w8 = height // 8, width // 8
+    for row in range(len(b.instructions)):
+        pos, mask = _cells(b.obs.xyz[row].double().numpy(), b.obs.valid[row].numpy(), 4)
+        features = []
+        for camera in range(cams):
+            for y in range(height // 4):
+                for x in range(width // 4):
+                    token = tokens[row, camera * h8 * w8 + (y // 2) * w8 + x // 2]
+                    features.append(token + lateral_w @ stage[row * cams + camera, :, y, x] + lateral_b)
+        features = np.array(features)
+        grasp = _softmax_location(features, pos, mask, model.grasp_key, model.grasp_query, config.dim)
+        target = _softmax_location(features, pos, mask, model.target_key, model.target_query, config.dim)
+        np.testing.assert_allclose(ctx["grasp"][row].numpy(), grasp, atol=1e-5)
+        np.testing.assert_allclose(ctx["target"][row].numpy(), target, atol=1e-5)
+
+
+@pytest.mark.parametrize("probe_stride", [0, 4])
+def test_probes_and_phase_learn_from_their_own_losses_and_fit_a_batch(batch, probe_stride):
+    _, b = batch
+    torch.manual_seed(0)
+    model = ActionPolicy(policy_config("small", **FLAGS, **TINY, probe_stride=probe_stride)).train()
     noise = lambda: model.draw_noise(len(b.instructions), torch.Generator().manual_seed(0))  # noqa: E731
     # the action loss alone (no body labels) trains neither probe
     loss, parts = model(b.obs, b.instructions, b.waypoints, noise(), grasp_sent=b.grasp_sent)
@@ -120,3 +173,33 @@ def test_phase_origin_without_target_actions_is_one_line(tmp_path, capsys):
     assert main(["train", "--set", "phase_origin=true", "--out", str(tmp_path / "run")]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "phase_origin needs target_actions; invalid target_actions False" in err
+
+
+def test_the_grasp_probe_before_the_grasp_learns_on_those_samples_only(batch):
+    """``grasp_probe_before``: the grasp loss is the mean L1 (per axis) of the located ring over the
+    samples before the grasp; the labels after it do not change it."""
+    _, b = batch
+    torch.manual_seed(0)
+    model = ActionPolicy(policy_config("small", **FLAGS, **TINY, grasp_probe_before=True)).eval()
+    noise = model.draw_noise(len(b.instructions), torch.Generator().manual_seed(0))
+    labels = b.grasp_targets[:, :3].clone()
+    with torch.no_grad():
+        located = model.context(b.obs, b.instructions, b.grasp_sent)["grasp"].double().numpy()
+        _, parts = model(b.obs, b.instructions, b.waypoints, noise, None, b.targets[:, :3], labels, b.grasp_sent)
+        labels[b.grasp_sent] += 1.0  # a metre off, after the grasp only
+        _, moved = model(b.obs, b.instructions, b.waypoints, noise, None, b.targets[:, :3], labels, b.grasp_sent)
+    before = ~b.grasp_sent.numpy()
+    expected = np.abs(located[before] - b.grasp_targets[before, :3].double().numpy()).mean()
+    assert parts["grasp"] == pytest.approx(expected, rel=1e-5)
+    assert moved["grasp"] == pytest.approx(parts["grasp"], rel=1e-6)
+
+
+@pytest.mark.parametrize("flags, bad", [
+    (["grasp_probe_before=true"], "grasp_probe_before needs phase_origin"),
+    (["target_weight=30", "probe_stride=3"], "invalid probe_stride 3"),
+    (["probe_stride=4"], "invalid probe_stride 4 (token_stride 8, target_weight 0.0"),
+])
+def test_a_bad_probe_setting_is_one_line(tmp_path, capsys, flags, bad):
+    assert main(["train", "--set", *flags, "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and bad in err and "allowed: " in err

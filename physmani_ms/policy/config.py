@@ -22,6 +22,8 @@ OFFSET_SCALE = 50.0
 """Steps: the keypose protocol's step offset is predicted divided by this."""
 DYNAMICS = ("none", "oracle", "world_model")
 TOKEN_STRIDES = (4, 8)
+PROBE_STRIDES = (2, 4)
+"""``probe_stride``s finer than the scene tokens: the ResNet encoder's stages at strides 2 and 4."""
 
 
 @dataclass(frozen=True)
@@ -130,6 +132,16 @@ class PolicyConfig:
     ``target_weight`` on the samples' ``grasp_pose``) locates the body to grasp, and a phase logit
     (BCE on the samples' ``grasp_sent``) from the proprioception condition and the finger
     opening picks one: the true phase in training, the logit's (> 0: after the grasp) at inference."""
+    grasp_probe_before: bool = False
+    """With ``phase_origin``: the grasp probe's loss on the samples before the grasp only, where it
+    is the origin (after it the body is in the hand, so a probe trained there too may learn to look
+    at the gripper); the moving target's probe keeps every sample."""
+    probe_stride: int = 0
+    """With ``target_weight``: pixels per cell of the grid the probes locate on, 2 or 4 (the
+    ResNet encoder at ``token_stride`` 8 only), or 0: the scene tokens themselves. A cell's
+    features are its scene token's (after language and dynamics) plus a zero-initialised 1x1
+    conv of the encoder's stage at that stride, and its position the mean of its valid pixels'
+    points; a stride-8 token is about 7 cm wide at the table, a ball or a piece of rubbish 4-5 cm."""
     velocity_dropout: float = 0.15
     """Share of training samples whose velocities are zeroed (PhysMani's whole-sample dropout)."""
     inherited_lr_scale: float = 0.1
@@ -169,9 +181,17 @@ class PolicyConfig:
             raise ValueError(f"target_actions needs the target probe and relative actions; invalid target_weight "
                              f"{self.target_weight} / relative_actions {self.relative_actions}; allowed: "
                              "target_weight > 0 and relative_actions=true")
+        if self.grasp_probe_before and not self.phase_origin:
+            raise ValueError("grasp_probe_before needs phase_origin; invalid phase_origin False; "
+                             "allowed: phase_origin=true with grasp_probe_before")
         if self.phase_origin and not self.target_actions:
             raise ValueError(f"phase_origin needs target_actions; invalid target_actions {self.target_actions}; "
                              "allowed: target_actions=true with phase_origin")
+        if self.probe_stride and (self.probe_stride not in PROBE_STRIDES or self.token_stride != 8
+                                  or self.clip_weights is not None or self.target_weight <= 0):
+            raise ValueError(f"invalid probe_stride {self.probe_stride} (token_stride {self.token_stride}, target_weight "
+                             f"{self.target_weight}, clip_weights {self.clip_weights!r}); allowed: 0, or "
+                             f"{' or '.join(map(str, PROBE_STRIDES))} with token_stride 8, target_weight > 0 and no clip_weights")
         if self.clip_vocab is not None and self.clip_weights is None:
             raise ValueError(f"clip_vocab {self.clip_vocab!r} needs clip_weights, the checkpoint with the text weights")
         if self.dim % self.heads or self.dim % 6 or (self.dim // 6) % 2:

@@ -43,7 +43,7 @@ from torch import nn
 
 from physmani_ms.data.instructions import PARAPHRASES
 from physmani_ms.policy import clip
-from physmani_ms.policy.config import OFFSET_SCALE, PolicyConfig
+from physmani_ms.policy.config import OFFSET_SCALE, PROBE_STRIDES, PolicyConfig
 from physmani_ms.policy.future_aware import FutureAwareModule
 from physmani_ms.policy.heads import Generators, make_head
 from physmani_ms.policy.layers import AttentionLayer, density_sample, sinusoids
@@ -92,6 +92,10 @@ class ImageEncoder(nn.Module):
 
     def forward(self, rgb: torch.Tensor) -> torch.Tensor:
         """[N, 3, H, W] in [0, 1] -> [N, D, H/s, W/s] at the stride s."""
+        return self.features_and_stages(rgb)[0]
+
+    def features_and_stages(self, rgb: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """:meth:`forward`'s features, and the four stages' outputs (strides 2, 4, 8, 16)."""
         x = (rgb - 0.5) / 0.5
         outs = []
         for stage in self.stages:
@@ -101,7 +105,17 @@ class ImageEncoder(nn.Module):
         features = self.lateral8(outs[2]) + up(self.lateral16(outs[3]), outs[2])
         if self.lateral4 is not None:
             features = self.lateral4(outs[1]) + up(features, outs[1])
-        return self.smooth(features)
+        return self.smooth(features), outs
+
+
+def _cell_positions(xyz: torch.Tensor, valid: torch.Tensor, stride: int, b: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per ``stride`` x ``stride`` pixel cell of each camera: the mean of its valid pixels'
+    points [B, C*h*w, 3] (world m) and whether it has any [B, C*h*w], from ``xyz`` [B*C, 3, H, W]
+    (zero where invalid) and ``valid`` [B*C, 1, H, W]."""
+    count = nn.functional.avg_pool2d(valid, stride)  # share of valid pixels per cell
+    pos = nn.functional.avg_pool2d(xyz, stride) / count.clamp_min(1e-6)
+    pos = pos.reshape(b, -1, 3, pos.shape[-2] * pos.shape[-1]).permute(0, 1, 3, 2).reshape(b, -1, 3)
+    return pos, count.reshape(b, -1) > 0
 
 
 def _mlp(cin: int, dim: int, cout: int) -> nn.Sequential:
@@ -151,6 +165,12 @@ class ActionPolicy(nn.Module):
         self.grasp_query = nn.Parameter(torch.randn(d) * 0.02) if config.phase_origin else None
         self.grasp_key = nn.Linear(d, d) if config.phase_origin else None
         self.phase_out = _mlp(d + 1, d, 1) if config.phase_origin else None
+        self.probe_lateral = None
+        if config.probe_stride:
+            stage_channels = config.encoder_widths[PROBE_STRIDES.index(config.probe_stride)]
+            self.probe_lateral = nn.Conv2d(stage_channels, d, 1)
+            nn.init.zeros_(self.probe_lateral.weight)  # the probes start on their scene tokens' features
+            nn.init.zeros_(self.probe_lateral.bias)
         self.head = make_head(config)
         lo, hi = torch.tensor(config.workspace, dtype=torch.float32).unbind(-1)
         self.register_buffer("workspace_lo", lo, persistent=False)
@@ -190,20 +210,21 @@ class ActionPolicy(nn.Module):
 
     # ---------------------------------------------------------------- trunk
     def encode_scene(self, obs: PolicyObservation, instructions: list[str]):
-        """Scene tokens [B, N, D] with positions [B, N, 3] and mask; language tokens and mask."""
+        """Scene tokens [B, N, D] with positions [B, N, 3] and mask; language tokens and mask; and
+        the probes' grid (``probe_stride``): its features [B, M, D], positions and mask, or the
+        scene tokens' own where ``probe_stride`` is 0."""
         b, c, hh, ww, _ = obs.rgb.shape
         # contiguous: this CPU torch build aborts in the conv backward on a channels-last input
         rgb = obs.rgb.reshape(b * c, hh, ww, 3).permute(0, 3, 1, 2).contiguous().float() / 255
-        feats = self.encoder(rgb)  # [B*C, D, h, w]
+        if self.probe_lateral is None:
+            feats = self.encoder(rgb)  # [B*C, D, h, w]
+        else:
+            feats, stages = self.encoder.features_and_stages(rgb)
         d, h, w = feats.shape[1:]
         tokens = feats.reshape(b, c, d, h * w).permute(0, 1, 3, 2).reshape(b, c * h * w, d)
         valid = obs.valid.reshape(b * c, 1, hh, ww).float()
         xyz = obs.xyz.reshape(b * c, hh, ww, 3).permute(0, 3, 1, 2) * valid
-        stride = self.config.token_stride
-        count = nn.functional.avg_pool2d(valid, stride)  # share of valid pixels per token
-        pos = nn.functional.avg_pool2d(xyz, stride) / count.clamp_min(1e-6)
-        pos = pos.reshape(b, c, 3, h * w).permute(0, 1, 3, 2).reshape(b, c * h * w, 3)
-        mask = (count.reshape(b, c * h * w) > 0)
+        pos, mask = _cell_positions(xyz, valid, self.config.token_stride, b)
         if self.position_in is not None:
             tokens = tokens + self.position_in(self.normalize_position(pos)) * mask[..., None]
         language, lang_mask = self.encode_language(instructions, tokens.device)
@@ -214,7 +235,14 @@ class ActionPolicy(nn.Module):
                 raise ValueError(f"this policy (dynamics={self.config.dynamics!r}) needs the observation's "
                                  "gaussians and components; none were given")
             tokens = tokens + self.future(pos, obs.gaussians, obs.components) * mask[..., None]
-        return tokens, pos, mask, language, lang_mask
+        probe = (tokens, pos, mask)
+        if self.probe_lateral is not None:
+            fine = stages[PROBE_STRIDES.index(self.config.probe_stride)]
+            grid = tokens.reshape(b * c, h, w, d).permute(0, 3, 1, 2)
+            grid = nn.functional.interpolate(grid, size=fine.shape[-2:], mode="nearest") + self.probe_lateral(fine)
+            probe_pos, probe_mask = _cell_positions(xyz, valid, self.config.probe_stride, b)
+            probe = (grid.reshape(b, c, d, -1).permute(0, 1, 3, 2).reshape(b, -1, d), probe_pos, probe_mask)
+        return tokens, pos, mask, language, lang_mask, probe
 
     def encode_language(self, instructions: list[str], device) -> tuple[torch.Tensor, torch.Tensor]:
         """Language tokens [B, L, D] and mask [B, L]: CLIP text through a linear map, or the
@@ -237,7 +265,7 @@ class ActionPolicy(nn.Module):
         With ``phase_origin`` it also holds ``grasp`` [B, 3], the located body to grasp, and
         ``phase_logit`` [B] (> 0: after the grasp), and the origin is ``grasp`` or ``target`` by
         ``after_grasp`` [B] bool where given (training: the true phase), else by the logit."""
-        tokens, pos, mask, language, lang_mask = self.encode_scene(obs, instructions)
+        tokens, pos, mask, language, lang_mask, probe = self.encode_scene(obs, instructions)
         b = tokens.shape[0]
         proprio = obs.proprio
         rows = proprio[:, -3:] if proprio.shape[1] >= 3 else proprio[:, :1].expand(b, 3, -1)
@@ -255,7 +283,7 @@ class ActionPolicy(nn.Module):
         gather = lambda t_: torch.gather(t_, 1, keep[..., None].expand(-1, -1, t_.shape[-1]))  # noqa: E731
         ctx = dict(tokens=tokens, pos=pos, mask=mask, language=language, lang_mask=lang_mask,
                    condition=embedding, tcp=proprio[:, -1, :7], sampled=gather(tokens), sampled_pos=gather(pos),
-                   sampled_mask=torch.gather(mask, 1, keep))
+                   sampled_mask=torch.gather(mask, 1, keep), probe=probe)
         ctx["origin"] = ctx["tcp"][:, :3]
         if self.target_in is not None or self.config.target_actions:
             ctx["target"] = self.locate_target(ctx)
@@ -317,11 +345,13 @@ class ActionPolicy(nn.Module):
         return self._locate(ctx, self.target_key, self.target_query)
 
     def _locate(self, ctx: dict, key: nn.Linear, query: torch.Tensor) -> torch.Tensor:
-        """Position [B, 3] (world m): the valid scene tokens' positions weighted by the softmax of
-        their ``key``s against ``query``."""
-        scores = key(ctx["tokens"]) @ query / self.config.dim ** 0.5
-        weights = scores.masked_fill(~ctx["mask"], float("-inf")).softmax(dim=1)
-        return (weights[..., None] * ctx["pos"]).sum(dim=1)
+        """Position [B, 3] (world m): the valid cells' positions of the probes' grid (``ctx["probe"]``:
+        the scene tokens, or the ``probe_stride`` grid) weighted by the softmax of their ``key``s
+        against ``query``."""
+        tokens, pos, mask = ctx["probe"]
+        scores = key(tokens) @ query / self.config.dim ** 0.5
+        weights = scores.masked_fill(~mask, float("-inf")).softmax(dim=1)
+        return (weights[..., None] * pos).sum(dim=1)
 
     def forward(self, obs: PolicyObservation, instructions: list[str], waypoints: torch.Tensor,
                 noise: dict[str, torch.Tensor], offsets: torch.Tensor | None = None,
@@ -332,7 +362,7 @@ class ActionPolicy(nn.Module):
         velocity components); with ``config.target_weight`` and ``target_position`` [B, 3] (world
         m), the auxiliary target loss too (``target``, m); with ``phase_origin``, the body to
         grasp's ``grasp_position`` [B, 3] (world m; its probe's loss, ``grasp``, m, weighted as
-        ``target``) and ``grasp_sent`` [B] bool (the phase: the origin's choice and the ``phase``
+        ``target``; with ``grasp_probe_before``, over the samples before the grasp) and ``grasp_sent`` [B] bool (the phase: the origin's choice and the ``phase``
         BCE). Returns (loss, its parts). The forward pass, so that DDP syncs its gradients."""
         if obs.components is not None:
             keep = noise["keep"].float().to(obs.components.device)
@@ -354,7 +384,12 @@ class ActionPolicy(nn.Module):
             parts["target"] = (located - target_position).abs().mean()
             total = total + self.config.target_weight * parts["target"]
         if self.config.phase_origin and grasp_position is not None:
-            parts["grasp"] = (ctx["grasp"] - grasp_position).abs().mean()
+            error = (ctx["grasp"] - grasp_position).abs().mean(dim=-1)
+            if self.config.grasp_probe_before and grasp_sent is not None:
+                before = (~grasp_sent.to(torch.bool)).float()
+                parts["grasp"] = (error * before).sum() / before.sum().clamp_min(1)  # 0 in a batch after the grasp
+            else:
+                parts["grasp"] = error.mean()
             total = total + self.config.target_weight * parts["grasp"]
         if self.config.phase_origin and grasp_sent is not None:
             parts["phase"] = nn.functional.binary_cross_entropy_with_logits(ctx["phase_logit"], grasp_sent.float())

@@ -55,6 +55,9 @@ from physmani_ms.policy.validation import (VAL_SEED, draw_samples, policy_predic
 SEED = 0
 KEEP_CHECKPOINTS = 5  # the paper's protocol reads the last 5
 REFERENCE_TRAIN_SAMPLES = 4096
+STAGE2_ADDS = ("future.", "probe_lateral.")
+"""What stage 2 may add to its stage-1 backbone, new at lr: the future-aware module, and
+``probe_stride``'s zero-initialised lateral (its probes then start as the backbone's)."""
 """Train samples (drawn uniformly) the reference predictors' means are fitted on."""
 
 
@@ -170,7 +173,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
     train splits join ``data``'s (a DAgger collection, ``data/dagger.py``); validation stays on
     ``data``'s val split. ``init``: stage 2, start from a stage-1
     (``dynamics="none"``) checkpoint's weights, with the inherited parameters at
-    ``inherited_lr_scale`` x lr and the future-aware module's at lr (with ``dynamics="none"``:
+    ``inherited_lr_scale`` x lr and those it adds (:data:`STAGE2_ADDS`) at lr (with ``dynamics="none"``:
     the backbone fine-tuned alone, a control). ``episodes``: the first
     (train, val) episodes per task of those splits (None: all). ``stop_after`` ends the run after
     that many steps of this call (a stand-in for a killed run, for tests)."""
@@ -197,7 +200,7 @@ def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resum
             raise ValueError(f"--init {str(init)!r}: stage 2 starts from a dynamics='none' backbone; "
                              f"it is dynamics={stage1['config']['dynamics']!r}")
         missing, unexpected = model.load_state_dict(stage1["model"], strict=False)
-        if unexpected or any(not k.startswith("future.") for k in missing):
+        if unexpected or any(not k.startswith(STAGE2_ADDS) for k in missing):
             raise ValueError(f"--init {str(init)!r} is a backbone of another shape (dim, layers); train it with this preset")
         inherited = set(stage1["model"])
     net = ranks.wrap(model)
