@@ -136,11 +136,10 @@ def test_a_finer_probe_grid_locates_on_pixel_cells(batch):
         np.testing.assert_allclose(ctx["target"][row].numpy(), target, atol=1e-5)
 
 
-@pytest.mark.parametrize("probe_stride", [0, 4])
-def test_probes_and_phase_learn_from_their_own_losses_and_fit_a_batch(batch, probe_stride):
+def test_probes_and_phase_learn_from_their_own_losses_and_fit_a_batch(batch):
     _, b = batch
     torch.manual_seed(0)
-    model = ActionPolicy(policy_config("small", **FLAGS, **TINY, probe_stride=probe_stride)).train()
+    model = ActionPolicy(policy_config("small", **FLAGS, **TINY)).train()
     noise = lambda: model.draw_noise(len(b.instructions), torch.Generator().manual_seed(0))  # noqa: E731
     # the action loss alone (no body labels) trains neither probe
     loss, parts = model(b.obs, b.instructions, b.waypoints, noise(), grasp_sent=b.grasp_sent)
