@@ -8,7 +8,8 @@ analysis only). Up to the policy's first close command:
 
 - ``located``: how far its located body to grasp (``phase_origin``: the grasp probe; else the
   target probe) is from that body's position (cm; the median over the queries, and each);
-- ``phase``: the queries whose phase logit says "after the grasp" (``phase_origin`` only);
+- ``after_grasp_queries``: the queries whose phase logit says "after the grasp" (``phase_origin``
+  only);
 - ``planned``: the waypoint the loop executed with its first close command (from the chunk of
   the last query before it), against the expert's first close (cm; the body to grasp has not
   moved yet on the tasks whose two bodies (``BODIES``) differ, the only ones taken, so the
@@ -69,7 +70,7 @@ class TracedPolicy(CheckpointPolicy):
 
     def reset(self, seeds, env_id):
         super().reset(seeds, env_id)
-        self.grasped, self.target = BODIES[task_name(env_id)]
+        self.grasped = BODIES[task_name(env_id)][0]
         self.trace = []
 
     def query(self, task, obs, env_ids, step, proprio):
@@ -161,10 +162,9 @@ def main() -> None:
             seeds = parse_seeds(args.seeds)
         jobs += [(env_id, seed) for seed in seeds]
     settings = EvalSettings(policy=args.policy)
-    episodes = []
-    for env_id, seed in tqdm(jobs, desc="grasp_approach"):
-        policy = TracedPolicy(args.policy, env_id)
-        episodes.append(episode(policy, settings, env_id, seed))
+    policies = {env_id: TracedPolicy(args.policy, env_id) for env_id in args.env_ids}  # reset per episode
+    episodes = [episode(policies[env_id], settings, env_id, seed)
+                for env_id, seed in tqdm(jobs, desc="grasp_approach")]
     per_id = {env_id: summary([e for e in episodes if e["env_id"] == env_id]) for env_id in args.env_ids}
     rows = ["| id | successes | closed | located (cm) | planned close to the expert's | horizontal | vertical "
             "| executed close to the expert's | executed to planned | expert's close to the body |",

@@ -362,8 +362,8 @@ class ActionPolicy(nn.Module):
         velocity components); with ``config.target_weight`` and ``target_position`` [B, 3] (world
         m), the auxiliary target loss too (``target``, m); with ``phase_origin``, the body to
         grasp's ``grasp_position`` [B, 3] (world m; its probe's loss, ``grasp``, m, weighted as
-        ``target``; with ``grasp_probe_before``, over the samples before the grasp) and ``grasp_sent`` [B] bool (the phase: the origin's choice and the ``phase``
-        BCE). Returns (loss, its parts). The forward pass, so that DDP syncs its gradients."""
+        ``target``; with ``grasp_probe_before``, over the samples before the grasp) and
+        ``grasp_sent`` [B] bool (the phase: the origin's choice and the ``phase`` BCE). Returns (loss, its parts). The forward pass, so that DDP syncs its gradients."""
         if obs.components is not None:
             keep = noise["keep"].float().to(obs.components.device)
             obs = PolicyObservation(**{**obs.__dict__, "components": obs.components * keep[:, None, None]})

@@ -55,10 +55,10 @@ from physmani_ms.policy.validation import (VAL_SEED, draw_samples, policy_predic
 SEED = 0
 KEEP_CHECKPOINTS = 5  # the paper's protocol reads the last 5
 REFERENCE_TRAIN_SAMPLES = 4096
+"""Train samples (drawn uniformly) the reference predictors' means are fitted on."""
 STAGE2_ADDS = ("future.", "probe_lateral.")
 """What stage 2 may add to its stage-1 backbone, new at lr: the future-aware module, and
 ``probe_stride``'s zero-initialised lateral (its probes then start as the backbone's)."""
-"""Train samples (drawn uniformly) the reference predictors' means are fitted on."""
 
 
 @dataclass
