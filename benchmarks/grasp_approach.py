@@ -74,17 +74,8 @@ class TracedPolicy(CheckpointPolicy):
         self.trace = []
 
     def query(self, task, obs, env_ids, step, proprio):
-        captured, context = {}, self.model.context
-
-        def traced(*args, **kwargs):
-            captured.update(context(*args, **kwargs))
-            return captured
-
-        self.model.context = traced
-        try:
-            actions = super().query(task, obs, env_ids, step, proprio)
-        finally:
-            del self.model.context
+        actions = super().query(task, obs, env_ids, step, proprio)
+        captured = self.last_context
         located = captured["grasp"] if "grasp" in captured else captured["target"]
         body = getattr(task, self.grasped).pose.p[0].cpu().numpy().astype(np.float64)
         action = actions[0]

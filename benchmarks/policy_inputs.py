@@ -82,20 +82,20 @@ def errors(model: ActionPolicy, data: Path, env_id: str, batch_size: int = 8) ->
         batch = make_batch(dataset, [indices[r] for r in rows], torch.device("cpu"), config)
         other = make_batch(dataset, [indices[partner[r]] for r in rows], torch.device("cpu"), config).obs
         truth.append(batch.waypoints.numpy())
-        if model.target_query is not None:
-            with torch.no_grad():
-                ctx = model.context(batch.obs, batch.instructions)
-                probe.append(100 * (model.locate_target(ctx) - batch.targets[:, :3]).norm(dim=-1).numpy())
-                if config.phase_origin:
-                    body = torch.where(batch.grasp_sent[:, None], batch.targets[:, :3], batch.grasp_targets[:, :3])
-                    origin.append(100 * (ctx["origin"] - body).norm(dim=-1).numpy())
-                    phase.append(((ctx["phase_logit"] > 0) == batch.grasp_sent).numpy())
-                    before = ~batch.grasp_sent
-                    grasp.append(100 * (ctx["grasp"][before] - batch.grasp_targets[before, :3]).norm(dim=-1).numpy())
         for case in CASES:
             obs = replaced(batch.obs.select(list(range(len(rows)))), case, other)
-            waypoints, _ = model.select_action(obs, batch.instructions, generators[case])
+            waypoints, _, ctx = model.select_action_with_context(obs, batch.instructions, generators[case])
             predicted[case].append(waypoints.numpy())
+            if case != "as recorded" or model.target_query is None:
+                continue
+            with torch.no_grad():
+                probe.append(100 * (model.locate_target(ctx) - batch.targets[:, :3]).norm(dim=-1).numpy())
+            if config.phase_origin:
+                body = torch.where(batch.grasp_sent[:, None], batch.targets[:, :3], batch.grasp_targets[:, :3])
+                origin.append(100 * (ctx["origin"] - body).norm(dim=-1).numpy())
+                phase.append(((ctx["phase_logit"] > 0) == batch.grasp_sent).numpy())
+                before = ~batch.grasp_sent
+                grasp.append(100 * (ctx["grasp"][before] - batch.grasp_targets[before, :3]).norm(dim=-1).numpy())
     located = None
     if probe:
         distances = np.concatenate(probe)

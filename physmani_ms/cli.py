@@ -147,8 +147,9 @@ class Train:
     """Dataset root (physmani-ms collect --out), with observations.h5 keyframes."""
     env_ids: tuple[str, ...] = ()
     """Tasks to train on; empty means every task in the dataset."""
-    preset: str = "small"
-    """small (CPU minutes) or paper (3DFA's numbers)."""
+    preset: str | None = None
+    """small (CPU minutes; the default) or paper (3DFA's numbers). Not with --init, whose
+    backbone's settings stage 2 takes."""
     dynamics: str = "none"
     """none (the 3DFA backbone alone), or through the future-aware module: world_model (the
     online world model's Gaussians; features cached as wm-features does, computed if missing) or
@@ -159,12 +160,13 @@ class Train:
     """Train on the first N train-split episodes per task (default: all)."""
     val_episodes: int | None = None
     """Validate on the first N val-split episodes per task (default: all)."""
-    action: str = "chunk"
-    """chunk (the J commanded targets of the next steps) or keypose (the next keypose and its step offset)."""
+    action: str | None = None
+    """chunk (the J commanded targets of the next steps; the default) or keypose (the next keypose
+    and its step offset)."""
     horizon: int | None = None
     """chunk: J, the waypoints per query (default: the preset's, 16)."""
-    head: str = "flow"
-    """flow (3DFA's rectified flow) or ddpm (3D Diffuser Actor's denoising diffusion)."""
+    head: str | None = None
+    """flow (3DFA's rectified flow; the default) or ddpm (3D Diffuser Actor's denoising diffusion)."""
     clip_weights: str | None = None
     """A local OpenAI-format CLIP RN50 checkpoint (RN50.pt): the frozen 2D encoder (default: a
     small ResNet trained from scratch)."""
@@ -172,9 +174,11 @@ class Train:
     """CLIP's bpe_simple_vocab_16e6.txt.gz: with --clip-weights, CLIP text for the instruction
     (default: a learned embedding)."""
     init: Path | None = None
-    """Stage 2: start from this stage-1 (dynamics none) checkpoint, inherited weights at 0.1x lr."""
+    """Stage 2: start from this stage-1 (dynamics none) checkpoint, inherited weights at 0.1x lr.
+    Its settings (preset, action, --set) carry over; the flags given here go over them."""
     steps: int | None = None
-    """Override the preset's step count."""
+    """Override the preset's step count (with --init, the backbone's: the paper trains each stage
+    as long)."""
     set: tuple[str, ...] = ()
     """Policy settings over the preset, KEY=VALUE with JSON values (PolicyConfig's fields, e.g.
     lr=3e-4 warmup_steps=100 position_features=true)."""
@@ -354,15 +358,18 @@ def _video_strip(args: VideoStrip) -> None:
 def _train(args: Train) -> None:
     from physmani_ms.config_overrides import apply_overrides, parse_overrides
     from physmani_ms.policy.config import policy_config
-    from physmani_ms.policy.train import train
+    from physmani_ms.policy.train import backbone_config, train
     from physmani_ms.world_model.config import world_model_from_flags
 
     if args.dynamics != "world_model" and (args.world_model_preset != "small" or args.world_model_set):
         raise ValueError(f"--world-model-preset and --world-model-set apply to --dynamics world_model, not {args.dynamics!r}")
-    overrides = dict(dynamics=args.dynamics, action=args.action, head=args.head, clip_weights=args.clip_weights, clip_vocab=args.clip_vocab,
-                     world_model=world_model_from_flags(args.world_model_preset, args.world_model_set))
-    overrides |= {k: getattr(args, k) for k in ("steps", "horizon") if getattr(args, k) is not None}
-    config = apply_overrides(policy_config(args.preset, **overrides), parse_overrides(args.set, "lr=3e-4"))
+    if args.init is not None and args.preset is not None:
+        raise ValueError(f"--preset {args.preset!r} applies to stage 1; stage 2 (--init) takes its backbone's settings")
+    fields = dict(dynamics=args.dynamics, world_model=world_model_from_flags(args.world_model_preset, args.world_model_set))
+    fields |= {k: getattr(args, k) for k in ("steps", "horizon", "action", "head", "clip_weights", "clip_vocab")
+               if getattr(args, k) is not None}
+    base = backbone_config(args.init) if args.init is not None else policy_config(args.preset or "small")
+    config = apply_overrides(dataclasses.replace(base, **fields), parse_overrides(args.set, "lr=3e-4"))
     config.check()
     log = train(config, args.data, list(args.env_ids), args.out, resume=args.resume,
                 init=args.init, episodes=(args.train_episodes, args.val_episodes), extra_data=list(args.extra_data))

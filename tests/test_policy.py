@@ -312,6 +312,7 @@ def test_target_actions_start_at_the_located_target_and_do_not_train_it(dataset)
     (["--set", "token_stride=2"], "invalid token_stride 2; allowed: 4, 8"),
     (["--set", "target_condition=true"], "target_condition needs the target probe; invalid target_weight 0.0"),
     (["--set", "target_actions=true"], "target_actions needs the target probe and relative actions; invalid target_weight 0.0"),
+    (["--preset", "paper", "--init", "stage1.pt"], "--preset 'paper' applies to stage 1; stage 2 (--init) takes its backbone's"),
 ])
 def test_bad_train_input_is_one_line(argv, needle, tmp_path, capsys):
     assert main(["train", *argv, "--out", str(tmp_path / "run")]) == 2
@@ -447,10 +448,15 @@ def test_stage_two_starts_from_the_backbone_with_the_inherited_at_a_tenth(datase
     groups = state["optimizer"]["param_groups"]
     lrs = sorted({round(g["lr"], 10) for g in groups})
     assert lrs == [round(stage2.lr / 10, 10), round(stage2.lr, 10)]
-    warm = policy_config("small", steps=2, warmup_steps=4, dynamics="oracle", dynamics_points=256, **TINY)
-    train(warm, dataset, [ENV_ID], tmp_path / "warm", progress=False, init=tmp_path / "stage1" / "last.pt")
-    groups = load_checkpoint(tmp_path / "warm" / "last.pt")["optimizer"]["param_groups"]
-    assert sorted({round(g["lr"], 10) for g in groups}) == [round(warm.lr / 20, 10), round(warm.lr / 2, 10)]
+    # The command line's stage 2 takes the backbone's settings (TINY's shape here: the preset's
+    # would not load), with the flags given over them.
+    assert main(["train", "--data", str(dataset), "--env-ids", ENV_ID, "--init", str(tmp_path / "stage1" / "last.pt"),
+                 "--dynamics", "oracle", "--steps", "2", "--set", "warmup_steps=4", "dynamics_points=256",
+                 "--out", str(tmp_path / "warm")]) == 0
+    warm = load_checkpoint(tmp_path / "warm" / "last.pt")
+    assert warm["config"] == {**config.to_dict(), "dynamics": "oracle", "steps": 2, "warmup_steps": 4, "dynamics_points": 256}
+    lr = config.lr
+    assert sorted({round(g["lr"], 10) for g in warm["optimizer"]["param_groups"]}) == [round(lr / 20, 10), round(lr / 2, 10)]
     backbone = load_checkpoint(tmp_path / "stage1" / "last.pt")["model"]
     assert any(k.startswith("future.") for k in state["model"]) and not any(k.startswith("future.") for k in backbone)
     with pytest.raises(ValueError, match="stage 2 starts from a dynamics='none' backbone; it is dynamics='oracle'"):

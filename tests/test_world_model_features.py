@@ -152,7 +152,7 @@ def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):
                tmp_path / "policy.pt")
     policy = CheckpointPolicy(str(tmp_path / "policy.pt"), ENV_ID)
     states, queries = [], []
-    observe, select = policy.observe, policy.model.select_action
+    observe, select = policy.observe, policy.model.select_action_with_context
 
     def recording_observe(task, obs, step):
         states.append((step, copy.deepcopy(task.get_state_dict())))
@@ -162,7 +162,7 @@ def test_the_closed_loop_feeds_the_world_model_every_frame(tmp_path):
         queries.append((states[-1][0], obs.gaussians[0].clone(), obs.components[0].clone()))
         return select(obs, instructions, generator)
 
-    policy.observe, policy.model.select_action = recording_observe, recording_select
+    policy.observe, policy.model.select_action_with_context = recording_observe, recording_select
     env = gym.make(ENV_ID, obs_mode="state", control_mode="pd_joint_pos", render_backend="none", max_episode_steps=7)
     observer = gym.make(ENV_ID, obs_mode="pointcloud", control_mode="pd_joint_pos", max_episode_steps=7)
     try:

@@ -201,7 +201,9 @@ class CheckpointPolicy(TimedPolicy):
     predicted offset. ``noise="fixed"`` (the default) draws each env's head noise from a
     generator seeded with its episode seed at every query, so that a query is deterministic and
     the policy does not jump between modes from one query to the next; ``"fresh"`` draws new
-    noise at each query from one generator per episode batch."""
+    noise at each query from one generator per episode batch. ``last_context``: the model's
+    :meth:`~physmani_ms.policy.model.ActionPolicy.context` at the latest query (its located
+    bodies and phase logit, one row per queried env), for tracing."""
 
     obs_mode = "pointcloud"
 
@@ -216,6 +218,7 @@ class CheckpointPolicy(TimedPolicy):
             raise ValueError(f"invalid noise {noise!r}; allowed: {', '.join(NOISES)}")
         super().__init__(action, horizon)
         self.name, self.model, self.noise = path, load_policy(state), noise
+        self.last_context: dict | None = None
         config = self.model.config
         trained = dict(action=config.action, query_every=config.query_every,
                        **(dict(horizon=config.horizon) if config.action == "chunk" else {}))
@@ -258,8 +261,8 @@ class CheckpointPolicy(TimedPolicy):
         device = next(self.model.parameters()).device
         generator = ([torch.Generator().manual_seed(int(self.seeds[i])) for i in env_ids] if self.noise == "fixed"
                      else self.generator)
-        waypoints, offsets = self.model.select_action(picked.to(device), [self.instructions[i] for i in env_ids],
-                                                      generator)
+        waypoints, offsets, self.last_context = self.model.select_action_with_context(
+            picked.to(device), [self.instructions[i] for i in env_ids], generator)
         waypoints, offsets = waypoints.cpu().numpy().astype(np.float64), offsets.cpu().numpy()
         return [TimedAction(k, w[:, :7], w[:, 7] > 0.5) for w, k in zip(waypoints, offsets)]
 

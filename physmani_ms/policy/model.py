@@ -406,6 +406,14 @@ class ActionPolicy(nn.Module):
         ``gym.make(id, obs_mode="pointcloud")`` as it is (its proprioception history is then the
         current TCP alone; a dynamics source's features need a ``PolicyObservation``, as the eval
         harness builds)."""
+        waypoints, offsets, _ = self.select_action_with_context(obs, instructions, generator)
+        return waypoints, offsets
+
+    @torch.no_grad()
+    def select_action_with_context(self, obs: PolicyObservation | dict, instructions: list[str],
+                                   generator: Generators = None) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """:meth:`select_action`'s waypoints and offsets, and the :meth:`context` they were read
+        from (its located bodies, origin and phase logit), computed once."""
         if isinstance(obs, dict):
             obs = from_pointcloud_obs(obs).to(next(self.parameters()).device)
         ctx = self.context(obs, instructions)
@@ -422,4 +430,4 @@ class ActionPolicy(nn.Module):
             offsets = torch.arange(1, self.waypoints + 1, device=x.device).expand(b, -1)
         else:
             offsets = (last["offset"] * OFFSET_SCALE).round().clamp_min(1).long()[:, None]
-        return waypoints, offsets
+        return waypoints, offsets, ctx

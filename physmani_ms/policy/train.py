@@ -166,6 +166,12 @@ def policy_errors(model: ActionPolicy, dataset: DemoDataset, indices: list[int],
                 ms_per_sample=ms, samples=len(indices))
 
 
+def backbone_config(init: Path) -> PolicyConfig:
+    """The config the stage-1 backbone at ``init`` was trained with (its preset, action and every
+    ``--set``): stage 2's, before its own settings go over it."""
+    return PolicyConfig.from_dict(load_checkpoint(init)["config"])
+
+
 def train(config: PolicyConfig, data: Path, env_ids: list[str], run: Path, resume: bool = False,
           progress: bool = True, stop_after: int | None = None, init: Path | None = None,
           episodes: tuple[int | None, int | None] = (None, None), extra_data: list[Path] = ()) -> dict:
